@@ -1,0 +1,390 @@
+"""
+ROS adapters shared by every node of the workspace (messages <-> numpy, parameters).
+
+This is the one module of trunk_kinematics that imports rclpy and message types; the
+cores never import it. Nodes of the other packages use it so that they declare the
+shared robot description, check JointStates and count bad input the same way.
+"""
+
+from dataclasses import dataclass
+import enum
+import math
+import time
+from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+
+from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Pose, PoseArray, PoseStamped
+import numpy as np
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
+                       ReliabilityPolicy)
+from sensor_msgs.msg import JointState
+
+from .config import RobotConfig
+from .transforms import quaternion_from_matrix
+
+BASE_FRAME = 'trunk_base'
+CAMERA_FRAME = 'trunk_camera_optical'
+
+SENSOR_QOS = qos_profile_sensor_data
+"""Images: best effort, keep last 5 (REP 2003)."""
+RELIABLE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                          history=HistoryPolicy.KEEP_LAST)
+"""Commands and state: reliable, depth 10."""
+LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                         history=HistoryPolicy.KEEP_LAST)
+"""One-shot data (goal, obstacles, camera_info of a still setup): transient local."""
+
+
+# ------------------------------------------------------------------ parameters
+def describe(description: str, read_only: bool = False,
+             range_min: Optional[float] = None, range_max: Optional[float] = None,
+             ) -> ParameterDescriptor:
+    """Make a ParameterDescriptor with a description (give units) and optional range."""
+    d = ParameterDescriptor(description=description, read_only=read_only)
+    if range_min is not None and range_max is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(range_min),
+                                                     to_value=float(range_max))]
+    return d
+
+
+# name, default, description; the defaults are the simulated Elephant Trunk's.
+_ROBOT_PARAMETERS = (
+    ('section_lengths', [0.24, 0.22, 0.20, 0.18],
+     'Arc length of each section l_s (m); the number of entries is N.'),
+    ('max_bend', [1.2, 1.2, 1.2, 1.2],
+     'Mechanical limit of |kappa_s l_s| per section (rad), in (0, pi].'),
+    ('workspace_bend', 0.6,
+     'Default workspace: |kappa_s l_s| <= this (rad), for random goals and tests.'),
+    ('body_radius', 0.03, 'Radius of the trunk body (m), for drawing and clearance.'),
+    ('q_ref', [0.0] * 8, 'Reference configuration of the reference image, q (rad, 1/m).'),
+    ('camera_rotation', [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+     'R0, row-major 3x3: base -> camera optical frame, m = R0 X + x0.'),
+    ('camera_translation', [0.0, 0.0, 1.0], 'x0 (m): base origin in the camera frame.'),
+    ('image_width', 256, 'Image width (px).'),
+    ('image_height', 256, 'Image height (px).'),
+    ('camera_matrix', [270.0, 0.0, 128.0, 0.0, 270.0, 128.0, 0.0, 0.0, 1.0],
+     'Intrinsics K, row-major 3x3 (px), skew allowed (paper [17]).'),
+    ('distortion', [0.0, 0.0, 0.0, 0.0, 0.0], 'plumb_bob distortion k1 k2 p1 p2 k3.'),
+    ('marker_size', 0.10, "Side of each plate's ArUco marker (m)."),
+    ('marker_offset', [0.0, 0.09],
+     'Centre (o_x, o_y) of the marker in its section end frame (m).'),
+)
+
+
+def declare_robot_parameters(node: Node) -> RobotConfig:
+    """
+    Declare the shared robot-and-camera parameters (read-only) and return them checked.
+
+    Raises
+    ------
+    ValueError
+        With the reason, when the description is inconsistent: a node must not start
+        on a bad configuration.
+
+    """
+    values = {}
+    for name, default, description in _ROBOT_PARAMETERS:
+        node.declare_parameter(name, default, describe(description, read_only=True))
+        values[name] = node.get_parameter(name).value
+    return RobotConfig.from_parameters(values)
+
+
+def refuse_unless(checks: Dict[str, Callable[[object], Optional[str]]]
+                  ) -> Callable[[List[Parameter]], SetParametersResult]:
+    """
+    Make an on-set-parameters callback from per-parameter checks.
+
+    Each check takes the new value and returns None when it is acceptable, else the
+    reason it is refused.
+    """
+    def callback(params: List[Parameter]) -> SetParametersResult:
+        for p in params:
+            check = checks.get(p.name)
+            if check is None:
+                continue
+            reason = check(p.value)
+            if reason:
+                return SetParametersResult(successful=False, reason=f'{p.name}: {reason}')
+        return SetParametersResult(successful=True)
+    return callback
+
+
+def positive(value) -> Optional[str]:
+    """Check for a finite number > 0 (or a list of them)."""
+    vals = value if isinstance(value, (list, tuple)) else [value]
+    try:
+        ok = all(math.isfinite(float(v)) and float(v) > 0.0 for v in vals) and len(vals) > 0
+    except (TypeError, ValueError):
+        ok = False
+    return None if ok else f'must be finite and > 0, got {value}'
+
+
+def non_negative(value) -> Optional[str]:
+    """Check for a finite number >= 0."""
+    try:
+        ok = math.isfinite(float(value)) and float(value) >= 0.0
+    except (TypeError, ValueError):
+        ok = False
+    return None if ok else f'must be finite and >= 0, got {value}'
+
+
+# ------------------------------------------------------------------ messages
+class JointStateProblem(enum.Enum):
+    """Why a JointState was refused (None of these: accepted)."""
+
+    WRONG_NAMES = 'wrong joint names'
+    WRONG_LENGTH = 'wrong number of values'
+    NOT_FINITE = 'non-finite value'
+
+
+def joint_state_vector(msg: JointState, names: Sequence[str], field: str = 'position'
+                       ) -> Tuple[Optional[np.ndarray], Optional[JointStateProblem]]:
+    """
+    Return ``msg.<field>`` ordered as ``names``, or the reason it is refused.
+
+    Names may come in any order (they are matched); an empty name list is accepted
+    when the length matches (q's order assumed).
+    """
+    values = list(getattr(msg, field))
+    n = len(names)
+    if len(values) != n:
+        return None, JointStateProblem.WRONG_LENGTH
+    if len(msg.name) == 0:
+        vec = np.asarray(values, dtype=float)
+    else:
+        if len(msg.name) != n or set(msg.name) != set(names):
+            return None, JointStateProblem.WRONG_NAMES
+        index = {name: i for i, name in enumerate(msg.name)}
+        vec = np.array([values[index[name]] for name in names], dtype=float)
+    if not np.all(np.isfinite(vec)):
+        return None, JointStateProblem.NOT_FINITE
+    return vec, None
+
+
+def make_joint_state(names: Sequence[str], stamp: TimeMsg, frame_id: str = BASE_FRAME,
+                     position: Optional[np.ndarray] = None,
+                     velocity: Optional[np.ndarray] = None) -> JointState:
+    """Make a JointState with the given names and position and/or velocity."""
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.name = list(names)
+    if position is not None:
+        msg.position = [float(v) for v in position]
+    if velocity is not None:
+        msg.velocity = [float(v) for v in velocity]
+    return msg
+
+
+def pose_from_matrix(T: np.ndarray) -> Pose:
+    """Return the geometry_msgs/Pose of a (4, 4) transform."""
+    pose = Pose()
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in T[:3, 3])
+    x, y, z, w = quaternion_from_matrix(T[:3, :3])
+    pose.orientation.x, pose.orientation.y = float(x), float(y)
+    pose.orientation.z, pose.orientation.w = float(z), float(w)
+    return pose
+
+
+def pose_stamped(T: np.ndarray, stamp: TimeMsg, frame_id: str = BASE_FRAME) -> PoseStamped:
+    """Return the PoseStamped of a (4, 4) transform."""
+    msg = PoseStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.pose = pose_from_matrix(T)
+    return msg
+
+
+def pose_array(frames: Iterable[np.ndarray], stamp: TimeMsg,
+               frame_id: str = BASE_FRAME) -> PoseArray:
+    """Return the PoseArray of several (4, 4) transforms."""
+    msg = PoseArray()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.poses = [pose_from_matrix(T) for T in frames]
+    return msg
+
+
+def stamp_to_seconds(stamp: TimeMsg) -> float:
+    """Return a builtin_interfaces/Time as float seconds."""
+    return stamp.sec + 1e-9 * stamp.nanosec
+
+
+# ------------------------------------------------------------------ bad input
+@dataclass
+class DropCounter:
+    """Counts refused input per reason and warns, throttled, through a node's logger."""
+
+    node: Node
+    what: str
+    throttle_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        """Start with no drops."""
+        self.counts: Dict[str, int] = {}
+        self._last_warn = -math.inf
+
+    @property
+    def total(self) -> int:
+        """Return the number of drops so far."""
+        return sum(self.counts.values())
+
+    def drop(self, reason: str) -> None:
+        """Count one refused message and warn at most once per ``throttle_s``."""
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+        now = time.monotonic()
+        if now - self._last_warn >= self.throttle_s:
+            self._last_warn = now
+            self.node.get_logger().warning(
+                f'dropped {self.what}: {reason} ({self.total} dropped so far)')
+
+    def key_values(self) -> List[KeyValue]:
+        """Return the counts as diagnostic key/values."""
+        out = [KeyValue(key=f'{self.what} dropped', value=str(self.total))]
+        out += [KeyValue(key=f'{self.what} dropped ({k})', value=str(v))
+                for k, v in sorted(self.counts.items())]
+        return out
+
+
+def diagnostic_array(node: Node, name: str, level: int, message: str,
+                     values: Dict[str, object], hardware_id: str = 'trunk',
+                     extra: Sequence[KeyValue] = ()) -> DiagnosticArray:
+    """Make a DiagnosticArray of one status, values turned to strings."""
+    status = DiagnosticStatus(level=bytes([level]) if isinstance(level, int) else level,
+                              name=name, message=message, hardware_id=hardware_id)
+    status.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
+    status.values += list(extra)
+    msg = DiagnosticArray()
+    msg.header.stamp = node.get_clock().now().to_msg()
+    msg.status = [status]
+    return msg
+
+
+def _fmt(v: object) -> str:
+    if isinstance(v, float):
+        return f'{v:.6g}'
+    return str(v)
+
+
+# ------------------------------------------------------------------ main()
+def spin_node(node_factory: Callable[[], Node], args=None, executor_factory=None) -> int:
+    """
+    Run a node in Jazzy's main() shape: init, spin one executor, clean shutdown.
+
+    A node whose construction raises (a bad configuration) is reported once, clearly,
+    and the process exits with status 2.
+    """
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        try:
+            node = node_factory()
+        except ValueError as err:
+            rclpy.logging.get_logger('trunk').fatal(f'refusing to start: {err}')
+            return 2
+        executor = executor_factory() if executor_factory else SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+# ------------------------------------------------------------------ RViz markers
+def shape_markers(frames: np.ndarray, backbone: np.ndarray, stamp: TimeMsg,
+                  marker_size: float, marker_offset: Sequence[float],
+                  body_radius: float = 0.03,
+                  obstacles: Sequence[Tuple[np.ndarray, float]] = (),
+                  frame_id: str = BASE_FRAME, ns: str = 'trunk'):
+    """
+    Make a MarkerArray of the backbone (LINE_STRIP), plates (CUBEs) and obstacles.
+
+    ``frames`` (N+1, 4, 4) section end frames; ``backbone`` (M, 3) points;
+    ``obstacles`` (centre (3,), radius) pairs.
+    """
+    from geometry_msgs.msg import Point
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    out = MarkerArray()
+    line = Marker()
+    line.header.stamp = stamp
+    line.header.frame_id = frame_id
+    line.ns = ns + '/backbone'
+    line.id = 0
+    line.type = Marker.LINE_STRIP
+    line.action = Marker.ADD
+    line.pose.orientation.w = 1.0
+    line.scale.x = 2.0 * float(body_radius)
+    line.color.r, line.color.g, line.color.b, line.color.a = 0.8, 0.5, 0.3, 1.0
+    line.points = [Point(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in backbone]
+    out.markers.append(line)
+    offset = np.array([marker_offset[0], marker_offset[1], 0.0])
+    for s in range(1, len(frames)):
+        plate = Marker()
+        plate.header = line.header
+        plate.ns = ns + '/plates'
+        plate.id = s
+        plate.type = Marker.CUBE
+        plate.action = Marker.ADD
+        T = frames[s].copy()
+        T[:3, 3] = T[:3, 3] + T[:3, :3] @ offset
+        plate.pose = pose_from_matrix(T)
+        plate.scale.x = plate.scale.y = float(marker_size)
+        plate.scale.z = 0.004
+        plate.color.r = plate.color.g = plate.color.b = 0.95
+        plate.color.a = 1.0
+        out.markers.append(plate)
+    for i, (centre, radius) in enumerate(obstacles):
+        sphere = Marker()
+        sphere.header = line.header
+        sphere.ns = ns + '/obstacles'
+        sphere.id = i
+        sphere.type = Marker.SPHERE
+        sphere.action = Marker.ADD
+        sphere.pose.position.x, sphere.pose.position.y, sphere.pose.position.z = (
+            float(v) for v in centre)
+        sphere.pose.orientation.w = 1.0
+        sphere.scale.x = sphere.scale.y = sphere.scale.z = 2.0 * float(radius)
+        sphere.color.r, sphere.color.a = 0.9, 0.6
+        out.markers.append(sphere)
+    return out
+
+
+def spheres_from_markers(msg) -> Tuple[List[Tuple[np.ndarray, float]], int]:
+    """
+    Return obstacle spheres (centre (3,), radius) of a MarkerArray's SPHERE markers.
+
+    Returns the spheres and how many markers were refused (not a SPHERE, a DELETE, not
+    finite, or axes of unequal size: the largest is used then and counted as refused
+    only when non-positive). A DELETEALL marker clears what came before it.
+    """
+    from visualization_msgs.msg import Marker
+
+    spheres: List[Tuple[np.ndarray, float]] = []
+    refused = 0
+    for m in msg.markers:
+        if m.action == Marker.DELETEALL:
+            spheres = []
+            continue
+        if m.action != Marker.ADD or m.type != Marker.SPHERE:
+            refused += 1
+            continue
+        centre = np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z])
+        radius = 0.5 * max(m.scale.x, m.scale.y, m.scale.z)
+        if not (np.all(np.isfinite(centre)) and math.isfinite(radius) and radius > 0.0):
+            refused += 1
+            continue
+        spheres.append((centre, float(radius)))
+    return spheres, refused

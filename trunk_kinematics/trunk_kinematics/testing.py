@@ -1,0 +1,97 @@
+"""
+Helpers for in-process node tests: a private rclpy Context on a domain of its own.
+
+Used by the tests of every package::
+
+    with RosHarness() as ros:
+        node = ros.add(ShapePublisher(context=ros.context))
+        probe = ros.node('probe')
+        ...
+        assert ros.spin_until(lambda: got, timeout=5.0)
+
+Waits are bounded: ``spin_until`` spins the harness's one executor until a condition
+holds or the time-out passes, and returns whether the condition held.
+"""
+
+import os
+import time
+from typing import Callable, List, Optional
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+
+
+def test_domain_id(salt: str = '') -> int:
+    """Return a ROS_DOMAIN_ID for this test process (1..100), from pid and salt."""
+    return 1 + (os.getpid() * 31 + sum(map(ord, salt))) % 100
+
+
+def isolate_dds(domain_id: Optional[int] = None) -> int:
+    """Set ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST for this process."""
+    domain = test_domain_id() if domain_id is None else int(domain_id)
+    os.environ['ROS_DOMAIN_ID'] = str(domain)
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    return domain
+
+
+class RosHarness:
+    """A private Context, its own executor, and bounded spinning."""
+
+    def __init__(self, domain_id: Optional[int] = None) -> None:
+        """Pick the domain (default: one of this process's own)."""
+        self.domain_id = isolate_dds(domain_id)
+        self.context = Context()
+        self.executor: Optional[SingleThreadedExecutor] = None
+        self._nodes: List[Node] = []
+
+    def __enter__(self) -> 'RosHarness':
+        """Initialise the context and make the executor."""
+        rclpy.init(context=self.context, domain_id=self.domain_id)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        """Destroy every node and shut the context down."""
+        for node in self._nodes:
+            try:
+                self.executor.remove_node(node)
+                node.destroy_node()
+            except Exception:  # noqa: B902 - best effort at teardown
+                pass
+        self.executor.shutdown(timeout_sec=1.0)
+        rclpy.try_shutdown(context=self.context)
+
+    def add(self, node: Node) -> Node:
+        """Add a node (made with ``context=self.context``) to the executor."""
+        self._nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def node(self, name: str, **kwargs) -> Node:
+        """Make and add a plain node, for publishing and subscribing in a test."""
+        return self.add(Node(name, context=self.context, **kwargs))
+
+    def spin_once(self, timeout_sec: float = 0.01) -> None:
+        """Spin the executor once."""
+        self.executor.spin_once(timeout_sec=timeout_sec)
+
+    def spin_until(self, condition: Callable[[], bool], timeout: float = 5.0) -> bool:
+        """Spin until ``condition()`` is true or ``timeout`` seconds have passed."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if condition():
+                return True
+            self.executor.spin_once(timeout_sec=0.01)
+        return bool(condition())
+
+    def spin_for(self, duration: float) -> None:
+        """Spin for ``duration`` seconds (to show that something does NOT arrive)."""
+        deadline = time.monotonic() + duration
+        while time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def wait_for_subscribers(self, publisher, count: int = 1, timeout: float = 5.0) -> bool:
+        """Spin until ``publisher`` has matched ``count`` subscriptions."""
+        return self.spin_until(lambda: publisher.get_subscription_count() >= count, timeout)
