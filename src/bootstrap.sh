@@ -59,7 +59,11 @@ _trunk_bootstrap() {
     # shellcheck disable=SC1091
     source "$venv/bin/activate"
 
-    # Rebuild only when a package's files changed.
+    # Rebuild only when a package's files changed; one build at a time (a lock).
+    mkdir -p "$root/log"
+    local lock_fd
+    exec {lock_fd}>"$root/log/.bootstrap.lock"
+    flock "$lock_fd"
     local stamp="$root/install/.trunk_build_hash"
     local hash
     hash="$(cd "$root" && find trunk_* colcon.meta -type f \
@@ -70,10 +74,12 @@ _trunk_bootstrap() {
         (cd "$root" && colcon --log-base "$root/log" build --base-paths "$root" \
             --build-base "$root/build" --install-base "$root/install" \
             --event-handlers console_cohesion- summary+ > "$root/log/colcon_build.out" 2>&1) \
-            || { mkdir -p "$root/log"; tail -n 40 "$root/log/colcon_build.out" >&2;
+            || { tail -n 40 "$root/log/colcon_build.out" >&2; flock -u "$lock_fd";
                  echo "[bootstrap] colcon build failed (log: log/colcon_build.out)" >&2; return 1; }
         echo "$hash" > "$stamp"
     fi
+    flock -u "$lock_fd"
+    exec {lock_fd}>&-
 
     # shellcheck disable=SC1091
     _trunk_source "$root/install/setup.bash"
