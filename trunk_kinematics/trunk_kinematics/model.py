@@ -248,6 +248,30 @@ class TrunkModel:
         return T
 
     # ---------------------------------------------------------- the chain [7]
+    def section_transforms(self, q: ArrayLike) -> np.ndarray:
+        """Return every section's A_s at once, (N, 4, 4) (vectorised [4]-[5])."""
+        q = self.check_q(q)
+        phi = q[0::2]
+        length = self.section_lengths
+        theta = q[1::2] * length
+        cp, sp = np.cos(phi), np.sin(phi)
+        c, s = np.cos(theta), np.sin(theta)
+        x = length * _f(theta)
+        A = np.zeros((self.n_sections, 4, 4))
+        A[:, 0, 0] = cp * c
+        A[:, 0, 1] = -sp
+        A[:, 0, 2] = -cp * s
+        A[:, 1, 0] = sp * c
+        A[:, 1, 1] = cp
+        A[:, 1, 2] = -sp * s
+        A[:, 2, 0] = s
+        A[:, 2, 2] = c
+        A[:, 0, 3] = cp * x
+        A[:, 1, 3] = sp * x
+        A[:, 2, 3] = length * _g(theta)
+        A[:, 3, 3] = 1.0
+        return A
+
     def frames(self, q: ArrayLike) -> np.ndarray:
         """
         Return the section end frames in the base frame.
@@ -258,13 +282,11 @@ class TrunkModel:
             ``T_0^s`` for s = 0..N; the first is the identity.
 
         """
-        q = self.check_q(q)
-        n = self.n_sections
-        T = np.empty((n + 1, 4, 4))
+        A = self.section_transforms(q)
+        T = np.empty((self.n_sections + 1, 4, 4))
         T[0] = np.eye(4)
-        for s in range(n):
-            T[s + 1] = T[s] @ self.section_transform(q[2 * s], q[2 * s + 1],
-                                                     self.section_lengths[s])
+        for s in range(self.n_sections):
+            np.matmul(T[s], A[s], out=T[s + 1])
         return T
 
     def tip_frame(self, q: ArrayLike) -> np.ndarray:
@@ -288,23 +310,21 @@ class TrunkModel:
         n = self.n_sections
         omega = np.empty((2 * n, 3))
         v_end = np.empty((2 * n, 3))
-        for s in range(n):
-            R_prev = T[s, :3, :3]
-            o_prev = T[s, :3, 3]
-            o_end = T[s + 1, :3, 3]
-            # phi: a rotation about the start frame's z axis through its origin.
-            omega[2 * s] = R_prev[:, 2]
-            v_end[2 * s] = np.cross(R_prev[:, 2], o_end - o_prev)
-            # kappa: the end frame turns about its own -y by l per unit kappa, and
-            # its origin moves with d t / d kappa.
-            length = self.section_lengths[s]
-            theta = q[2 * s + 1] * length
-            phi = q[2 * s]
-            dx = length * length * _df(theta)
-            dt_local = np.array([np.cos(phi) * dx, np.sin(phi) * dx,
-                                 length * length * _dg(theta)])
-            omega[2 * s + 1] = -length * T[s + 1, :3, 1]
-            v_end[2 * s + 1] = R_prev @ dt_local
+        R_prev = T[:-1, :3, :3]
+        z_prev = R_prev[:, :, 2]
+        # phi: a rotation about the start frame's z axis through its origin.
+        omega[0::2] = z_prev
+        v_end[0::2] = np.cross(z_prev, T[1:, :3, 3] - T[:-1, :3, 3])
+        # kappa: the end frame turns about its own -y by l per unit kappa, and its
+        # origin moves with d t / d kappa.
+        length = self.section_lengths
+        theta = q[1::2] * length
+        phi = q[0::2]
+        dx = length * length * _df(theta)
+        dt_local = np.stack([np.cos(phi) * dx, np.sin(phi) * dx,
+                             length * length * _dg(theta)], axis=1)
+        omega[1::2] = -length[:, None] * T[1:, :3, 1]
+        v_end[1::2] = np.einsum('nij,nj->ni', R_prev, dt_local)
         return omega, v_end
 
     def tip_jacobian(self, q: ArrayLike) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
