@@ -62,6 +62,13 @@ def _dg(theta: np.ndarray) -> np.ndarray:
     return np.where(np.abs(theta) < _SERIES_THETA, series, direct)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return a x b over the last axis of (..., 3) arrays (np.cross costs 10x more)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def rot_x(angle: float) -> np.ndarray:
     """Return the rotation about x by ``angle`` (rad), (3, 3)."""
     c, s = np.cos(angle), np.sin(angle)
@@ -314,7 +321,7 @@ class TrunkModel:
         z_prev = R_prev[:, :, 2]
         # phi: a rotation about the start frame's z axis through its origin.
         omega[0::2] = z_prev
-        v_end[0::2] = np.cross(z_prev, T[1:, :3, 3] - T[:-1, :3, 3])
+        v_end[0::2] = _cross(z_prev, T[1:, :3, 3] - T[:-1, :3, 3])
         # kappa: the end frame turns about its own -y by l per unit kappa, and its
         # origin moves with d t / d kappa.
         length = self.section_lengths
@@ -347,8 +354,8 @@ class TrunkModel:
         J_pos = np.empty((3, 2 * n))
         # A joint of section s moves the tip by v_end + omega x (p_tip - o_{s+1}).
         ends = np.repeat(T[1:, :3, 3], 2, axis=0)
-        J_pos[:] = (v_end + np.cross(omega, p_tip - ends)).T
-        J_tan = np.cross(omega, a_tip).T
+        J_pos[:] = (v_end + _cross(omega, p_tip - ends)).T
+        J_tan = _cross(omega, a_tip).T
         return T[-1], J_pos, J_tan
 
     def jacobian(self, q: ArrayLike) -> np.ndarray:
@@ -442,12 +449,12 @@ class TrunkModel:
             # Joints of earlier sections: rigid motion of everything beyond their end.
             for j in range(2 * s):
                 o_end = T[j // 2 + 1, :3, 3]
-                J[idx, :, j] = v_end[j] + np.cross(omega[j], points[idx] - o_end)
+                J[idx, :, j] = v_end[j] + _cross(omega[j], points[idx] - o_end)
             # This section's own joints, at partial arc length u.
             R_prev = T[s, :3, :3]
             o_prev = T[s, :3, 3]
             z_prev = R_prev[:, 2]
-            J[idx, :, 2 * s] = np.cross(z_prev, points[idx] - o_prev)
+            J[idx, :, 2 * s] = _cross(z_prev, points[idx] - o_prev)
             u = arc[idx]
             th = kappa[idx] * u
             dx = u * u * _df(th)
