@@ -1,0 +1,472 @@
+"""
+Shape of the trunk from the plate corners of one image (paper Section 3); ROS-free.
+
+Two methods:
+
+``homography`` (the paper's path): per visible plate, ``R_s`` from the homography of
+its reference and current corners (``plane_rotation``), then ``R_{s-1}^s =
+R_{s-1}^T R_s`` from the known ``R0`` [26] and the model's full-range
+``section_joints``. A section needs its own plate and the one before it.
+
+``refined`` (the default): a robust nonlinear least-squares fit of q to all visible
+corners through the model and the camera (``m = R0 X + x0``, ``p = K m``), with the
+analytic Jacobian (frames, joint twists and the chain rule through the projection),
+started from the previous estimate or the homography solution. It uses the plates'
+positions as well as their rotations, and couples all sections, so a section whose
+own plate is hidden is still estimated when plates beyond it are seen. Sections that
+cannot be observed (beyond the last visible plate, or with a large posterior
+uncertainty of their end frame) are reported not valid.
+"""
+
+from dataclasses import dataclass, field
+import enum
+from typing import Dict, Mapping, Optional, Tuple
+
+import numpy as np
+from scipy.optimize import least_squares
+from trunk_kinematics import marker_corners_local, TrunkModel
+
+from .homography import plane_rotation_full, PlaneStatus
+
+Corners = Mapping[int, np.ndarray]
+
+
+class Method(enum.Enum):
+    """Which estimator produced q."""
+
+    HOMOGRAPHY = 'homography'
+    REFINED = 'refined'
+
+
+class EstimateStatus(enum.Enum):
+    """Outcome of one estimate."""
+
+    OK = 'ok'
+    PARTIAL = 'some sections not observable'
+    NO_PLATES = 'no usable plates'
+    FAILED = 'no consistent solution'
+
+
+@dataclass
+class ShapeEstimate:
+    """Everything one estimate yields."""
+
+    q: np.ndarray
+    """Joint vector (2N,); entries of sections not valid hold the prior guess."""
+    valid: np.ndarray
+    """Per section (N,) bool: observed and trustworthy."""
+    reprojection_rms: float
+    """RMS pixel error of the model's corners against the measured ones (px)."""
+    method: Method
+    status: EstimateStatus
+    plates_used: Tuple[int, ...] = ()
+    iterations: int = 0
+    section_position_std: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Posterior std of each section end position (m), refined method; inf if unknown."""
+
+
+# Derivative series of the section translation near kappa = 0.
+_SERIES = 2e-2
+
+
+def _f(theta):
+    half = 0.5 * theta
+    return -np.sin(half) * np.sinc(half / np.pi)
+
+
+def _g(theta):
+    return np.sinc(theta / np.pi)
+
+
+def _df(theta):
+    t2 = theta * theta
+    series = -0.5 + t2 / 8.0 - t2 * t2 / 144.0 + 7.0 * t2 ** 3 / 40320.0
+    safe = np.where(np.abs(theta) < _SERIES, 1.0, theta)
+    direct = (1.0 - np.cos(safe) - safe * np.sin(safe)) / (safe * safe)
+    return np.where(np.abs(theta) < _SERIES, series, direct)
+
+
+def _dg(theta):
+    t2 = theta * theta
+    series = theta * (-1.0 / 3.0 + t2 / 30.0 - t2 * t2 / 840.0 + t2 ** 3 / 45360.0)
+    safe = np.where(np.abs(theta) < _SERIES, 1.0, theta)
+    direct = (safe * np.cos(safe) - np.sin(safe)) / (safe * safe)
+    return np.where(np.abs(theta) < _SERIES, series, direct)
+
+
+def plate_points_jacobian(model: TrunkModel, q: np.ndarray, local: np.ndarray,
+                          n_active: Optional[int] = None):
+    """
+    Return points fixed in each section's end frame, in base, with dX/dq.
+
+    Parameters
+    ----------
+    model : TrunkModel
+        The robot.
+    q : (2N,)
+        Joint vector.
+    local : (P, 3)
+        Points in an end frame (the same for every section: the plate corners).
+    n_active : int, optional
+        Only sections 1..n_active (default all).
+
+    Returns
+    -------
+    frames : (N+1, 4, 4)
+    X : (n_active, P, 3)
+        The points of plate s (1-based) at X[s-1].
+    J : (n_active, P, 3, 2N)
+        dX/dq; plate s depends on the joints of sections 1..s only.
+
+    """
+    n = model.n_sections
+    na = n if n_active is None else int(n_active)
+    T = model.frames(q)
+    R = T[:, :3, :3]
+    o = T[:, :3, 3]
+    X = np.einsum('sij,pj->spi', R[1:na + 1], local) + o[1:na + 1, None, :]
+    lengths = model.section_lengths
+    phi = q[0::2]
+    theta = q[1::2] * lengths
+    dx = lengths * lengths * _df(theta)
+    dt_local = np.stack([np.cos(phi) * dx, np.sin(phi) * dx, lengths * lengths * _dg(theta)],
+                        axis=1)
+    v_kappa = np.einsum('nij,nj->ni', R[:-1], dt_local)     # velocity of o_k per kappa_k
+    w_kappa = -lengths[:, None] * R[1:, :, 1]               # rotation rate per kappa_k
+    z_prev = R[:-1, :, 2]
+    J = np.zeros((na, local.shape[0], 3, 2 * n))
+    for k in range(na):
+        d_start = X[k:] - o[k]            # plates k+1.. relative to section k+1's start
+        J[k:, :, :, 2 * k] = np.cross(z_prev[k], d_start)
+        d_end = X[k:] - o[k + 1]
+        J[k:, :, :, 2 * k + 1] = v_kappa[k] + np.cross(w_kappa[k], d_end)
+    return T, X, J
+
+
+class ShapeEstimator:
+    """
+    Estimate q from the pixel corners of the plates.
+
+    Parameters
+    ----------
+    model : TrunkModel
+    K : (3, 3)
+        Camera intrinsics (corners are undistorted pixels).
+    R0, x0 : (3, 3), (3,)
+        Base -> camera: m = R0 X + x0.
+    marker_size : float
+        Marker side (m).
+    marker_offset : (2,)
+        Marker centre in the end frame (m).
+    q_ref : (2N,), optional
+        Configuration of the reference image (default straight).
+    reference_corners : dict section -> (4, 2), optional
+        Corners of the reference image; predicted from the model at q_ref when None.
+    method : str or Method
+        'refined' (default) or 'homography'.
+    loss : str
+        Robust loss of the refinement (scipy's names), scale ``f_scale`` px.
+    max_nfev : int
+        Function evaluations per refinement at most.
+    corner_sigma : float
+        Assumed corner noise (px) for the posterior uncertainty.
+    max_position_std : float
+        A section whose end position std exceeds this (m) is not valid.
+
+    """
+
+    def __init__(self, model: TrunkModel, K: np.ndarray, R0: np.ndarray, x0: np.ndarray,
+                 marker_size: float, marker_offset=(0.0, 0.0), q_ref=None,
+                 reference_corners: Optional[Corners] = None, method='refined',
+                 loss: str = 'huber', f_scale: float = 1.0, max_nfev: int = 20,
+                 corner_sigma: float = 0.5, max_position_std: float = 0.005,
+                 max_rms_px: float = 3.0) -> None:
+        self.model = model
+        self.K = np.asarray(K, dtype=float).reshape(3, 3)
+        self.R0 = np.asarray(R0, dtype=float).reshape(3, 3)
+        self.x0 = np.asarray(x0, dtype=float).reshape(3)
+        self.local = marker_corners_local(marker_size, marker_offset)
+        n = model.n_sections
+        self.q_ref = np.zeros(2 * n) if q_ref is None else model.check_q(q_ref)
+        self.method = Method(method)
+        self.loss = loss
+        self.f_scale = float(f_scale)
+        self.max_nfev = int(max_nfev)
+        self.corner_sigma = float(corner_sigma)
+        self.max_position_std = float(max_position_std)
+        self.max_rms_px = float(max_rms_px)
+        T_ref = model.frames(self.q_ref)
+        self.R_ref = np.einsum('ij,sjk->sik', self.R0, T_ref[1:, :3, :3])
+        if reference_corners is None:
+            reference_corners = self.predict_corners(self.q_ref)
+        self.reference_corners = {int(s): np.asarray(c, dtype=float).reshape(4, 2)
+                                  for s, c in reference_corners.items()}
+        self.q_prev: Optional[np.ndarray] = None
+
+    # ------------------------------------------------------------ projection
+    def project_camera(self, m: np.ndarray) -> np.ndarray:
+        """Return pixels of camera-frame points, (..., 3) -> (..., 2)."""
+        p = m @ self.K.T
+        return p[..., :2] / p[..., 2:3]
+
+    def predict_corners(self, q) -> Dict[int, np.ndarray]:
+        """Return every plate's corners projected at q: section -> (4, 2)."""
+        q = self.model.check_q(q)
+        T = self.model.frames(q)
+        X = np.einsum('sij,pj->spi', T[1:, :3, :3], self.local) + T[1:, None, :3, 3]
+        px = self.project_camera(X @ self.R0.T + self.x0)
+        return {s + 1: px[s] for s in range(self.model.n_sections)}
+
+    def plate_depths(self, q) -> np.ndarray:
+        """Return the camera depth of every plate corner at q, (N, 4) (m)."""
+        T = self.model.frames(self.model.check_q(q))
+        X = np.einsum('sij,pj->spi', T[1:, :3, :3], self.local) + T[1:, None, :3, 3]
+        return (X @ self.R0.T + self.x0)[..., 2]
+
+    def facing(self, q) -> np.ndarray:
+        """Tell per plate (N,) whether its face is towards the camera at q."""
+        T = self.model.frames(self.model.check_q(q))
+        centre = np.einsum('sij,j->si', T[1:, :3, :3], self.local.mean(axis=0)) + T[1:, :3, 3]
+        m = centre @ self.R0.T + self.x0
+        axis = T[1:, :3, 2] @ self.R0.T
+        return np.einsum('si,si->s', axis, m) < 0.0
+
+    def reset(self) -> None:
+        """Forget the previous estimate (the next refinement starts from homography)."""
+        self.q_prev = None
+
+    # ------------------------------------------------------------ public API
+    def estimate(self, corners: Corners) -> Tuple[np.ndarray, np.ndarray]:
+        """
+        Return (q (2N,), valid (N,) bool) from the corners of the current image.
+
+        ``corners`` maps section (1..N) -> (4, 2) undistorted pixels.
+        """
+        result = self.estimate_full(corners)
+        return result.q, result.valid
+
+    def estimate_full(self, corners: Corners, method=None,
+                      q_init: Optional[np.ndarray] = None) -> ShapeEstimate:
+        """Estimate with every detail (see ShapeEstimate); ``method`` overrides."""
+        method = self.method if method is None else Method(method)
+        n = self.model.n_sections
+        obs = {}
+        for s, c in corners.items():
+            s = int(s)
+            c = np.asarray(c, dtype=float)
+            if 1 <= s <= n and c.shape == (4, 2) and np.all(np.isfinite(c)):
+                obs[s] = c
+        if not obs:
+            q = self.q_prev.copy() if self.q_prev is not None else self.q_ref.copy()
+            return ShapeEstimate(q, np.zeros(n, bool), np.inf, method,
+                                 EstimateStatus.NO_PLATES, (), 0, np.full(n, np.inf))
+        q_h, valid_h, known_R = self._homography(obs)
+        if method == Method.HOMOGRAPHY:
+            rms = self._rms(q_h, obs)
+            status = EstimateStatus.OK if valid_h.all() else (
+                EstimateStatus.PARTIAL if valid_h.any() else EstimateStatus.FAILED)
+            if valid_h.any():
+                self.q_prev = q_h.copy()
+            return ShapeEstimate(q_h, valid_h, rms, method, status, tuple(sorted(obs)), 0,
+                                 np.full(n, np.inf))
+        starts = []
+        if q_init is not None:
+            starts.append(lambda: self.model.check_q(q_init))
+        elif self.q_prev is not None:
+            starts.append(lambda: self.q_prev)
+        starts.append(lambda: self._grid_init(obs, q_h))
+        best = None
+        for start in starts:
+            result = self._refine(obs, start())
+            if best is None or result.reprojection_rms < best.reprojection_rms:
+                best = result
+            if result.reprojection_rms <= self.max_rms_px:
+                break
+        if best.reprojection_rms > self.max_rms_px:
+            best.valid[:] = False
+            best.status = EstimateStatus.FAILED
+        elif best.valid.any():
+            self.q_prev = best.q.copy()
+        return best
+
+    # ------------------------------------------------------------ homography
+    def _homography(self, obs: Dict[int, np.ndarray]):
+        """Return q from plane rotations and chaining, valid per section, rotations."""
+        n = self.model.n_sections
+        base = self.q_prev if self.q_prev is not None else self.q_ref
+        q = base.copy()
+        valid = np.zeros(n, bool)
+        R_cam = {0: self.R0}
+        for s, cur in obs.items():
+            ref = self.reference_corners.get(s)
+            if ref is None:
+                continue
+            res = plane_rotation_full(ref, cur, self.K, self.R_ref[s - 1])
+            if res.R is not None and res.status in (PlaneStatus.OK, PlaneStatus.PURE_ROTATION,
+                                                    PlaneStatus.PRIOR_FALLBACK):
+                R_cam[s] = res.R
+        lengths = self.model.section_lengths
+        for s in range(1, n + 1):
+            if s in R_cam and (s - 1) in R_cam:
+                R_rel = R_cam[s - 1].T @ R_cam[s]
+                phi, kappa = self.model.section_joints(R_rel, lengths[s - 1])
+                q[2 * s - 2], q[2 * s - 1] = phi, kappa
+                valid[s - 1] = True
+            elif s in R_cam and (s - 1) not in R_cam:
+                # plate s-1 hidden: let sections s-1 and s share the rotation between
+                # the last known plate and this one (a start for the refinement).
+                k = max(j for j in R_cam if j < s)
+                R_rel = R_cam[k].T @ R_cam[s]
+                phi, kappa = self.model.section_joints(R_rel, lengths[k:s].sum())
+                for j in range(k + 1, s + 1):
+                    q[2 * j - 2] = phi if j == k + 1 else 0.0
+                    q[2 * j - 1] = kappa
+        return q, valid, R_cam
+
+    # ------------------------------------------------------------ start values
+    def _candidates(self, s: int, n_phi: int, n_theta: int):
+        """Return (C, 4, 4) section transforms of section s on a (phi, kappa l) grid."""
+        length = self.model.section_lengths[s - 1]
+        bend = self.model.max_bend[s - 1]
+        phi, theta = np.meshgrid(np.linspace(-np.pi, np.pi, n_phi, endpoint=False),
+                                 np.linspace(-bend, bend, n_theta), indexing='ij')
+        phi = phi.reshape(-1)
+        theta = theta.reshape(-1)
+        cp, sp, c, sn = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta)
+        A = np.zeros((phi.size, 4, 4))
+        A[:, 0, 0], A[:, 0, 1], A[:, 0, 2] = cp * c, -sp, -cp * sn
+        A[:, 1, 0], A[:, 1, 1], A[:, 1, 2] = sp * c, cp, -sp * sn
+        A[:, 2, 0], A[:, 2, 2] = sn, c
+        x = length * _f(theta)
+        A[:, 0, 3], A[:, 1, 3], A[:, 2, 3] = cp * x, sp * x, length * _g(theta)
+        A[:, 3, 3] = 1.0
+        return A, np.stack([phi, theta / length], axis=1)
+
+    def _plate_cost(self, T: np.ndarray, meas: np.ndarray) -> np.ndarray:
+        """Return the squared corner error of plates at end frames T (..., 4, 4)."""
+        X = np.einsum('...ij,pj->...pi', T[..., :3, :3], self.local) + T[..., None, :3, 3]
+        m = X @ self.R0.T + self.x0
+        z = m[..., 2]
+        px = self.project_camera(m)
+        cost = np.sum((px - meas) ** 2, axis=(-1, -2))
+        return np.where(np.all(z > 1e-3, axis=-1), cost, np.inf)
+
+    def _grid_init(self, obs: Dict[int, np.ndarray], q_base: np.ndarray) -> np.ndarray:
+        """
+        Return a start for the refinement, robust to noisy plate rotations.
+
+        Section by section along the chain: a grid search of (phi, kappa) of the
+        section ending at each visible plate (of the two sections ending at it when
+        the plate before it is hidden), each followed by a few Gauss-Newton steps on
+        those joints; sections of longer hidden runs keep ``q_base``.
+        """
+        q = q_base.copy()
+        n_last = max(obs)
+        for s in range(1, n_last + 1):
+            if s not in obs:
+                continue
+            T_prev = self.model.frames(q)
+            pair = s >= 2 and (s - 1) not in obs and (s - 2 == 0 or (s - 2) in obs)
+            if pair:
+                A1, c1 = self._candidates(s - 1, 12, 9)
+                A2, c2 = self._candidates(s, 24, 13)
+                T = np.einsum('ij,ajk,bkl->abil', T_prev[s - 2], A1, A2)
+                cost = self._plate_cost(T, obs[s])
+                a, b = np.unravel_index(np.argmin(cost), cost.shape)
+                q[2 * s - 4:2 * s - 2] = c1[a]
+                q[2 * s - 2:2 * s] = c2[b]
+                cols = [2 * s - 4, 2 * s - 3, 2 * s - 2, 2 * s - 1]
+            else:
+                A, c = self._candidates(s, 24, 13)
+                T = np.einsum('ij,ajk->aik', T_prev[s - 1], A)
+                cost = self._plate_cost(T, obs[s])
+                q[2 * s - 2:2 * s] = c[int(np.argmin(cost))]
+                cols = [2 * s - 2, 2 * s - 1]
+            plates = np.array([s])
+            meas = obs[s][None]
+            for _ in range(6):
+                r, Jr = self._residuals_jacobian(q, plates, meas, s, True)
+                step = np.linalg.lstsq(Jr[:, cols], -r, rcond=None)[0]
+                q[cols] += step
+                if np.max(np.abs(step)) < 1e-6:
+                    break
+        return q
+
+    # ------------------------------------------------------------ refinement
+    def _rms(self, q: np.ndarray, obs: Dict[int, np.ndarray]) -> float:
+        pred = self.predict_corners(q)
+        err = np.concatenate([pred[s] - c for s, c in obs.items()])
+        return float(np.sqrt(np.mean(np.sum(err * err, axis=1))))
+
+    def _residuals_jacobian(self, q: np.ndarray, plates: np.ndarray, meas: np.ndarray,
+                            n_active: int, with_jacobian: bool = True):
+        """Return corner residuals (2 P,) and their Jacobian (2 P, 2 n_active)."""
+        _, X, J = plate_points_jacobian(self.model, q, self.local, n_active)
+        X = X[plates - 1]                                   # (V, 4, 3)
+        m = X @ self.R0.T + self.x0
+        p = m @ self.K.T
+        w = p[..., 2:3]
+        uv = p[..., :2] / w
+        r = (uv - meas).reshape(-1)
+        if not with_jacobian:
+            return r, None
+        Jq = J[plates - 1][..., :2 * n_active]              # (V, 4, 3, n)
+        KR = self.K @ self.R0
+        dp = np.einsum('ij,vpjn->vpin', KR, Jq)             # (V, 4, 3, n)
+        duv = (dp[:, :, :2, :] - uv[..., None] * dp[:, :, 2:3, :]) / w[..., None]
+        return r, duv.reshape(-1, 2 * n_active)
+
+    def _refine(self, obs: Dict[int, np.ndarray], q0: np.ndarray) -> ShapeEstimate:
+        n = self.model.n_sections
+        plates = np.array(sorted(obs), dtype=int)
+        meas = np.stack([obs[s] for s in plates])
+        n_active = int(plates.max())
+        na = 2 * n_active
+        q_full = q0.copy()
+        lengths = self.model.section_lengths[:n_active]
+        # a weak prior keeps twist of straight unseen sections determined (px per rad).
+        prior_w = 1e-3
+        scale = np.ones(na)
+        scale[1::2] = lengths
+        x_prior = q0[:na].copy()
+
+        def fun(x):
+            q_full[:na] = x
+            r, _ = self._residuals_jacobian(q_full, plates, meas, n_active, False)
+            return np.concatenate([r, prior_w * scale * (x - x_prior)])
+
+        def jac(x):
+            q_full[:na] = x
+            _, Jr = self._residuals_jacobian(q_full, plates, meas, n_active, True)
+            return np.vstack([Jr, prior_w * np.diag(scale)])
+
+        sol = least_squares(fun, x_prior, jac=jac, method='trf', loss=self.loss,
+                            f_scale=self.f_scale, max_nfev=self.max_nfev, x_scale='jac')
+        q = q0.copy()
+        q[:na] = sol.x
+        q[0:na:2] = np.arctan2(np.sin(q[0:na:2]), np.cos(q[0:na:2]))
+        r, Jr = self._residuals_jacobian(q, plates, meas, n_active, True)
+        rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2.0))
+        # posterior std of each section end position from the Gauss-Newton covariance.
+        pos_std = np.full(n, np.inf)
+        valid = np.zeros(n, bool)
+        JtJ = Jr.T @ Jr + (prior_w * np.diag(scale)) ** 2
+        try:
+            cov = np.linalg.inv(JtJ) * self.corner_sigma ** 2
+        except np.linalg.LinAlgError:
+            cov = None
+        if cov is not None:
+            T, _, Jo = plate_points_jacobian(self.model, q, np.zeros((1, 3)), n_active)
+            for s in range(n_active):
+                Js = Jo[s, 0, :, :na]
+                pos_std[s] = float(np.sqrt(max(np.trace(Js @ cov @ Js.T), 0.0)))
+            valid[:n_active] = pos_std[:n_active] <= self.max_position_std
+            # a section with its own plate and the one before it seen is always valid
+            # when the fit is consistent
+            for s in plates:
+                if s == 1 or (s - 1) in obs:
+                    valid[s - 1] = True
+        status = EstimateStatus.OK if valid.all() else (
+            EstimateStatus.PARTIAL if valid.any() else EstimateStatus.FAILED)
+        return ShapeEstimate(q, valid, rms, Method.REFINED, status, tuple(int(s) for s in plates),
+                             int(sol.nfev), pos_std)
