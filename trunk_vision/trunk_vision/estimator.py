@@ -179,7 +179,7 @@ class ShapeEstimator:
                  marker_size: float, marker_offset=(0.0, 0.0), q_ref=None,
                  reference_corners: Optional[Corners] = None, method='refined',
                  loss: str = 'huber', f_scale: float = 1.0, max_nfev: int = 20,
-                 corner_sigma: float = 0.5, max_position_std: float = 0.005,
+                 corner_sigma: float = 0.5, max_position_std: float = 0.01,
                  max_rms_px: float = 3.0) -> None:
         self.model = model
         self.K = np.asarray(K, dtype=float).reshape(3, 3)
@@ -202,6 +202,8 @@ class ShapeEstimator:
         self.reference_corners = {int(s): np.asarray(c, dtype=float).reshape(4, 2)
                                   for s, c in reference_corners.items()}
         self.q_prev: Optional[np.ndarray] = None
+        self._scale = np.ones(2 * n)
+        self._scale[1::2] = model.section_lengths
 
     # ------------------------------------------------------------ projection
     def project_camera(self, m: np.ndarray) -> np.ndarray:
@@ -371,25 +373,36 @@ class ShapeEstimator:
                 A1, c1 = self._candidates(s - 1, 12, 9)
                 A2, c2 = self._candidates(s, 24, 13)
                 T = np.einsum('ij,ajk,bkl->abil', T_prev[s - 2], A1, A2)
-                cost = self._plate_cost(T, obs[s])
-                a, b = np.unravel_index(np.argmin(cost), cost.shape)
-                q[2 * s - 4:2 * s - 2] = c1[a]
-                q[2 * s - 2:2 * s] = c2[b]
+                cost = self._plate_cost(T, obs[s]).reshape(-1)
+                cand = [np.concatenate([c1[k // len(c2)], c2[k % len(c2)]])
+                        for k in np.argsort(cost)[:8]]
                 cols = [2 * s - 4, 2 * s - 3, 2 * s - 2, 2 * s - 1]
             else:
                 A, c = self._candidates(s, 24, 13)
                 T = np.einsum('ij,ajk->aik', T_prev[s - 1], A)
                 cost = self._plate_cost(T, obs[s])
-                q[2 * s - 2:2 * s] = c[int(np.argmin(cost))]
+                cand = [c[k] for k in np.argsort(cost)[:2]]
                 cols = [2 * s - 2, 2 * s - 1]
             plates = np.array([s])
             meas = obs[s][None]
-            for _ in range(6):
-                r, Jr = self._residuals_jacobian(q, plates, meas, s, True)
-                step = np.linalg.lstsq(Jr[:, cols], -r, rcond=None)[0]
-                q[cols] += step
-                if np.max(np.abs(step)) < 1e-6:
-                    break
+            best = None
+            for x in cand:
+                qc = q.copy()
+                qc[cols] = x
+                for _ in range(8):
+                    r, Jr = self._residuals_jacobian(qc, plates, meas, s, True)
+                    step = np.linalg.lstsq(Jr[:, cols], -r, rcond=None)[0]
+                    step *= min(1.0, 0.3 / max(np.max(np.abs(step * self._scale[cols])),
+                                               1e-12))
+                    qc[cols] += step
+                    qc = self.model.clip_to_limits(qc)
+                    if np.max(np.abs(step)) < 1e-6:
+                        break
+                r, _ = self._residuals_jacobian(qc, plates, meas, s, False)
+                c2sum = float(r @ r)
+                if best is None or c2sum < best[0]:
+                    best = (c2sum, qc)
+            q = best[1]
         return q
 
     # ------------------------------------------------------------ refinement
@@ -440,8 +453,14 @@ class ShapeEstimator:
             _, Jr = self._residuals_jacobian(q_full, plates, meas, n_active, True)
             return np.vstack([Jr, prior_w * np.diag(scale)])
 
-        sol = least_squares(fun, x_prior, jac=jac, method='trf', loss=self.loss,
-                            f_scale=self.f_scale, max_nfev=self.max_nfev, x_scale='jac')
+        kmax = 1.05 * self.model.kappa_limits[:n_active]
+        lo = np.full(na, -np.inf)
+        hi = np.full(na, np.inf)
+        lo[1::2], hi[1::2] = -kmax, kmax
+        x_start = np.clip(x_prior, lo + 1e-9, hi - 1e-9)
+        sol = least_squares(fun, x_start, jac=jac, method='trf', loss=self.loss,
+                            f_scale=self.f_scale, max_nfev=self.max_nfev, x_scale='jac',
+                            bounds=(lo, hi))
         q = q0.copy()
         q[:na] = sol.x
         q[0:na:2] = np.arctan2(np.sin(q[0:na:2]), np.cos(q[0:na:2]))
