@@ -22,6 +22,7 @@ same seed gives the same images, bit for bit.
 
 from dataclasses import dataclass
 import enum
+import heapq
 from typing import Dict, Optional, Sequence, Tuple
 
 import cv2
@@ -45,9 +46,10 @@ class PlateView(enum.Enum):
 
     SEEN = 'facing the camera, inside the image, not covered'
     HIDDEN = 'facing the camera, inside the image, partly covered by nearer things'
-    OUTSIDE = 'facing the camera, not wholly inside the image'
+    OUTSIDE = 'facing the camera, plate not wholly inside the image'
     FACING_AWAY = 'facing away from the camera (not drawn)'
-    BEHIND = 'behind the camera or too oblique to draw'
+    OBLIQUE = 'facing the camera too obliquely to be read (drawn)'
+    BEHIND = 'behind the camera'
 
 
 @dataclass
@@ -63,7 +65,10 @@ class RenderResult:
         applied), OpenCV's order (top-left, top-right, bottom-right, bottom-left of
         the marker), for every section whether seen or not.
     visible : dict section -> bool
-        The marker faces the camera and lies wholly inside the image.
+        The marker faces the camera no more obliquely than the camera's
+        ``min_facing_cos`` (cosine between the plate's normal and the line of sight)
+        and its plate (quiet border included) lies wholly inside the image, at least
+        ``border_margin`` px from its edges.
     unhidden : dict section -> bool
         No nearer tube, plate or obstacle covers the marker square or the inner half
         of its quiet border (meaningful only where ``visible``).
@@ -106,6 +111,58 @@ def marker_pattern(marker_id: int, cell_px: int, quiet_zone: float = 1.0,
     return plate, float(b)
 
 
+def _paint_order(items, extent, planes, obstacles_cam) -> list:
+    """
+    Return the indices of ``items`` in painting order (farthest first).
+
+    Depth (descending) decides, except where a plate's plane separates two things:
+    whatever lies wholly on the camera's side of a drawn plate is painted after it,
+    whatever lies wholly behind it before it (exact for the tube sections that end
+    or start at the plate). A cycle of such constraints falls back to depth.
+    """
+    n = len(items)
+    after = [[] for _ in range(n)]   # after[i]: items to paint after i
+    indeg = [0] * n
+    for p, normal, point in planes:
+        for j in range(n):
+            if j == p:
+                continue
+            e = extent[j]
+            if e is None:  # a sphere: (centre, radius) in the payload
+                centre, radius = items[j][2]
+                d = float(normal @ (centre - point))
+                lo, hi = d - radius, d + radius
+            else:
+                d = [float(normal @ (x - point)) for x in e]
+                lo, hi = min(d), max(d)
+            if lo >= -1e-9:
+                after[p].append(j)
+                indeg[j] += 1
+            elif hi <= 1e-9:
+                after[j].append(p)
+                indeg[p] += 1
+    heap = [(-items[i][0], i) for i in range(n) if indeg[i] == 0]
+    heapq.heapify(heap)
+    order = []
+    done = [False] * n
+    while len(order) < n:
+        if not heap:  # a cycle: take the farthest remaining item
+            rest = [i for i in range(n) if not done[i]]
+            i = max(rest, key=lambda k: items[k][0])
+            indeg[i] = 0
+            heap.append((-items[i][0], i))
+        _, i = heapq.heappop(heap)
+        if done[i]:
+            continue
+        done[i] = True
+        order.append(i)
+        for j in after[i]:
+            indeg[j] -= 1
+            if indeg[j] == 0 and not done[j]:
+                heapq.heappush(heap, (-items[j][0], j))
+    return order
+
+
 class TrunkCamera:
     """
     A fixed camera that renders the trunk and projects points of ``trunk_base``.
@@ -141,6 +198,11 @@ class TrunkCamera:
         White border around each marker on its plate, in marker cells.
     background : int
         Background grey level.
+    min_facing_cos : float
+        A plate seen more obliquely (cosine of the angle between its normal and the
+        line of sight below this) is drawn but not reported visible.
+    border_margin : float
+        A plate nearer the image edge than this (px) is not reported visible.
 
     """
 
@@ -149,7 +211,8 @@ class TrunkCamera:
                  distortion=None, body_radius: float = 0.03, noise_sigma: float = 0.0,
                  blur: float = 0.0, brightness: float = 1.0, seed: Optional[int] = None,
                  points_per_section: int = 6, quiet_zone: float = 1.0,
-                 background: int = 60) -> None:
+                 background: int = 60, min_facing_cos: float = 0.3,
+                 border_margin: float = 3.0) -> None:
         self.model = model
         self.K = np.array(K, dtype=float).reshape(3, 3)
         if self.K[2, 2] != 1.0 or self.K[1, 0] != 0 or self.K[2, 0] != 0 or \
@@ -174,6 +237,8 @@ class TrunkCamera:
             raise ValueError('points_per_section must be >= 1')
         self.quiet_zone = float(quiet_zone)
         self.background = int(background)
+        self.min_facing_cos = float(min_facing_cos)
+        self.border_margin = float(border_margin)
         self.seed = seed
         self._rng = np.random.default_rng(seed)
         self.brightness = 1.0
@@ -377,6 +442,8 @@ class TrunkCamera:
         img = np.full((self.height, self.width), self.background, np.uint8)
         lab = np.zeros((self.height, self.width), np.uint8) if labels else None
         items = []  # (depth, kind, payload)
+        extent = []  # per item: camera-frame points (or (centre, radius)) for plane tests
+        planes = []  # per drawn plate: (item index, normal, point), normal towards camera
 
         # tube segments: endpoints in 1/16 px and thickness, as Python ints at once
         back = self._backbone(frames, q) @ self.R0.T + self.x0
@@ -395,6 +462,7 @@ class TrunkCamera:
             if seg_ok[i]:
                 items.append((depth[i], 0, (tuple(ends[i]), tuple(ends[i + 1]), outer[i],
                                             inner[i])))
+                extent.append((back[i], back[i + 1]))
 
         # plates: marker, plate and check-region corners of all sections in one go
         R = R_cam[1:]
@@ -411,10 +479,16 @@ class TrunkCamera:
         else:
             marker_px = ideal[:, :4]
         centre = pts[:, 12]
-        facing = np.einsum('si,si->s', R[:, :, 2], centre) < 0.0
-        lo = np.array([0.0, 0.0])
-        hi = np.array([self.width - 1.0, self.height - 1.0])
-        inside = np.all((marker_px >= lo) & (marker_px <= hi), axis=(1, 2))
+        cos_view = -np.einsum('si,si->s', R[:, :, 2], centre) / np.linalg.norm(centre, axis=1)
+        facing = cos_view > 0.0
+        readable = cos_view >= self.min_facing_cos
+        if self._maps is not None:
+            plate_px = self._pixels(self._distort(xn)).reshape(n, -1, 2)[:, 4:8]
+        else:
+            plate_px = ideal[:, 4:8]
+        lo = np.array([self.border_margin, self.border_margin])
+        hi = np.array([self.width - 1.0, self.height - 1.0]) - self.border_margin
+        inside = np.all((plate_px >= lo) & (plate_px <= hi), axis=(1, 2))
         corners, view, check = {}, {}, {}
         for k in range(n):
             s = k + 1
@@ -424,19 +498,26 @@ class TrunkCamera:
             elif not facing[k]:
                 view[s] = PlateView.FACING_AWAY
             else:
-                view[s] = PlateView.SEEN if inside[k] else PlateView.OUTSIDE
+                if not readable[k]:
+                    view[s] = PlateView.OBLIQUE
+                else:
+                    view[s] = PlateView.SEEN if inside[k] else PlateView.OUTSIDE
                 check[s] = ideal[k, 8:12]
+                planes.append((len(items), R[k][:, 2], t[k]))
                 items.append((float(centre[k, 2]), 1, (s, R[k], t[k], ideal[k, :4],
                                                        ideal[k, 4:8])))
+                extent.append(tuple(pts[k, 4:8]))
 
         # obstacles
         for c, r in obstacles:
             mc = self.R0 @ np.asarray(c, dtype=float).reshape(3) + self.x0
             if mc[2] - float(r) > _NEAR:
                 items.append((float(mc[2]), 2, (mc, float(r))))
+                extent.append(None)
 
-        items.sort(key=lambda it: -it[0])
-        for _, kind, payload in items:
+        for index in _paint_order(items, extent, planes, obstacles_cam=[
+                it[2] for it in items if it[1] == 2]):
+            _, kind, payload = items[index]
             if kind == 0:
                 a, b, thick, thin = payload
                 cv2.line(img, a, b, _TUBE, thick, cv2.LINE_8, _SHIFT)
@@ -507,7 +588,7 @@ class TrunkCamera:
         local = np.rint((quad - [x0, y0]) * _SCALE).astype(np.int32)
         cv2.fillConvexPoly(mask, local, 1, cv2.LINE_8, _SHIFT)
         region = lab[y0:y1, x0:x1]
-        return not np.any((mask > 0) & (region != s))
+        return not np.any((mask > 0) & (region != s) & (region != 0))
 
     def _effects(self, img: np.ndarray) -> np.ndarray:
         if self._maps is not None:
