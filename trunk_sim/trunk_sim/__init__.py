@@ -1,5 +1,7 @@
 """The simulated Elephant Trunk and its fixed camera (ROS-free cores)."""
 
 from .camera import marker_pattern, PlateView, RenderResult, TrunkCamera
+from .robot import Clip, StepResult, TrunkRobot
 
-__all__ = ['marker_pattern', 'PlateView', 'RenderResult', 'TrunkCamera']
+__all__ = ['Clip', 'marker_pattern', 'PlateView', 'RenderResult', 'StepResult', 'TrunkCamera',
+           'TrunkRobot']
