@@ -1,0 +1,323 @@
+"""The regulation law on the model alone: q integrated with the commanded qdot."""
+
+import math
+
+import numpy as np
+from numpy.testing import assert_allclose, assert_array_equal
+import pytest
+from trunk_controller import (clearance_penalty, ControllerStatus, filtered_pseudoinverse,
+                              goal_from_pose, GoalStatus, obstacle_array, SetpointController,
+                              task_error)
+from trunk_controller.simulation import obstacle_scenario, simulate
+from trunk_kinematics import quaternion_from_matrix, RobotConfig, rot_x, rot_y, rot_z
+
+CFG = RobotConfig.from_yaml()
+MODEL = CFG.model()
+BEND = CFG.workspace_bend
+
+
+def _controller(**kwargs):
+    kwargs.setdefault('beta', 1.0)
+    kwargs.setdefault('body_radius', CFG.body_radius)
+    return SetpointController(MODEL, **kwargs)
+
+
+# ------------------------------------------------------------------ pure functions
+def test_goal_from_pose_uses_position_and_z_axis():
+    R = rot_z(0.7) @ rot_y(-0.4) @ rot_x(0.3)
+    quat = np.array(quaternion_from_matrix(R))
+    p_d, status = goal_from_pose([0.1, -0.2, 0.6], 3.0 * quat)  # not normalised
+    assert status is GoalStatus.OK
+    a = R[:, 2]
+    assert_allclose(p_d[:3], [0.1, -0.2, 0.6])
+    assert_allclose(p_d[4], math.atan2(a[0], a[2]), atol=1e-12)
+    assert_allclose(p_d[3], math.atan2(-a[1], math.hypot(a[0], a[2])), atol=1e-12)
+    # a rotation about the goal's own z axis does not change p_d
+    p_twist, _ = goal_from_pose([0.1, -0.2, 0.6], quaternion_from_matrix(R @ rot_z(1.1)))
+    assert_allclose(p_twist, p_d, atol=1e-12)
+    # the task pose of a model frame maps back to task_pose
+    q = MODEL.sample_q(np.random.default_rng(4), bend=BEND)
+    T = MODEL.tip_frame(q)
+    p_model, _ = goal_from_pose(T[:3, 3], quaternion_from_matrix(T[:3, :3]))
+    assert_allclose(p_model, MODEL.task_pose(q), atol=1e-12)
+
+
+@pytest.mark.parametrize('position, quat, status', [
+    ([0.0, 0.0, 0.5], [0.0, 0.0, 0.0, 0.0], GoalStatus.ZERO_QUATERNION),
+    ([0.0, math.nan, 0.5], [0.0, 0.0, 0.0, 1.0], GoalStatus.NOT_FINITE),
+    ([0.0, 0.0, 0.5], [0.0, math.inf, 0.0, 1.0], GoalStatus.NOT_FINITE),
+])
+def test_goal_from_pose_refuses_bad_goals(position, quat, status):
+    p_d, got = goal_from_pose(position, quat)
+    assert p_d is None and got is status
+
+
+def test_task_error_wraps_angles():
+    e = task_error([0.0, 0.0, 0.0, 0.1, 3.1], [0.0, 0.0, 0.0, -0.1, -3.1])
+    assert_allclose(e, [0.0, 0.0, 0.0, 0.2, 6.2 - 2.0 * math.pi], atol=1e-12)
+
+
+def test_filtered_pseudoinverse_is_exact_away_and_bounded_near_singularities():
+    rng = np.random.default_rng(1)
+    threshold = 1e-2
+    for _ in range(50):
+        U, _ = np.linalg.qr(rng.normal(size=(5, 5)))
+        V, _ = np.linalg.qr(rng.normal(size=(8, 8)))
+        sigma = np.sort(rng.uniform(2e-2, 1.0, 5))[::-1]
+        J = U @ np.diag(sigma) @ V[:5]
+        Jp, s = filtered_pseudoinverse(J, threshold, threshold)
+        assert_allclose(Jp, np.linalg.pinv(J), atol=1e-10)
+        assert_allclose(Jp, J.T @ np.linalg.inv(J @ J.T), atol=1e-8)
+        assert_allclose(s, sigma, atol=1e-12)
+        # shrink the last singular value towards 0: the norm stays <= 1/threshold,
+        # is continuous at the threshold and vanishes at 0
+        norms = []
+        for small in (threshold, threshold * (1 - 1e-9), 0.5 * threshold, 1e-6, 0.0):
+            sig = sigma.copy()
+            sig[-1] = small
+            Jp, _ = filtered_pseudoinverse(U @ np.diag(sig) @ V[:5], threshold, threshold)
+            norms.append(np.linalg.norm(Jp @ U[:, -1]))
+        assert max(norms) <= 1.0 / threshold + 1e-6
+        assert_allclose(norms[0], norms[1], rtol=1e-6)
+        assert norms[-1] < 1e-9
+
+
+def test_clearance_penalty_gradient_matches_finite_differences():
+    rng = np.random.default_rng(2)
+    checked = 0
+    for _ in range(20):
+        q = MODEL.sample_q(rng, bend=BEND)
+        points = MODEL.backbone(q, 5)
+        # spheres near two body points, so several points are in the active zone
+        obstacles = []
+        for i in rng.choice(np.arange(3, points.shape[0]), 2, replace=False):
+            direction = rng.normal(size=3)
+            direction /= np.linalg.norm(direction)
+            obstacles.append((points[i] + direction * 0.08, 0.03))
+        centres, radii = obstacle_array(obstacles)
+        args = (centres, radii, CFG.body_radius, 0.06, 5)
+        value, grad, _ = clearance_penalty(MODEL, q, *args)
+        if value == 0.0:
+            continue
+        checked += 1
+        h = 1e-6
+        fd = np.empty(q.size)
+        for j in range(q.size):
+            dq = np.zeros(q.size)
+            dq[j] = h
+            fd[j] = (clearance_penalty(MODEL, q + dq, *args)[0]
+                     - clearance_penalty(MODEL, q - dq, *args)[0]) / (2 * h)
+        assert_allclose(grad, fd, rtol=1e-5, atol=1e-9 * max(1.0, np.abs(fd).max()))
+    assert checked >= 15
+
+
+# ------------------------------------------------------------------ convergence
+def test_random_starts_converge_to_random_reachable_goals():
+    rng = np.random.default_rng(10)
+    controller = _controller()
+    times = []
+    for _ in range(200):
+        q0 = MODEL.sample_q(rng, bend=BEND)
+        p_d = MODEL.task_pose(MODEL.sample_q(rng, bend=BEND))
+        run = simulate(controller, q0, p_d, 0.25, 40.0, stop_ratio=1e-6)
+        times.append(run.converged_at)
+    times = np.array(times)
+    assert np.all(np.isfinite(times)), f'{np.sum(~np.isfinite(times))} of 200 did not converge'
+    # the ideal law needs ln(1e6) / lambda = 13.8 / lambda
+    assert np.median(times) <= 16.0
+
+
+@pytest.mark.parametrize('beta', [1.0, [1.0, 2.0, 1.5, 3.0, 1.2]])
+def test_envelope_holds_away_from_singularities(beta):
+    rng = np.random.default_rng(11)
+    controller = _controller(beta=beta)
+    lam = controller.lam
+    runs = 0
+    while runs < 12:
+        q0 = MODEL.sample_q(rng, bend=BEND)
+        # a goal nearby along a straight joint path, so the run stays regular
+        p_d = MODEL.task_pose(q0 + rng.normal(scale=0.15, size=q0.size))
+        run = simulate(controller, q0, p_d, 0.02, 3.0 / lam)
+        if any(s is ControllerStatus.NEAR_SINGULARITY for s in run.status):
+            continue
+        runs += 1
+        envelope = run.error_norm[0] * np.exp(-lam * run.t)
+        assert np.all(run.error_norm <= envelope * 1.01)
+        if np.ndim(beta) == 0:
+            # with a scalar gain the envelope is exact: J# is J^+ here
+            assert_allclose(run.error_norm, envelope, rtol=1e-3)
+
+
+def test_from_home_at_least_99_percent_of_goals_converge():
+    rng = np.random.default_rng(12)
+    controller = _controller()
+    times = []
+    for _ in range(200):
+        p_d = MODEL.task_pose(MODEL.sample_q(rng, bend=BEND))
+        run = simulate(controller, np.zeros(MODEL.n_joints), p_d, 0.25, 40.0,
+                       stop_ratio=1e-6)
+        times.append(run.converged_at)
+    times = np.array(times)
+    rate = np.mean(np.isfinite(times))
+    assert rate >= 0.99, f'converged from home: {rate:.3f}'
+    assert np.nanmedian(times) * controller.lam <= 20.0
+
+
+@pytest.mark.parametrize('p_d', [
+    [0.0, 0.0, 0.7, 0.0, 0.0],   # straight above, nearer: only an S bend reaches it
+    [0.0, 0.25, 0.7, -0.6, 0.0],  # in the y-z plane: the home bend plane is x-z
+])
+def test_home_pose_symmetric_goals_converge(p_d):
+    p_d = np.array(p_d)
+    home = np.zeros(MODEL.n_joints)
+    run = simulate(_controller(), home, p_d, 0.25, 40.0, stop_ratio=1e-6)
+    assert np.isfinite(run.converged_at)
+    assert run.converged_at * _controller().lam <= 20.0
+
+
+def test_without_the_escape_the_filter_alone_freezes_at_home():
+    p_d = np.array([0.0, 0.0, 0.7, 0.0, 0.0])
+    home = np.zeros(MODEL.n_joints)
+    frozen = simulate(_controller(escape_gain=0.0), home, p_d, 0.25, 10.0)
+    assert_array_equal(frozen.q[-1], home)
+    assert frozen.status[-1] is ControllerStatus.NEAR_SINGULARITY
+    assert frozen.error_norm[-1] == pytest.approx(MODEL.total_length - 0.7)
+
+
+# ------------------------------------------------------------------ subtasks
+def test_posture_subtask_leaves_the_task_untouched():
+    rng = np.random.default_rng(13)
+    for _ in range(20):
+        q = MODEL.sample_q(rng, bend=BEND)
+        p_d = MODEL.task_pose(MODEL.sample_q(rng, bend=BEND))
+        q_r = MODEL.sample_q(rng, bend=BEND)
+        bare = _controller(subtask='none').compute(q, p_d)
+        if bare.status is not ControllerStatus.CONVERGING:
+            continue
+        posture = _controller(gamma=2.0, q_r=q_r, subtask='posture').compute(q, p_d)
+        J = MODEL.jacobian(q)
+        assert_allclose(J @ posture.qdot, J @ bare.qdot, atol=1e-9)
+        assert np.linalg.norm(posture.qdot - bare.qdot) > 1e-3  # it does move the body
+
+
+def test_obstacle_subtask_keeps_the_margin_and_still_converges():
+    margin = 0.02
+    q0, p_d, obstacles = obstacle_scenario(MODEL, CFG.body_radius)
+    free = simulate(_controller(subtask='none', clearance_margin=margin), q0, p_d, 0.1,
+                    20.0, obstacles=obstacles)
+    avoid = simulate(_controller(subtask='obstacles', clearance_margin=margin), q0, p_d,
+                     0.1, 20.0, obstacles=obstacles)
+    assert free.min_clearance.min() < margin   # the bare law grazes the sphere
+    assert avoid.min_clearance.min() >= margin
+    for run in (free, avoid):
+        assert run.error_norm[-1] <= 1e-6 * run.error_norm[0]
+    # and the same holds with a finer step
+    fine = simulate(_controller(subtask='both', clearance_margin=margin), q0, p_d, 0.025,
+                    8.0, obstacles=obstacles)
+    assert fine.min_clearance.min() >= margin
+
+
+# ------------------------------------------------------------------ limits, safety
+def test_velocity_limits_scale_the_whole_vector():
+    limits = np.array([0.5, 2.0] * MODEL.n_sections)
+    rng = np.random.default_rng(14)
+    limited = _controller(velocity_limits=(0.5, 2.0))
+    free = _controller()
+    scaled = 0
+    for _ in range(10):
+        q0 = MODEL.sample_q(rng, bend=BEND)
+        p_d = MODEL.task_pose(MODEL.sample_q(rng, bend=BEND))
+        run = simulate(limited, q0, p_d, 0.1, 10.0)
+        assert np.all(np.abs(run.qdot) <= limits * (1 + 1e-12))
+        out, ref = limited.compute(q0, p_d), free.compute(q0, p_d)
+        if out.scale < 1.0:
+            scaled += 1
+            assert_allclose(out.qdot, out.scale * ref.qdot, rtol=1e-12, atol=1e-15)
+            assert np.max(np.abs(out.qdot) / limits) == pytest.approx(1.0)
+    assert scaled >= 5
+
+
+def test_curvature_limits_are_never_exceeded_and_block_a_goal_beyond_them():
+    margin = 0.1
+    bound = MODEL.max_bend - margin
+    q_beyond = np.zeros(MODEL.n_joints)
+    q_beyond[0::2] = [0.3, 0.5, -0.2, 0.1]
+    q_beyond[1::2] = (MODEL.max_bend - 0.05) / MODEL.section_lengths
+    p_d = MODEL.task_pose(q_beyond)
+    controller = _controller(bend_margin=margin, velocity_limits=(2.0, 10.0))
+    rng = np.random.default_rng(15)
+    for q0 in (np.zeros(MODEL.n_joints), MODEL.sample_q(rng, bend=BEND)):
+        run = simulate(controller, q0, p_d, 0.05, 40.0, stateful=True)
+        bends = np.abs(run.q[:, 1::2] * MODEL.section_lengths)
+        assert np.all(bends <= bound + 1e-9)
+        assert np.max(bends - bound) >= -1e-3   # it does go to the limit
+        assert ControllerStatus.AT_LIMIT in run.status
+        assert run.status[-1] is ControllerStatus.GOAL_UNREACHABLE
+        assert np.all(np.abs(run.qdot) <= np.array([2.0, 10.0] * MODEL.n_sections) * (1 + 1e-12))
+
+
+def test_unreachable_goal_settles_at_the_nearest_pose_and_says_so():
+    # straight up, beyond the trunk's length: the nearest pose is the straight one
+    p_d = np.array([0.0, 0.0, MODEL.total_length + 0.15, 0.0, 0.0])
+    controller = _controller(velocity_limits=(2.0, 10.0))
+    q0 = MODEL.sample_q(np.random.default_rng(16), bend=BEND)
+    run = simulate(controller, q0, p_d, 0.05, 30.0, stateful=True)
+    assert run.status[-1] is ControllerStatus.GOAL_UNREACHABLE
+    assert_allclose(run.error_norm[-1], 0.15, atol=1e-5)
+    assert_allclose(run.q[-1][1::2], 0.0, atol=1e-3)
+    assert np.abs(run.qdot[-1]).max() < 1e-3
+
+
+@pytest.mark.parametrize('bad', ['q', 'goal', 'obstacle'])
+@pytest.mark.parametrize('value', [math.nan, math.inf, -math.inf])
+def test_non_finite_input_gives_zero_output(bad, value):
+    controller = _controller()
+    q = MODEL.sample_q(np.random.default_rng(17), bend=BEND)
+    p_d = MODEL.task_pose(np.zeros(MODEL.n_joints)) - [0.1, 0.0, 0.1, 0.0, 0.2]
+    obstacles = [(np.array([0.1, 0.1, 0.3]), 0.05)]
+    if bad == 'q':
+        q[3] = value
+    elif bad == 'goal':
+        p_d[4] = value
+    else:
+        obstacles = [(np.array([0.1, value, 0.3]), 0.05)]
+    out = controller.step(q, p_d, obstacles)
+    assert out.status is ControllerStatus.HALTED_INVALID_INPUT
+    assert_array_equal(out.qdot, np.zeros(MODEL.n_joints))
+    assert_array_equal(controller.velocity(q, p_d, obstacles), np.zeros(MODEL.n_joints))
+
+
+def test_wrong_sizes_give_zero_output():
+    controller = _controller()
+    out = controller.compute(np.zeros(5), np.zeros(5))
+    assert out.status is ControllerStatus.HALTED_INVALID_INPUT
+    assert_array_equal(out.qdot, np.zeros(MODEL.n_joints))
+    out = controller.compute(np.zeros(MODEL.n_joints), np.zeros(3))
+    assert out.status is ControllerStatus.HALTED_INVALID_INPUT
+
+
+def test_status_and_diagnostics():
+    controller = _controller()
+    q = MODEL.sample_q(np.random.default_rng(18), bend=BEND)
+    p = MODEL.task_pose(q)
+    out = controller.compute(q, p)
+    assert out.status is ControllerStatus.CONVERGED and out.error_norm == 0.0
+    out = controller.compute(q, p + [0.01, 0.0, 0.0, 0.0, 0.0])
+    assert out.status is ControllerStatus.CONVERGING
+    sigma = np.linalg.svd(MODEL.jacobian(q), compute_uv=False)
+    assert out.condition_number == pytest.approx(sigma[0] / sigma[-1])
+    assert out.progress_rate == pytest.approx(1.0)   # edot = -beta e with beta = 1
+    home = controller.compute(np.zeros(MODEL.n_joints), p)
+    assert home.status is ControllerStatus.NEAR_SINGULARITY
+    assert home.condition_number == math.inf
+    assert np.all(np.isfinite(home.qdot)) and np.any(home.qdot != 0.0)
+
+
+@pytest.mark.parametrize('kwargs', [
+    {'beta': 0.0}, {'beta': [1.0, 1.0, -1.0, 1.0, 1.0]}, {'gamma': -1.0},
+    {'subtask': 'sideways'}, {'velocity_limits': [1.0, 0.0]}, {'bend_margin': 2.0},
+    {'singular_threshold': 0.0}, {'tolerance': math.nan}, {'q_r': np.zeros(3)},
+])
+def test_bad_settings_are_refused(kwargs):
+    with pytest.raises(ValueError):
+        _controller(**kwargs)

@@ -1,0 +1,649 @@
+"""
+Task-space setpoint regulation of a continuum robot (ROS-free core), paper Section 4.
+
+The law is the paper's [34]::
+
+    qdot = -J# beta e + (I - J# J) g,       e = p - p_d                    [28]
+
+with what a real servo needs on top:
+
+* ``J#`` is a singular-value-filtered pseudoinverse: every singular value of J at or
+  above ``singular_threshold`` is inverted exactly, so away from singularities
+  ``J# = J^+ = J^T (J J^T)^-1`` [31] and the closed loop is ``edot = -beta e`` [36]
+  with the envelope ``||e(t)|| <= ||e(0)|| exp(-lambda t)`` [37]. Below the threshold
+  the inverse gain ``1 / sigma`` is replaced by ``sigma / (sigma^2 + d^2 (1 -
+  (sigma / eps)^2))`` (continuous at the threshold, zero at sigma = 0), so that qdot
+  stays bounded however close J comes to losing rank.
+* The straight pose (the trunk's home) is singular: with every section straight the
+  twist columns of J vanish, and the tip can only move in the plane the twists
+  select. There, those twists are free (moving them does not move anything), and an
+  escape term turns the straight distal sections' twists, in the null space, so that
+  their bending plane contains the tip's error; the loop then bends out of the
+  singularity instead of freezing.
+* g is the paper's posture term ``gamma (q_r - q)`` [35], and/or the negative
+  gradient of a clearance penalty over backbone points (spheres of a given radius,
+  the body's radius and a margin), projected into the null space, so that the tip
+  task is not disturbed while the body keeps clear.
+* Curvature limits ``|kappa_s l_s| <= max_bend_s - margin``: near a limit the
+  outward curvature rate is capped (a first-order barrier, so the bound is never
+  crossed in continuous time) and the task is re-solved with the capped joints
+  fixed; per-joint velocity limits scale the whole vector (its direction is kept).
+* Non-finite input gives a zero output and ``HALTED_INVALID_INPUT``.
+"""
+
+from dataclasses import dataclass, field
+import enum
+import math
+from typing import Optional, Sequence, Tuple, Union
+
+import numpy as np
+from trunk_kinematics import matrix_from_quaternion, tangent_angles, TrunkModel
+
+ArrayLike = Union[Sequence[float], np.ndarray]
+Obstacles = Sequence[Tuple[ArrayLike, float]]
+
+SUBTASK_MODES = ('posture', 'obstacles', 'both', 'none')
+
+
+class ControllerStatus(enum.Enum):
+    """What the controller did in one step (the most important condition wins)."""
+
+    CONVERGING = 0
+    """The error decreases under the law."""
+    CONVERGED = 1
+    """||e|| is at or below the convergence tolerance."""
+    NEAR_SINGULARITY = 2
+    """A singular value of J is below the threshold: that direction is damped."""
+    AT_LIMIT = 3
+    """A curvature limit capped a joint rate; the task was re-solved without it."""
+    GOAL_UNREACHABLE = 4
+    """The error has stopped decreasing while not converged (nearest reachable pose)."""
+    HALTED_STALE_INPUT = 5
+    """No recent estimate (set by the node's watchdog): zero output."""
+    HALTED_INVALID_INPUT = 6
+    """Non-finite or malformed q, goal or obstacle: zero output."""
+    NO_GOAL = 7
+    """No goal has been given yet (set by the node): zero output."""
+
+
+class GoalStatus(enum.Enum):
+    """Whether a goal pose could be turned into a task setpoint."""
+
+    OK = 0
+    NOT_FINITE = 1
+    ZERO_QUATERNION = 2
+
+
+@dataclass
+class ControllerOutput:
+    """The command of one step and its diagnostics."""
+
+    qdot: np.ndarray
+    """Joint velocity command (2N,) (rad/s and 1/(m s))."""
+    status: ControllerStatus
+    error: np.ndarray = field(default_factory=lambda: np.full(5, np.nan))
+    """e = p - p_d with wrapped angles (5,)."""
+    error_norm: float = math.nan
+    condition_number: float = math.nan
+    """sigma_max / sigma_min of J (inf when J has lost rank)."""
+    sigma_min: float = math.nan
+    min_clearance: float = math.inf
+    """Smallest distance between the body surface and an obstacle surface (m)."""
+    scale: float = 1.0
+    """Uniform velocity scaling applied for the per-joint limits (1: none)."""
+    limited_joints: Tuple[int, ...] = ()
+    """Joints whose rate a curvature limit capped."""
+    progress_rate: float = math.nan
+    """-(e^T J qdot) / ||e||^2: the error's predicted exponential decay rate (1/s)."""
+
+
+# ------------------------------------------------------------------ pure functions
+def wrap_angle(angle: ArrayLike) -> np.ndarray:
+    """Return angles wrapped to (-pi, pi]."""
+    a = np.asarray(angle, dtype=float)
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+def task_error(p: ArrayLike, p_d: ArrayLike) -> np.ndarray:
+    """Return e = p - p_d [28] with the angle entries (theta_x, theta_y) wrapped, (5,)."""
+    e = np.asarray(p, dtype=float) - np.asarray(p_d, dtype=float)
+    e[3:] = wrap_angle(e[3:])
+    return e
+
+
+def goal_from_pose(position: ArrayLike, quaternion_xyzw: ArrayLike
+                   ) -> Tuple[Optional[np.ndarray], GoalStatus]:
+    """
+    Map a goal pose to the task setpoint p_d = [x, y, z, theta_x, theta_y].
+
+    The position is taken as is; the angles are those of the z axis of the
+    orientation (``tangent_angles(R[:, 2])``); the rotation about that axis is not
+    controlled. The quaternion is normalised; a zero or non-finite one is refused.
+
+    Returns
+    -------
+    p_d : (5,) or None
+    status : GoalStatus
+
+    """
+    x = np.asarray(position, dtype=float).reshape(-1)
+    quat = np.asarray(quaternion_xyzw, dtype=float).reshape(-1)
+    if x.size != 3 or quat.size != 4 or not (np.all(np.isfinite(x))
+                                             and np.all(np.isfinite(quat))):
+        return None, GoalStatus.NOT_FINITE
+    norm = float(np.linalg.norm(quat))
+    if norm < 1e-9:
+        return None, GoalStatus.ZERO_QUATERNION
+    R = matrix_from_quaternion(quat / norm)
+    theta_x, theta_y = tangent_angles(R[:, 2])
+    return np.array([x[0], x[1], x[2], theta_x, theta_y]), GoalStatus.OK
+
+
+def filtered_pseudoinverse(J: np.ndarray, threshold: float, damping: float
+                           ) -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Return the singular-value-filtered pseudoinverse of J and J's singular values.
+
+    ``J# = V diag(h(sigma)) U^T`` with ``h = 1 / sigma`` for sigma >= threshold (so J#
+    equals J^+ there) and ``h = sigma / (sigma^2 + damping^2 (1 - (sigma /
+    threshold)^2))`` below it: continuous, 0 at sigma = 0, and at most about
+    ``1 / threshold`` when ``damping >= threshold``.
+
+    Parameters
+    ----------
+    J : (m, n)
+        The Jacobian, m <= n.
+    threshold : float
+        Singular values at or above it are inverted exactly (> 0).
+    damping : float
+        Damping below the threshold (> 0).
+
+    Returns
+    -------
+    J_pinv : (n, m)
+    sigma : (m,), descending
+
+    """
+    U, sigma, Vt = np.linalg.svd(J, full_matrices=False)
+    h = np.zeros_like(sigma)
+    big = sigma >= threshold
+    h[big] = 1.0 / sigma[big]
+    small = ~big
+    if np.any(small):
+        s = sigma[small]
+        lam2 = damping * damping * (1.0 - (s / threshold) ** 2)
+        h[small] = s / (s * s + lam2)
+    return (Vt.T * h) @ U.T, sigma
+
+
+def damped_least_squares(J: np.ndarray, damping: float) -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Return the damped least-squares inverse J^T (J J^T + damping^2 I)^-1 and sigma(J).
+
+    Always a descent direction for ||e||: used once a goal is found unreachable, so
+    that the robot settles at a local minimum of the error (the nearest reachable
+    pose) instead of pushing along the workspace boundary.
+    """
+    U, sigma, Vt = np.linalg.svd(J, full_matrices=False)
+    h = sigma / (sigma * sigma + damping * damping)
+    return (Vt.T * h) @ U.T, sigma
+
+
+def obstacle_array(obstacles: Obstacles) -> Tuple[np.ndarray, np.ndarray]:
+    """Return obstacle centres (K, 3) and radii (K,) of (centre, radius) pairs."""
+    obstacles = list(obstacles)
+    if not obstacles:
+        return np.zeros((0, 3)), np.zeros(0)
+    centres = np.array([np.asarray(c, dtype=float).reshape(3) for c, _ in obstacles])
+    radii = np.array([float(r) for _, r in obstacles])
+    return centres, radii
+
+
+def clearances(points: np.ndarray, centres: np.ndarray, radii: np.ndarray,
+               body_radius: float) -> np.ndarray:
+    """Return the surface distances (M, K) of body points to spheres (m)."""
+    diff = points[:, None, :] - centres[None, :, :]
+    return np.linalg.norm(diff, axis=2) - radii[None, :] - body_radius
+
+
+def clearance_penalty(model: TrunkModel, q: ArrayLike, centres: np.ndarray,
+                      radii: np.ndarray, body_radius: float, activation: float,
+                      points_per_section: int = 5
+                      ) -> Tuple[float, np.ndarray, float]:
+    """
+    Return a clearance penalty over the backbone, its gradient in q, and the clearance.
+
+    ``P(q) = 1/2 sum_{i,k} max(0, activation - d_ik(q))^2``, d_ik the distance from
+    the body surface around backbone point i to the surface of sphere k; points come
+    from ``model.backbone_jacobians``, so ``dP/dq = -sum (activation - d)_+ n^T J_i``.
+
+    Parameters
+    ----------
+    model : TrunkModel
+        The robot.
+    q : (2N,)
+        Joint vector.
+    centres : (K, 3)
+        Obstacle sphere centres in trunk_base (m).
+    radii : (K,)
+        Their radii (m).
+    body_radius : float
+        Radius of the trunk's body (m).
+    activation : float
+        Clearance below which the penalty acts (m).
+    points_per_section : int
+        Backbone samples per section.
+
+    Returns
+    -------
+    penalty : float
+    gradient : (2N,)
+    min_clearance : float
+        Smallest d_ik (inf without obstacles).
+
+    """
+    q = model.check_q(q)
+    if centres.shape[0] == 0:
+        return 0.0, np.zeros(model.n_joints), math.inf
+    points, J_points = model.backbone_jacobians(q, points_per_section)
+    diff = points[:, None, :] - centres[None, :, :]
+    dist = np.linalg.norm(diff, axis=2)
+    d = dist - radii[None, :] - body_radius
+    depth = np.maximum(activation - d, 0.0)
+    penalty = 0.5 * float(np.sum(depth * depth))
+    normal = diff / np.maximum(dist, 1e-12)[:, :, None]
+    # dd_ik/dq = n_ik^T J_i; dP/dq = -sum depth n^T J
+    weighted = np.einsum('mk,mkj->mj', depth, normal)
+    gradient = -np.einsum('mj,mjn->n', weighted, J_points)
+    return penalty, gradient, float(d.min())
+
+
+def _as_limits(value, n_joints: int, what: str) -> Optional[np.ndarray]:
+    """Return per-joint limits (2N,) from None, a scalar, (2,) phi/kappa or (2N,)."""
+    if value is None:
+        return None
+    v = np.asarray(value, dtype=float).reshape(-1)
+    if v.size == 1:
+        v = np.full(n_joints, v[0])
+    elif v.size == 2:
+        v = np.tile(v, n_joints // 2)
+    if v.size != n_joints or not np.all(np.isfinite(v)) or np.any(v <= 0.0):
+        raise ValueError(f'{what} must be > 0: a scalar, (phi, kappa) or {n_joints} values, '
+                         f'got {value}')
+    return v
+
+
+# ------------------------------------------------------------------ controller
+class SetpointController:
+    """
+    The setpoint regulation law [34] with filtered pseudoinverse, subtasks and limits.
+
+    Parameters
+    ----------
+    model : TrunkModel
+    beta : float or (5,)
+        Diagonal task gain (1/s), > 0; lambda = min(beta) sets the envelope [37].
+    gamma : float
+        Gain of the posture subtask g = gamma (q_r - q) [35] (1/s), >= 0.
+    q_r : (2N,), optional
+        Posture of the subtask; None leaves the posture term out.
+    subtask : str
+        'posture', 'obstacles', 'both' or 'none': which terms make g.
+    body_radius : float
+        Radius of the trunk's body (m), for clearances.
+    clearance_margin : float
+        Clearance the obstacle subtask keeps (m).
+    obstacle_influence : float
+        The penalty acts below clearance_margin + this (m).
+    obstacle_gain : float
+        Gain k of the obstacle term g = -k dP/dq (P in m^2; 1/(m^2 s) times q's units
+        squared). It is large because the null space moves a body point by only
+        about 0.02 m per unit of q.
+    points_per_section : int
+        Backbone samples per section for the clearance.
+    velocity_limits : None, float, (phi, kappa) or (2N,)
+        |qdot_j| limits (rad/s, 1/(m s)); the whole vector is scaled to respect them.
+    bend_margin : float
+        Curvature limit margin (rad): |kappa_s l_s| is kept <= max_bend_s - margin.
+    limit_gain : float
+        Outward curvature rate near a limit is capped at limit_gain times the room
+        left (1/s), so the bound is approached exponentially and never crossed.
+    singular_threshold : float
+        Singular values of J below this are filtered (J's units: m and rad per rad
+        and 1/m); above it J# = J^+.
+    damping : float
+        Damping of the filtered singular values (same units); default the threshold.
+    escape_gain : float
+        Rate (1/s) at which the twists of straight distal sections turn towards the
+        tip error's direction while J is near the straight-pose singularity.
+    escape_bend : float
+        A section counts as straight for the escape term below |kappa l| = this (rad).
+    tolerance : float
+        ||e|| at or below this is CONVERGED.
+    stall_time : float
+        step(): GOAL_UNREACHABLE when ||e|| has not fallen by stall_fraction over this
+        long (s).
+    stall_fraction : float
+        Relative decrease of ||e|| that counts as progress over stall_time.
+    unreachable_damping : float
+        Damping of the least-squares inverse used once a goal is found unreachable.
+
+    """
+
+    def __init__(self, model: TrunkModel, beta: Union[float, ArrayLike] = 1.0,
+                 gamma: float = 0.0, q_r: Optional[ArrayLike] = None,
+                 subtask: str = 'both', body_radius: float = 0.03,
+                 clearance_margin: float = 0.02, obstacle_influence: float = 0.03,
+                 obstacle_gain: float = 2e4, points_per_section: int = 5,
+                 velocity_limits=None, bend_margin: float = 0.1, limit_gain: float = 5.0,
+                 singular_threshold: float = 2e-4, damping: Optional[float] = None,
+                 escape_gain: float = 1.0, escape_bend: float = 0.05,
+                 tolerance: float = 1e-5, stall_time: float = 2.0,
+                 stall_fraction: float = 1e-3, unreachable_damping: float = 0.01
+                 ) -> None:
+        self.model = model
+        n = model.n_joints
+        beta = np.broadcast_to(np.asarray(beta, dtype=float), (5,)).copy()
+        if not np.all(np.isfinite(beta)) or np.any(beta <= 0.0):
+            raise ValueError(f'beta must be finite and > 0, got {beta}')
+        self.beta = beta
+        if not (math.isfinite(gamma) and gamma >= 0.0):
+            raise ValueError(f'gamma must be finite and >= 0, got {gamma}')
+        self.gamma = float(gamma)
+        if q_r is not None:
+            q_r = model.check_q(q_r).copy()
+            if not np.all(np.isfinite(q_r)):
+                raise ValueError('q_r must be finite')
+        self.q_r = q_r
+        if subtask not in SUBTASK_MODES:
+            raise ValueError(f'subtask must be one of {SUBTASK_MODES}, got {subtask!r}')
+        self.subtask = subtask
+        for name, value in (('body_radius', body_radius),
+                            ('clearance_margin', clearance_margin),
+                            ('obstacle_influence', obstacle_influence),
+                            ('obstacle_gain', obstacle_gain), ('bend_margin', bend_margin),
+                            ('escape_gain', escape_gain), ('escape_bend', escape_bend)):
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f'{name} must be finite and >= 0, got {value}')
+        for name, value in (('limit_gain', limit_gain), ('tolerance', tolerance),
+                            ('stall_time', stall_time), ('stall_fraction', stall_fraction),
+                            ('singular_threshold', singular_threshold),
+                            ('unreachable_damping', unreachable_damping)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f'{name} must be finite and > 0, got {value}')
+        if np.any(bend_margin >= model.max_bend):
+            raise ValueError(f'bend_margin {bend_margin} leaves no range below max_bend '
+                             f'{model.max_bend}')
+        self.body_radius = float(body_radius)
+        self.clearance_margin = float(clearance_margin)
+        self.obstacle_influence = float(obstacle_influence)
+        self.obstacle_gain = float(obstacle_gain)
+        self.points_per_section = int(points_per_section)
+        if self.points_per_section < 1:
+            raise ValueError('points_per_section must be >= 1')
+        self.velocity_limits = _as_limits(velocity_limits, n, 'velocity_limits')
+        self.bend_margin = float(bend_margin)
+        self.limit_gain = float(limit_gain)
+        self.singular_threshold = float(singular_threshold)
+        damping = self.singular_threshold if damping is None else float(damping)
+        if not (math.isfinite(damping) and damping > 0.0):
+            raise ValueError(f'damping must be finite and > 0, got {damping}')
+        self.damping = damping
+        self.unreachable_damping = float(unreachable_damping)
+        self.escape_gain = float(escape_gain)
+        self.escape_bend = float(escape_bend)
+        self.tolerance = float(tolerance)
+        self.stall_time = float(stall_time)
+        self.stall_fraction = float(stall_fraction)
+        self.kappa_max = (model.max_bend - self.bend_margin) / model.section_lengths
+        self.reset()
+
+    @property
+    def lam(self) -> float:
+        """Return lambda, the smallest task gain (1/s) of the envelope [37]."""
+        return float(self.beta.min())
+
+    @property
+    def given_up(self) -> bool:
+        """Tell whether step() has found the current goal unreachable."""
+        return self._given_up
+
+    def reset(self) -> None:
+        """Forget the progress history of step() (call on a new goal)."""
+        self._goal = None
+        self._t = 0.0
+        self._ref_time = 0.0
+        self._ref_norm = math.inf
+        self._stalled = False
+        self._given_up = False
+
+    # ------------------------------------------------------------- the law
+    def velocity(self, q: ArrayLike, p_d: ArrayLike, obstacles: Obstacles = ()
+                 ) -> np.ndarray:
+        """Return the commanded joint velocity qdot (2N,) for estimate q and goal p_d."""
+        return self.compute(q, p_d, obstacles).qdot
+
+    def compute(self, q: ArrayLike, p_d: ArrayLike, obstacles: Obstacles = (),
+                escape: bool = True, least_squares: bool = False) -> ControllerOutput:
+        """
+        Compute qdot and the diagnostics of one step (stateless).
+
+        Parameters
+        ----------
+        q : (2N,)
+            Joint estimate.
+        p_d : (5,)
+            Task setpoint [x, y, z, theta_x, theta_y] in trunk_base.
+        obstacles : sequence of (centre (3,), radius)
+            Spheres in trunk_base (m).
+        escape : bool
+            Whether the singularity escape term may act (step() turns it off once
+            the goal is found unreachable).
+        least_squares : bool
+            Use the damped least-squares inverse instead of J# (step() does once the
+            goal is found unreachable): the robot then settles where ||e|| is least.
+
+        Returns
+        -------
+        ControllerOutput
+
+        """
+        n = self.model.n_joints
+        halted = ControllerOutput(np.zeros(n), ControllerStatus.HALTED_INVALID_INPUT)
+        try:
+            q = np.asarray(q, dtype=float).reshape(-1)
+            p_d = np.asarray(p_d, dtype=float).reshape(-1)
+            centres, radii = obstacle_array(obstacles)
+        except (TypeError, ValueError):
+            return halted
+        if q.size != n or p_d.size != 5 or not (
+                np.all(np.isfinite(q)) and np.all(np.isfinite(p_d))
+                and np.all(np.isfinite(centres)) and np.all(np.isfinite(radii))
+                and np.all(radii >= 0.0)):
+            return halted
+
+        p, J = self.model.task_pose_and_jacobian(q)
+        e = task_error(p, p_d)
+        e_norm = float(np.linalg.norm(e))
+        inverse = self._least_squares if least_squares else self._filtered
+        J_pinv, sigma = inverse(J)
+        qdot = -J_pinv @ (self.beta * e)
+
+        g = np.zeros(n)
+        if self.subtask in ('posture', 'both') and self.q_r is not None and self.gamma > 0:
+            g += self.gamma * self._posture_error(q)
+        min_clearance = math.inf
+        if self.subtask in ('obstacles', 'both') and centres.shape[0]:
+            _, grad, min_clearance = clearance_penalty(
+                self.model, q, centres, radii, self.body_radius,
+                self.clearance_margin + self.obstacle_influence, self.points_per_section)
+            g -= self.obstacle_gain * grad
+        elif centres.shape[0]:
+            points = self.model.backbone(q, self.points_per_section)
+            min_clearance = float(clearances(points, centres, radii, self.body_radius).min())
+        near_singular = bool(sigma[-1] < self.singular_threshold)
+        if escape and near_singular and self.escape_gain > 0.0:
+            g += self._escape(q, e, sigma)
+        if np.any(g):
+            qdot += g - J_pinv @ (J @ g)
+
+        qdot, limited = self._curvature_limits(q, qdot, J, inverse, e, g)
+        scale = 1.0
+        if self.velocity_limits is not None:
+            ratio = float(np.max(np.abs(qdot) / self.velocity_limits))
+            if ratio > 1.0:
+                scale = 1.0 / ratio
+                qdot = qdot * scale
+        if not np.all(np.isfinite(qdot)):
+            return halted
+
+        progress = math.nan
+        if e_norm > 0.0:
+            progress = float(-(e @ (J @ qdot)) / (e_norm * e_norm))
+        if e_norm <= self.tolerance:
+            status = ControllerStatus.CONVERGED
+        elif limited:
+            status = ControllerStatus.AT_LIMIT
+        elif near_singular:
+            status = ControllerStatus.NEAR_SINGULARITY
+        else:
+            status = ControllerStatus.CONVERGING
+        cond = math.inf if sigma[-1] <= 0.0 else float(sigma[0] / sigma[-1])
+        return ControllerOutput(qdot=qdot, status=status, error=e, error_norm=e_norm,
+                                condition_number=cond, sigma_min=float(sigma[-1]),
+                                min_clearance=min_clearance, scale=scale,
+                                limited_joints=tuple(limited), progress_rate=progress)
+
+    def step(self, q: ArrayLike, p_d: ArrayLike, obstacles: Obstacles = (),
+             t: Optional[float] = None) -> ControllerOutput:
+        """
+        Compute like compute() and watch progress: GOAL_UNREACHABLE when it stalls.
+
+        ``t`` (s) is the time of the estimate (default: 0.01 s after the last call).
+        When ||e|| has not fallen by ``stall_fraction`` within ``stall_time`` while not
+        converged, the status becomes GOAL_UNREACHABLE, and the singularity escape
+        term is turned off and the damped least-squares inverse replaces J# until the
+        goal changes: the robot then settles at the nearest reachable pose (a local
+        minimum of ||e||; it may be the singular straight pose, which escaping would
+        only make worse). A new goal resets this.
+        """
+        goal = np.asarray(p_d, dtype=float).reshape(-1)
+        new_goal = self._goal is None or goal.shape != self._goal.shape or \
+            not np.array_equal(goal, self._goal)
+        given_up = self._given_up and not new_goal
+        out = self.compute(q, p_d, obstacles, escape=not given_up, least_squares=given_up)
+        if new_goal:
+            self.reset()
+            self._goal = goal.copy()
+            self._t = 0.0 if t is None else float(t)
+            self._ref_time = self._t
+        else:
+            self._t = self._t + 0.01 if t is None else float(t)
+        if out.status in (ControllerStatus.HALTED_INVALID_INPUT, ControllerStatus.CONVERGED):
+            self._ref_time, self._ref_norm, self._stalled = self._t, math.inf, False
+            return out
+        if out.error_norm < self._ref_norm * (1.0 - self.stall_fraction):
+            self._ref_norm = out.error_norm
+            self._ref_time = self._t
+            self._stalled = False
+        elif self._t - self._ref_time >= self.stall_time:
+            self._stalled = True
+            self._given_up = True
+        if self._stalled or self._given_up:
+            out.status = ControllerStatus.GOAL_UNREACHABLE
+        return out
+
+    # ------------------------------------------------------------- pieces
+    def _filtered(self, J: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        return filtered_pseudoinverse(J, self.singular_threshold, self.damping)
+
+    def _least_squares(self, J: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        return damped_least_squares(J, self.unreachable_damping)
+
+    def _posture_error(self, q: np.ndarray) -> np.ndarray:
+        """Return q_r - q with the twist entries wrapped, (2N,)."""
+        d = self.q_r - q
+        d[0::2] = wrap_angle(d[0::2])
+        return d
+
+    def _escape(self, q: np.ndarray, e: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+        """
+        Return the escape term for the straight-pose singularity (before projection).
+
+        The sections from the tip back to the last bent one form a straight tail
+        (|kappa l| < escape_bend). Their twists move nothing, so they are free: the
+        first straight section's twist turns so that its bending plane contains the
+        horizontal direction, in the frame at the tail's start, of the tip's position
+        error, the later ones' twists turn to 0 (their planes then coincide; a plane
+        turned by pi is as good, since kappa's sign is free). Their curvatures are
+        drawn towards a small alternating bend (+-escape_bend), which the null-space
+        projection turns into a bend that does not move the tip at first order (an S
+        shape): it makes the lost directions of J reappear even when the error lies
+        wholly in them (a goal straight above, nearer the base). The rate fades as the
+        smallest singular value rises to the threshold.
+        """
+        n_sec = self.model.n_sections
+        lengths = self.model.section_lengths
+        theta = q[1::2] * lengths
+        straight = np.abs(theta) < self.escape_bend
+        first = n_sec
+        while first > 0 and straight[first - 1]:
+            first -= 1
+        g = np.zeros_like(q)
+        if first == n_sec:
+            return g
+        weight = self.escape_gain * max(0.0, 1.0 - sigma[-1] / self.singular_threshold)
+        R_start = self.model.frames(q)[first, :3, :3] if first else np.eye(3)
+        direction = -(R_start.T @ e[:3])[:2]
+        psi = math.atan2(direction[1], direction[0]) if np.hypot(*direction) > 1e-9 \
+            else None
+        sign = 1.0
+        for s in range(first, n_sec):
+            if psi is not None:
+                target = psi if s == first else 0.0
+                delta = float(wrap_angle(target - q[2 * s]))
+                if abs(delta) > 0.5 * np.pi:
+                    delta = float(wrap_angle(delta - np.pi))
+                g[2 * s] = weight * delta
+            g[2 * s + 1] = weight * (sign * self.escape_bend - theta[s]) / lengths[s]
+            sign = -sign
+        return g
+
+    def _curvature_limits(self, q: np.ndarray, qdot: np.ndarray, J: np.ndarray,
+                          inverse, e: np.ndarray, g: np.ndarray
+                          ) -> Tuple[np.ndarray, list]:
+        """
+        Cap outward curvature rates near the limits and re-solve the task without them.
+
+        Allowed rate of kappa_s towards its bound: limit_gain * (bound - kappa_s) (a
+        first-order barrier; negative when beyond the bound, which pulls back). The
+        capped joints are fixed at their allowed rate and the task rate -beta e is
+        re-solved on the remaining joints, repeatedly, until no joint exceeds.
+        """
+        kappa = q[1::2]
+        upper = self.limit_gain * (self.kappa_max - kappa)
+        lower = self.limit_gain * (-self.kappa_max - kappa)
+        limited: list = []
+        fixed = np.zeros(q.size, dtype=bool)
+        fixed_rate = np.zeros(q.size)
+        out = qdot
+        for _ in range(self.model.n_sections):
+            rates = out[1::2]
+            over = np.nonzero(((rates > upper) | (rates < lower)) & ~fixed[1::2])[0]
+            if over.size == 0:
+                break
+            for s in over:
+                j = 2 * s + 1
+                fixed[j] = True
+                fixed_rate[j] = float(np.clip(out[j], lower[s], upper[s]))
+                limited.append(int(j))
+            free = ~fixed
+            Jf = J[:, free]
+            task_rate = -(self.beta * e) - J[:, fixed] @ fixed_rate[fixed]
+            Jf_pinv, _ = inverse(Jf)
+            sub = Jf_pinv @ task_rate
+            gf = g[free]
+            sub += gf - Jf_pinv @ (Jf @ gf)
+            out = fixed_rate.copy()
+            out[free] = sub
+        return out, sorted(limited)
