@@ -1,0 +1,194 @@
+"""The simulator node in-process: lockstep integration, watchdog, bad input, parameters."""
+
+from builtin_interfaces.msg import Time
+import numpy as np
+from numpy.testing import assert_allclose, assert_array_equal
+import pytest
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from trunk_kinematics import load_parameters, RobotConfig
+from trunk_kinematics.ros_interface import (joint_state_vector, LATCHED_QOS, make_joint_state,
+                                            RELIABLE_QOS, SENSOR_QOS, shape_markers)
+from trunk_kinematics.testing import RosHarness
+from trunk_sim import TrunkCamera
+from trunk_sim.simulator_node import TrunkSimulator
+from visualization_msgs.msg import MarkerArray
+
+
+def _overrides(**extra):
+    params = dict(load_parameters())
+    params.update(extra)
+    return [Parameter(k, value=v) for k, v in params.items()]
+
+
+@pytest.fixture
+def ros():
+    with RosHarness() as harness:
+        yield harness
+
+
+class Probe:
+    """Stands in for estimator and controller: records frames, answers commands."""
+
+    def __init__(self, ros, names):
+        self.node = ros.node('probe')
+        self.names = names
+        self.truth, self.images, self.infos, self.clocks = [], [], [], []
+        self.answer = None          # qdot to answer every frame with, or None
+        self.answers_left = np.inf
+        self.pub = self.node.create_publisher(JointState, 'trunk/velocity_command',
+                                              RELIABLE_QOS)
+        self.node.create_subscription(JointState, 'trunk/joint_states_true', self.on_truth,
+                                      RELIABLE_QOS)
+        self.node.create_subscription(Image, 'camera/image_raw', self.images.append,
+                                      SENSOR_QOS)
+        self.node.create_subscription(CameraInfo, 'camera/camera_info', self.infos.append,
+                                      RELIABLE_QOS)
+        self.node.create_subscription(Clock, '/clock', self.clocks.append, RELIABLE_QOS)
+
+    def on_truth(self, msg):
+        self.truth.append(msg)
+        if self.answer is not None and self.answers_left > 0:
+            self.answers_left -= 1
+            self.pub.publish(make_joint_state(self.names, msg.header.stamp,
+                                              velocity=self.answer))
+
+    def q(self, i):
+        return joint_state_vector(self.truth[i], self.names)[0]
+
+
+def _ns(stamp):
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def test_lockstep_constant_command_advances_exactly(ros):
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(
+        clock_mode='lockstep', lockstep_timeout=0.5)))
+    names = node.model.joint_names()
+    probe = Probe(ros, names)
+    qdot = np.linspace(-0.6, 0.8, node.model.n_joints)
+    probe.answer = qdot
+    assert ros.wait_for_subscribers(probe.pub)
+    k = 40
+    assert ros.spin_until(lambda: len(probe.truth) >= k + 3, timeout=30.0)
+    assert ros.spin_until(lambda: len(probe.images) >= k + 3, timeout=5.0)
+    # the probe answers every frame it sees, so from its first one on every step
+    # integrates qdot over exactly dt
+    dt = 1.0 / 955.0
+    first = 0
+    q_a = probe.q(first)
+    assert_allclose(probe.q(first + k) - q_a, k * dt * qdot, rtol=0, atol=1e-12)
+    truth_v = np.array(probe.truth[first + k].velocity)
+    assert_allclose(truth_v, qdot, atol=1e-9)
+    stamps = [_ns(m.header.stamp) for m in probe.truth[:k + 3]]
+    assert_allclose(np.diff(stamps), dt * 1e9, atol=1.0)
+    # image, camera_info and /clock carry the frame's sim time
+    by_stamp = {_ns(m.header.stamp): m for m in probe.truth}
+    for img in probe.images[:k]:
+        assert _ns(img.header.stamp) in by_stamp
+        assert img.encoding == 'mono8' and img.header.frame_id == 'trunk_camera_optical'
+    assert {_ns(c.clock) for c in probe.clocks[:k]} <= set(by_stamp)
+    assert {_ns(i.header.stamp) for i in probe.infos[:k]} <= set(by_stamp)
+    # an image is the renderer's image of the true q, bit for bit (no noise by default)
+    cfg = RobotConfig.from_yaml()
+    camera = TrunkCamera.from_config(cfg)
+    img = probe.images[first + k]
+    q_img = joint_state_vector(by_stamp[_ns(img.header.stamp)], names)[0]
+    pixels = np.frombuffer(bytes(img.data), np.uint8).reshape(img.height, img.width)
+    assert_array_equal(pixels, camera.render(q_img))
+    info = probe.infos[0]
+    assert_allclose(np.reshape(info.k, (3, 3)), cfg.K)
+    assert_allclose(np.reshape(info.p, (3, 4))[:, :3], cfg.K)
+    assert_allclose(info.d, cfg.distortion)
+    assert (info.width, info.height) == (cfg.image_width, cfg.image_height)
+    assert node.drops.total == 0
+
+
+def test_stale_command_stops_the_robot(ros):
+    timeout = 0.02
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(
+        clock_mode='lockstep', lockstep_timeout=0.005, command_timeout=timeout)))
+    probe = Probe(ros, node.model.joint_names())
+    qdot = np.full(node.model.n_joints, 0.5)
+    probe.answer, probe.answers_left = qdot, 1     # answer one frame, then go silent
+    assert ros.wait_for_subscribers(probe.pub)
+    assert ros.spin_until(lambda: len(probe.truth) >= 60, timeout=30.0)
+    answered = next(i for i, m in enumerate(probe.truth)
+                    if node.command_stamp == (m.header.stamp.sec, m.header.stamp.nanosec))
+    dt = 1.0 / 955.0
+    fresh = int(np.floor(timeout / dt + 1e-9)) + 1   # steps with age 0, dt, ... <= timeout
+    last = probe.q(len(probe.truth) - 1)
+    assert_allclose(last - probe.q(answered), fresh * dt * qdot, rtol=0, atol=1e-12)
+    assert_array_equal(probe.q(answered + fresh + 1), last)
+    assert_array_equal(probe.truth[-1].velocity, np.zeros(node.model.n_joints))
+    assert node.counts['frames with stale command'] > 0
+
+
+def test_malformed_commands_are_dropped(ros):
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(
+        clock_mode='lockstep', lockstep_timeout=0.005)))
+    names = node.model.joint_names()
+    probe = Probe(ros, names)
+    assert ros.wait_for_subscribers(probe.pub)
+    q0 = node.robot.q.copy()
+    bad = [
+        make_joint_state(names[:-1], Time(), velocity=np.ones(7)),
+        make_joint_state(['x'] * 8, Time(), velocity=np.ones(8)),
+        make_joint_state(names, Time(), velocity=[0, np.nan, 0, 0, 0, 0, 0, 0]),
+        make_joint_state(names, Time(), velocity=[0, 0, 0, -np.inf, 0, 0, 0, 0]),
+        make_joint_state(names, Time(), position=np.ones(8)),        # no velocity
+    ]
+    for msg in bad:
+        probe.pub.publish(msg)
+    assert ros.spin_until(lambda: node.drops.total == len(bad), timeout=10.0)
+    assert node.drops.counts == {'wrong number of values': 2, 'wrong joint names': 1,
+                                 'non-finite value': 2}
+    assert_array_equal(node.robot.q, q0)
+    assert node.counts['commands received'] == 0
+    # still alive: a good command (names in another order) moves the robot
+    qdot = np.arange(1.0, 9.0) * 0.1
+    probe.pub.publish(make_joint_state(names[::-1], Time(), velocity=qdot[::-1]))
+    assert ros.spin_until(lambda: node.counts['commands received'] == 1, timeout=5.0)
+    assert_array_equal(node.command, qdot)
+    assert ros.spin_until(lambda: not np.array_equal(node.robot.q, q0), timeout=5.0)
+
+
+def test_obstacles_and_realtime_frames(ros):
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(
+        frame_rate=200.0)))
+    probe = Probe(ros, node.model.joint_names())
+    pub = probe.node.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
+    obstacles = [(np.array([0.2, 0.0, 0.5]), 0.05)]
+    markers = shape_markers(node.model.frames(np.zeros(8)), np.zeros((2, 3)), Time(), 0.1,
+                            (0.0, 0.0), obstacles=obstacles)
+    pub.publish(markers)
+    assert ros.spin_until(lambda: len(node.obstacles) == 1 and len(probe.images) >= 5,
+                          timeout=10.0)
+    assert_allclose(node.obstacles[0][0], obstacles[0][0])
+    assert node.obstacles[0][1] == pytest.approx(0.05)
+    assert node.marker_drops.total == len(markers.markers) - 1   # line and plates refused
+    img, info = probe.images[-1], probe.infos[-1]
+    assert (img.height, img.width, img.step) == (node.camera.height, node.camera.width,
+                                                 node.camera.width)
+    assert ros.spin_until(lambda: any(i.header.stamp == img.header.stamp
+                                      for i in probe.infos), timeout=2.0)
+    assert info.distortion_model == 'plumb_bob' and info.header.frame_id == img.header.frame_id
+
+
+def test_parameters_are_checked(ros):
+    with pytest.raises(ValueError, match='clock_mode'):
+        TrunkSimulator(context=ros.context, parameter_overrides=_overrides(clock_mode='fast'))
+    with pytest.raises(ValueError, match='initial_q'):
+        TrunkSimulator(context=ros.context,
+                       parameter_overrides=_overrides(initial_q=[0.0, 1.0]))
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(
+        clock_mode='lockstep', lockstep_timeout=10.0)))
+    result = node.set_parameters([Parameter('pixel_noise', value=-1.0)])[0]
+    assert not result.successful and 'pixel_noise' in result.reason
+    result = node.set_parameters([Parameter('frame_rate', value=100.0)])[0]
+    assert not result.successful          # read only
+    assert node.set_parameters([Parameter('pixel_noise', value=3.0)])[0].successful
+    assert node.camera.noise_sigma == 3.0
+    assert node.set_parameters([Parameter('max_joint_velocity', value=0.5)])[0].successful
+    assert_array_equal(node.robot.max_joint_velocity, 0.5)
