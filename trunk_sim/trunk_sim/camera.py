@@ -111,46 +111,54 @@ def marker_pattern(marker_id: int, cell_px: int, quiet_zone: float = 1.0,
     return plate, float(b)
 
 
-def _paint_order(items, extent, planes, obstacles_cam) -> list:
+def _paint_order(depths, extents, pads, planes) -> list:
     """
-    Return the indices of ``items`` in painting order (farthest first).
+    Return the indices of the items in painting order (farthest first).
 
     Depth (descending) decides, except where a plate's plane separates two things:
     whatever lies wholly on the camera's side of a drawn plate is painted after it,
     whatever lies wholly behind it before it (exact for the tube sections that end
     or start at the plate). A cycle of such constraints falls back to depth.
+
+    Parameters
+    ----------
+    depths : list of float, (n,)
+    extents : (n, 4, 3)
+        Points bounding each item (camera frame), ``pads`` (n,) added around them.
+    planes : list of (item index, normal (3,), point (3,))
+        The drawn plates' planes, normals towards the camera.
+
     """
-    n = len(items)
+    n = len(depths)
     after = [[] for _ in range(n)]   # after[i]: items to paint after i
     indeg = [0] * n
-    for p, normal, point in planes:
-        for j in range(n):
-            if j == p:
-                continue
-            e = extent[j]
-            if e is None:  # a sphere: (centre, radius) in the payload
-                centre, radius = items[j][2]
-                d = float(normal @ (centre - point))
-                lo, hi = d - radius, d + radius
-            else:
-                d = [float(normal @ (x - point)) for x in e]
-                lo, hi = min(d), max(d)
-            if lo >= -1e-9:
-                after[p].append(j)
-                indeg[j] += 1
-            elif hi <= 1e-9:
-                after[j].append(p)
-                indeg[p] += 1
-    heap = [(-items[i][0], i) for i in range(n) if indeg[i] == 0]
+    if planes:
+        idx = np.array([p[0] for p in planes])
+        normals = np.array([p[1] for p in planes])
+        offsets = np.einsum('pc,pc->p', normals, np.array([p[2] for p in planes]))
+        d = np.einsum('pc,ikc->pik', normals, extents) - offsets[:, None, None]
+        lo = d.min(axis=2) - pads
+        hi = d.max(axis=2) + pads
+        front = lo >= -1e-9
+        behind = (hi <= 1e-9) & ~front
+        rows = np.arange(len(planes))
+        front[rows, idx] = False
+        behind[rows, idx] = False
+        for a, j in zip(*np.nonzero(front)):
+            after[idx[a]].append(int(j))
+            indeg[j] += 1
+        for a, j in zip(*np.nonzero(behind)):
+            after[j].append(int(idx[a]))
+            indeg[idx[a]] += 1
+    heap = [(-depths[i], i) for i in range(n) if indeg[i] == 0]
     heapq.heapify(heap)
     order = []
     done = [False] * n
     while len(order) < n:
         if not heap:  # a cycle: take the farthest remaining item
-            rest = [i for i in range(n) if not done[i]]
-            i = max(rest, key=lambda k: items[k][0])
+            i = max((k for k in range(n) if not done[k]), key=lambda k: depths[k])
             indeg[i] = 0
-            heap.append((-items[i][0], i))
+            heap.append((-depths[i], i))
         _, i = heapq.heappop(heap)
         if done[i]:
             continue
@@ -159,7 +167,7 @@ def _paint_order(items, extent, planes, obstacles_cam) -> list:
         for j in after[i]:
             indeg[j] -= 1
             if indeg[j] == 0 and not done[j]:
-                heapq.heappush(heap, (-items[j][0], j))
+                heapq.heappush(heap, (-depths[j], j))
     return order
 
 
@@ -442,7 +450,6 @@ class TrunkCamera:
         img = np.full((self.height, self.width), self.background, np.uint8)
         lab = np.zeros((self.height, self.width), np.uint8) if labels else None
         items = []  # (depth, kind, payload)
-        extent = []  # per item: camera-frame points (or (centre, radius)) for plane tests
         planes = []  # per drawn plate: (item index, normal, point), normal towards camera
 
         # tube segments: endpoints in 1/16 px and thickness, as Python ints at once
@@ -457,12 +464,12 @@ class TrunkCamera:
         inner = np.maximum(1, np.rint(0.9 * r_seg)).astype(np.int64).tolist()
         depth = (0.5 * (z[1:] + z[:-1])).tolist()
         ends = ends.tolist()
-        seg_ok = (ok[1:] & ok[:-1]).tolist()
-        for i in range(len(depth)):
-            if seg_ok[i]:
-                items.append((depth[i], 0, (tuple(ends[i]), tuple(ends[i + 1]), outer[i],
-                                            inner[i])))
-                extent.append((back[i], back[i + 1]))
+        seg = np.flatnonzero(ok[1:] & ok[:-1])
+        for i in seg.tolist():
+            items.append((depth[i], 0, (tuple(ends[i]), tuple(ends[i + 1]), outer[i],
+                                        inner[i])))
+        extent = [back[np.stack([seg, seg + 1, seg + 1, seg + 1], axis=1)]]
+        pads = [np.zeros(seg.size)]
 
         # plates: marker, plate and check-region corners of all sections in one go
         R = R_cam[1:]
@@ -506,17 +513,20 @@ class TrunkCamera:
                 planes.append((len(items), R[k][:, 2], t[k]))
                 items.append((float(centre[k, 2]), 1, (s, R[k], t[k], ideal[k, :4],
                                                        ideal[k, 4:8])))
-                extent.append(tuple(pts[k, 4:8]))
+                extent.append(pts[k, 4:8][None])
+                pads.append(np.zeros(1))
 
         # obstacles
         for c, r in obstacles:
             mc = self.R0 @ np.asarray(c, dtype=float).reshape(3) + self.x0
             if mc[2] - float(r) > _NEAR:
                 items.append((float(mc[2]), 2, (mc, float(r))))
-                extent.append(None)
+                extent.append(np.broadcast_to(mc, (1, 4, 3)))
+                pads.append(np.array([float(r)]))
 
-        for index in _paint_order(items, extent, planes, obstacles_cam=[
-                it[2] for it in items if it[1] == 2]):
+        order = _paint_order([it[0] for it in items], np.concatenate(extent),
+                             np.concatenate(pads), planes)
+        for index in order:
             _, kind, payload = items[index]
             if kind == 0:
                 a, b, thick, thin = payload
