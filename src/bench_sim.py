@@ -164,8 +164,9 @@ def bench_lockstep(frames: int) -> None:
         timeouts = sim.counts['lockstep timeouts']
     t = np.array(seen[10:])
     if len(t) > 1:
-        print(f'node lockstep (in-process stand-in controller): {(len(t) - 1) / (t[-1] - t[0]):7.1f} '
-              f'frames/s over {len(t)} frames, {timeouts} time-outs')
+        rate = (len(t) - 1) / (t[-1] - t[0])
+        print(f'node lockstep (in-process stand-in controller): {rate:7.1f} frames/s over '
+              f'{len(t)} frames, {timeouts} time-outs')
 
 
 def main() -> int:

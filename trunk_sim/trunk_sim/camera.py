@@ -123,8 +123,11 @@ def _paint_order(depths, extents, pads, planes) -> list:
     Parameters
     ----------
     depths : list of float, (n,)
+        Depth of each item (m, camera z).
     extents : (n, 4, 3)
-        Points bounding each item (camera frame), ``pads`` (n,) added around them.
+        Points bounding each item (camera frame).
+    pads : (n,)
+        Margin around each item's points (m): a sphere's radius.
     planes : list of (item index, normal (3,), point (3,))
         The drawn plates' planes, normals towards the camera.
 
