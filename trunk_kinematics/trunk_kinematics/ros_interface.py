@@ -346,10 +346,34 @@ def shape_markers(frames: np.ndarray, backbone: np.ndarray, stamp: TimeMsg,
         plate.color.r = plate.color.g = plate.color.b = 0.95
         plate.color.a = 1.0
         out.markers.append(plate)
+    out.markers += sphere_markers(obstacles, stamp, frame_id, ns + '/obstacles').markers
+    return out
+
+
+def sphere_markers(obstacles: Sequence[Tuple[np.ndarray, float]], stamp: TimeMsg,
+                   frame_id: str = BASE_FRAME, ns: str = 'trunk/obstacles',
+                   replace: bool = False):
+    """
+    Make a MarkerArray of SPHERE markers, one per (centre (3,), radius) obstacle.
+
+    With ``replace`` a DELETEALL marker comes first, so that a receiver drops the
+    obstacles it had (spheres_from_markers honours it).
+    """
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    out = MarkerArray()
+    if replace:
+        clear = Marker()
+        clear.header.stamp = stamp
+        clear.header.frame_id = frame_id
+        clear.ns = ns
+        clear.action = Marker.DELETEALL
+        out.markers.append(clear)
     for i, (centre, radius) in enumerate(obstacles):
         sphere = Marker()
-        sphere.header = line.header
-        sphere.ns = ns + '/obstacles'
+        sphere.header.stamp = stamp
+        sphere.header.frame_id = frame_id
+        sphere.ns = ns
         sphere.id = i
         sphere.type = Marker.SPHERE
         sphere.action = Marker.ADD

@@ -1,0 +1,50 @@
+"""Message adapters shared by the nodes: obstacles, joint states, poses."""
+
+from builtin_interfaces.msg import Time
+import numpy as np
+from numpy.testing import assert_allclose
+from trunk_kinematics import matrix_from_quaternion, quaternion_from_matrix, rot_x, rot_z
+from trunk_kinematics.ros_interface import (joint_state_vector, JointStateProblem,
+                                            make_joint_state, pose_from_matrix,
+                                            sphere_markers, spheres_from_markers)
+
+
+def test_spheres_round_trip_and_replace():
+    obstacles = [(np.array([0.1, -0.2, 0.5]), 0.05), (np.array([0.0, 0.3, 0.2]), 0.1)]
+    msg = sphere_markers(obstacles, Time(sec=3), replace=True)
+    spheres, refused = spheres_from_markers(msg)
+    assert refused == 0 and len(spheres) == 2
+    for (c, r), (c2, r2) in zip(obstacles, spheres):
+        assert_allclose(c2, c)
+        assert r2 == r
+    # a DELETEALL in front of new spheres replaces the old ones
+    msg.markers = sphere_markers(obstacles[:1], Time()).markers + \
+        sphere_markers(obstacles[1:], Time(), replace=True).markers
+    spheres, _ = spheres_from_markers(msg)
+    assert len(spheres) == 1 and spheres[0][1] == 0.1
+    # non-finite or non-positive spheres are refused
+    bad = sphere_markers([(np.array([np.nan, 0, 0]), 0.1), (np.zeros(3), 0.0)], Time())
+    spheres, refused = spheres_from_markers(bad)
+    assert spheres == [] and refused == 2
+
+
+def test_joint_state_vector_orders_by_name():
+    names = ['phi1', 'kappa1', 'phi2', 'kappa2']
+    msg = make_joint_state(['kappa2', 'phi1', 'phi2', 'kappa1'], Time(),
+                           velocity=[4.0, 1.0, 3.0, 2.0])
+    v, problem = joint_state_vector(msg, names, 'velocity')
+    assert problem is None
+    assert_allclose(v, [1.0, 2.0, 3.0, 4.0])
+    msg.name[0] = 'kappa1'
+    assert joint_state_vector(msg, names, 'velocity') == (None, JointStateProblem.WRONG_NAMES)
+
+
+def test_pose_quaternion_round_trip():
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        R = rot_z(rng.uniform(-3, 3)) @ rot_x(rng.uniform(-3, 3)) @ rot_z(rng.uniform(-3, 3))
+        T = np.eye(4)
+        T[:3, :3] = R
+        o = pose_from_matrix(T).orientation
+        assert_allclose(matrix_from_quaternion([o.x, o.y, o.z, o.w]), R, atol=1e-12)
+        assert quaternion_from_matrix(R)[3] >= 0.0
