@@ -1,0 +1,264 @@
+"""The controller node in-process on simulated time: estimates in, commands out."""
+
+from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+import numpy as np
+from numpy.testing import assert_allclose, assert_array_equal
+import pytest
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trunk_controller import SetpointController
+from trunk_controller.controller_node import ControllerNode
+from trunk_kinematics import load_parameters, quaternion_from_matrix
+from trunk_kinematics.ros_interface import (LATCHED_QOS, make_joint_state, pose_stamped,
+                                            RELIABLE_QOS)
+from trunk_kinematics.testing import RosHarness
+
+T0_NS = 100 * 10 ** 9
+
+
+def _stamp(ns: int) -> TimeMsg:
+    return TimeMsg(sec=ns // 10 ** 9, nanosec=ns % 10 ** 9)
+
+
+def _ns(stamp: TimeMsg) -> int:
+    return stamp.sec * 10 ** 9 + stamp.nanosec
+
+
+class Loop:
+    """A node on simulated time, and a probe that drives its clock and inputs."""
+
+    def __init__(self, ros: RosHarness, **overrides) -> None:
+        params = dict(load_parameters())
+        params.update({'use_sim_time': True, 'input_timeout': 0.1,
+                       'watchdog_period': 0.02})
+        params.update(overrides)
+        self.ros = ros
+        self.node = ros.add(ControllerNode(
+            context=ros.context,
+            parameter_overrides=[Parameter(k, value=v) for k, v in params.items()]))
+        self.probe = ros.node('probe')
+        self.commands, self.groups, self.diags = [], [], []
+        self.probe.create_subscription(JointState, 'trunk/velocity_command',
+                                       self.commands.append, RELIABLE_QOS)
+        self.probe.create_subscription(Float64MultiArray, 'velocity_controller/commands',
+                                       self.groups.append, RELIABLE_QOS)
+        self.probe.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append,
+                                       RELIABLE_QOS)
+        self.clock_pub = self.probe.create_publisher(Clock, '/clock', RELIABLE_QOS)
+        self.estimate_pub = self.probe.create_publisher(JointState, 'trunk/joint_states',
+                                                        RELIABLE_QOS)
+        self.goal_pub = self.probe.create_publisher(PoseStamped, 'trunk/goal_pose',
+                                                    LATCHED_QOS)
+        for pub in (self.clock_pub, self.estimate_pub, self.goal_pub):
+            assert ros.wait_for_subscribers(pub)
+        assert ros.spin_until(lambda: self.node.command_pub.get_subscription_count() >= 1)
+        self.now_ns = 0
+        self.names = self.node.model.joint_names()
+
+    def set_clock(self, ns: int) -> None:
+        """Publish /clock and spin until the node's clock shows it."""
+        self.now_ns = ns
+        self.clock_pub.publish(Clock(clock=_stamp(ns)))
+        assert self.ros.spin_until(
+            lambda: self.node.get_clock().now().nanoseconds >= ns, timeout=5.0)
+
+    def start(self) -> None:
+        """Set the clock to T0 and wait for the watchdog's zeros (no estimate yet)."""
+        self.set_clock(T0_NS)
+        assert self.ros.spin_until(lambda: self.node.watchdog_commands >= 1, timeout=5.0)
+        assert all(np.all(np.asarray(c.velocity) == 0.0) for c in self.commands)
+
+    def send_goal(self, T: np.ndarray) -> None:
+        """Publish a goal frame and wait until the node has it."""
+        self.goal_pub.publish(pose_stamped(T, _stamp(self.now_ns)))
+        assert self.ros.spin_until(lambda: self.node.goal is not None, timeout=5.0)
+
+    def send_estimate(self, q: np.ndarray, stamp_ns: int) -> JointState:
+        """Publish one estimate and return the command answering it."""
+        if stamp_ns >= self.now_ns:
+            # 1 ms later by the clock, as after an image's processing: the watchdog's
+            # zeros carry the clock's now, so they never share an estimate's stamp
+            self.set_clock(stamp_ns + 10 ** 6)
+        before = len(self.answers(stamp_ns))
+        self.estimate_pub.publish(make_joint_state(self.names, _stamp(stamp_ns), position=q))
+        assert self.ros.spin_until(lambda: len(self.answers(stamp_ns)) > before, timeout=5.0)
+        return self.answers(stamp_ns)[-1]
+
+    def answers(self, stamp_ns: int) -> list:
+        """Return the commands stamped ``stamp_ns``."""
+        return [c for c in self.commands if _ns(c.header.stamp) == stamp_ns]
+
+
+@pytest.fixture
+def ros():
+    with RosHarness() as harness:
+        yield harness
+
+
+def _core(node: ControllerNode) -> SetpointController:
+    return node._build(node._values({}))
+
+
+def test_one_command_per_estimate_with_its_stamp(ros):
+    loop = Loop(ros, publish_group_command=True)
+    model = loop.node.model
+    rng = np.random.default_rng(3)
+    q_goal = model.sample_q(rng, bend=0.6)
+    loop.start()
+    # no goal yet: zero, still one per estimate
+    q = model.sample_q(rng, bend=0.6)
+    cmd = loop.send_estimate(q, T0_NS)
+    assert_array_equal(cmd.velocity, np.zeros(model.n_joints))
+    assert list(cmd.name) == model.joint_names()
+    watchdog = loop.node.watchdog_commands   # zeros before any estimate came
+    loop.send_goal(model.tip_frame(q_goal))
+    core = _core(loop.node)
+    p_d = model.task_pose(q_goal)
+    assert_allclose(loop.node.goal, p_d, atol=1e-9)
+    stamps = []
+    for k in range(1, 11):
+        ns = T0_NS + k * 10 ** 7
+        loop.set_clock(ns)
+        cmd = loop.send_estimate(q, ns)
+        stamps.append(ns)
+        expected = core.velocity(q, p_d)
+        assert_allclose(cmd.velocity, expected, rtol=1e-6, atol=1e-9)
+        assert np.linalg.norm(expected) > 1e-3
+        q = q + 0.01 * np.asarray(cmd.velocity)
+    ros.spin_for(0.1)
+    # exactly one command per estimate, each with the estimate's stamp; no watchdog
+    for ns in stamps:
+        assert len(loop.answers(ns)) == 1
+    assert loop.node.watchdog_commands == watchdog
+    assert len(loop.commands) == 11 + watchdog
+    assert ros.spin_until(lambda: len(loop.groups) >= 11, timeout=5.0)
+    assert_allclose(loop.groups[-1].data, loop.commands[-1].velocity)
+
+
+def test_watchdog_zeroes_within_input_timeout_and_the_loop_resumes(ros):
+    loop = Loop(ros)
+    model = loop.node.model
+    q = model.sample_q(np.random.default_rng(4), bend=0.6)
+    loop.start()
+    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(5), bend=0.6)))
+    step = 10 ** 7  # 10 ms of sim time
+    for k in range(5):
+        cmd = loop.send_estimate(q, T0_NS + k * step)
+        assert np.any(np.asarray(cmd.velocity) != 0.0)
+        loop.set_clock(T0_NS + (k + 1) * step)
+    last_ns = T0_NS + 4 * step
+    watchdog = loop.node.watchdog_commands   # zeros before any estimate came
+    # estimates stop; sim time goes on in 5 ms steps
+    t = loop.now_ns
+    while loop.node.watchdog_commands == watchdog and t < last_ns + 10 ** 9:
+        t += 5 * 10 ** 6
+        loop.set_clock(t)
+        ros.spin_for(0.02)
+    assert loop.node.watchdog_commands > watchdog
+    first = next(c for c in loop.commands if _ns(c.header.stamp) > last_ns)
+    assert_array_equal(first.velocity, np.zeros(model.n_joints))
+    # zeroed after input_timeout has passed, and no later than one watchdog period on
+    waited = (_ns(first.header.stamp) - last_ns) * 1e-9
+    assert 0.1 < waited <= 0.1 + 0.02 + 0.005 + 1e-9
+    # it keeps publishing zeros while the estimates are missing
+    count = loop.node.watchdog_commands
+    for _ in range(10):
+        t += 5 * 10 ** 6
+        loop.set_clock(t)
+    assert ros.spin_until(lambda: loop.node.watchdog_commands >= count + 2, timeout=5.0)
+    assert all(np.all(np.asarray(c.velocity) == 0.0) for c in loop.commands
+               if _ns(c.header.stamp) > last_ns)
+    # a stale estimate (stamped before now - input_timeout) counts as none
+    cmd = loop.send_estimate(q, t - 2 * 10 ** 8)
+    assert_array_equal(cmd.velocity, np.zeros(model.n_joints))
+    assert loop.node.estimate_drops.counts.get('stale stamp') == 1
+    # estimates return: commands again, watchdog quiet
+    cmd = loop.send_estimate(q, t)
+    assert np.any(np.asarray(cmd.velocity) != 0.0)
+    count = loop.node.watchdog_commands
+    for k in range(1, 6):
+        loop.set_clock(t + k * step)
+        loop.send_estimate(q, t + k * step)
+    ros.spin_for(0.05)
+    assert loop.node.watchdog_commands == count
+
+
+def test_bad_input_gives_zero_commands_and_bad_goals_are_refused(ros):
+    loop = Loop(ros)
+    model = loop.node.model
+    loop.start()
+    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(6), bend=0.6)))
+    good = loop.node.goal.copy()
+    q = model.sample_q(np.random.default_rng(7), bend=0.6)
+    bad_q = q.copy()
+    bad_q[2] = np.nan
+    cmd = loop.send_estimate(bad_q, T0_NS)
+    assert_array_equal(cmd.velocity, np.zeros(model.n_joints))
+    assert loop.node.estimate_drops.counts == {'non-finite value': 1}
+    # a zero quaternion, a NaN position, another frame: refused, the goal stays
+    zero_q = pose_stamped(np.eye(4), _stamp(T0_NS))
+    zero_q.pose.orientation.w = 0.0
+    nan_p = pose_stamped(np.eye(4), _stamp(T0_NS))
+    nan_p.pose.position.x = float('nan')
+    other = pose_stamped(np.eye(4), _stamp(T0_NS), frame_id='trunk_camera_optical')
+    for k, msg in enumerate((zero_q, nan_p, other)):   # depth 1: one at a time
+        loop.goal_pub.publish(msg)
+        assert ros.spin_until(lambda: loop.node.goal_drops.total == k + 1, timeout=5.0)
+    assert_array_equal(loop.node.goal, good)
+    assert set(loop.node.goal_drops.counts) == {
+        'zero quaternion', 'non-finite value',
+        "frame 'trunk_camera_optical' is not trunk_base"}
+    # diagnostics carry the status and the figures
+    assert ros.spin_until(lambda: loop.diags, timeout=5.0) or loop.set_clock(T0_NS + 10 ** 9)
+    assert ros.spin_until(lambda: loop.diags, timeout=5.0)
+    keys = {kv.key for kv in loop.diags[-1].status[0].values}
+    assert {'status', 'error_norm', 'condition_number', 'min_clearance'} <= keys
+
+
+def test_parameters_are_validated_on_set(ros):
+    loop = Loop(ros)
+    node = loop.node
+    refused = [
+        ('beta', [1.0, 1.0, 0.0, 1.0, 1.0], 'beta'),
+        ('beta', [1.0, 2.0], 'beta'),
+        ('gamma', -0.5, 'gamma'),
+        ('subtask', 'sideways', 'subtask'),
+        ('velocity_limits', [2.0, -1.0], 'velocity_limits'),
+        ('bend_margin', 1.5, 'bend_margin'),
+        ('singular_threshold', 0.0, 'singular_threshold'),
+        ('q_r', [0.0, 0.0], 'q_r'),
+        ('input_timeout', 0.0, 'input_timeout'),
+    ]
+    before = node.controller
+    for name, value, reason in refused:
+        result = node.set_parameters([Parameter(name, value=value)])[0]
+        assert not result.successful, name
+        assert reason in result.reason
+        assert node.controller is before
+    # a good change is taken, and the controller follows it
+    result = node.set_parameters([Parameter('beta', value=[2.0, 3.0, 2.0, 4.0, 2.5]),
+                                  Parameter('input_timeout', value=0.25)])
+    assert all(r.successful for r in result)
+    assert node.controller.lam == 2.0 and node.input_timeout == 0.25
+    # the shared robot description is read only
+    result = node.set_parameters([Parameter('section_lengths', value=[0.3] * 4)])[0]
+    assert not result.successful
+
+
+def test_goal_pose_orientation_maps_to_tangent_angles(ros):
+    loop = Loop(ros)
+    model = loop.node.model
+    q = model.sample_q(np.random.default_rng(8), bend=0.6)
+    T = model.tip_frame(q)
+    loop.start()
+    msg = pose_stamped(T, _stamp(T0_NS), frame_id='')
+    x, y, z, w = quaternion_from_matrix(T[:3, :3])
+    msg.pose.orientation.x, msg.pose.orientation.y = -2 * x, -2 * y   # scaled, negated
+    msg.pose.orientation.z, msg.pose.orientation.w = -2 * z, -2 * w
+    loop.goal_pub.publish(msg)
+    assert ros.spin_until(lambda: loop.node.goal is not None, timeout=5.0)
+    assert_allclose(loop.node.goal, model.task_pose(q), atol=1e-9)
