@@ -13,7 +13,7 @@ Shared pieces of the recorder and the player: types, QoS, message definitions.
 import importlib
 import os
 import re
-from typing import Dict, Iterable, List, Optional, Tuple
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 from rclpy.duration import Duration
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
@@ -26,6 +26,30 @@ _TYPE_NAME = re.compile(r'^([A-Za-z_][\w]*)/(msg|srv|action)/([A-Za-z_]\w*)$')
 _NS_PER_S = 1_000_000_000
 # rosbag2 writes an infinite duration as the largest int64 nanoseconds.
 _INFINITE_NS = 2 ** 63 - 1
+
+
+def split_ros_args(argv: Sequence[str]) -> Tuple[List[str], List[str]]:
+    """
+    Split a command line into (own arguments, ``--ros-args ... [--]`` sections).
+
+    Unlike rclpy's remove_ros_args, 'a:=b' outside --ros-args stays an own argument
+    (the player's --remap FROM:=TO).
+    """
+    own: List[str] = []
+    ros: List[str] = []
+    inside = False
+    for arg in argv:
+        if arg == '--ros-args':
+            inside = True
+            ros.append(arg)
+        elif inside and arg == '--':
+            inside = False
+            ros.append(arg)
+        elif inside:
+            ros.append(arg)
+        else:
+            own.append(arg)
+    return own, ros
 
 
 def split_type_name(type_name: str) -> Tuple[str, str, str]:
@@ -83,11 +107,13 @@ def qos_to_bag(profile: QoSProfile) -> Qos:
     )
 
 
-def qos_from_bag(qos: Qos) -> QoSProfile:
+def qos_from_bag(qos: Qos, default_depth: int = 10) -> QoSProfile:
     """Convert a rosbags Qos back into an rclpy QoSProfile for a publisher."""
+    # Discovery does not carry the history: recorded profiles say 'unknown', depth 0.
     history = _by_name(HistoryPolicy, qos.history, HistoryPolicy.KEEP_LAST)
-    if history in (HistoryPolicy.UNKNOWN, HistoryPolicy.SYSTEM_DEFAULT):
-        history = HistoryPolicy.KEEP_LAST
+    depth = int(qos.depth)
+    if history in (HistoryPolicy.UNKNOWN, HistoryPolicy.SYSTEM_DEFAULT) or depth <= 0:
+        history, depth = HistoryPolicy.KEEP_LAST, max(depth, default_depth)
     reliability = _by_name(ReliabilityPolicy, qos.reliability, ReliabilityPolicy.RELIABLE)
     if reliability == ReliabilityPolicy.UNKNOWN:
         reliability = ReliabilityPolicy.RELIABLE
@@ -97,7 +123,7 @@ def qos_from_bag(qos: Qos) -> QoSProfile:
     liveliness = _by_name(LivelinessPolicy, qos.liveliness, LivelinessPolicy.AUTOMATIC)
     if liveliness == LivelinessPolicy.UNKNOWN:
         liveliness = LivelinessPolicy.AUTOMATIC
-    kwargs = {'history': history, 'depth': max(int(qos.depth), 1),
+    kwargs = {'history': history, 'depth': depth,
               'reliability': reliability, 'durability': durability,
               'liveliness': liveliness,
               'avoid_ros_namespace_conventions': bool(qos.avoid_ros_namespace_conventions)}

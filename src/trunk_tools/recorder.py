@@ -36,11 +36,10 @@ import rclpy
 from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
-from rclpy.utilities import remove_ros_args
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from .bagio import (adapt_qos, message_class, MessageDefinitions, qos_to_bag,
-                    type_hash_string)
+                    split_ros_args, type_hash_string)
 from .dds import dds_environment
 
 BAG_VERSION = 9
@@ -220,8 +219,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Record until SIGINT, SIGTERM or the end of --duration; print the counts."""
-    argv = list(sys.argv if argv is None else ['trunk_record'] + list(argv))
-    args = _parser().parse_args(remove_ros_args(argv)[1:])
+    argv = list(sys.argv[1:] if argv is None else argv)
+    own, ros_args = split_ros_args(argv)
+    args = _parser().parse_args(own)
     stop = threading.Event()
 
     def on_signal(signum, _frame) -> None:
@@ -231,7 +231,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     os.environ.update(dds_environment(localhost=False))
     context = Context()
-    rclpy.init(args=argv, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(args=['trunk_record'] + ros_args, context=context,
+               signal_handler_options=SignalHandlerOptions.NO)
     recorder = None
     try:
         try:
@@ -248,6 +249,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             if deadline is not None and time.monotonic() >= deadline:
                 break
             executor.spin_once(timeout_sec=0.05)
+        # Take what DDS already holds (received, acknowledged, not yet taken).
+        drain_deadline = time.monotonic() + 1.0
+        last, quiet = -1, 0
+        while quiet < 3 and time.monotonic() < drain_deadline and context.ok():
+            total = sum(t.received for t in recorder.topics.values())
+            quiet = quiet + 1 if total == last else 0
+            last = total
+            executor.spin_once(timeout_sec=0.01)
         recorder.close()
         types = {n: t.type_name for n, t in recorder.topics.items()}
         print(f'bag {args.output} closed', flush=True)
