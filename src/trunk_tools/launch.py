@@ -259,7 +259,7 @@ class NodeSet:
                 return None
             time.sleep(period)
 
-    def signal(self, name: str, sig: int) -> None:
+    def send_signal(self, name: str, sig: int) -> None:
         """Send a signal to one child's process group."""
         child = self.children[name]
         if child.running:
@@ -285,7 +285,7 @@ class NodeSet:
             if not running:
                 break
             for c in running:
-                self.signal(c.name, sig)
+                self.send_signal(c.name, sig)
             deadline = time.monotonic() + timeout
             for c in running:
                 try:

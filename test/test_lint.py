@@ -1,0 +1,25 @@
+"""ament_flake8 and ament_pep257 over src/ and test/, with the packages' rules."""
+
+import os
+
+from ament_flake8.main import main_with_errors
+from ament_pep257.main import main as pep257_main
+from conftest import ROOT
+import pytest
+
+PATHS = [os.path.join(ROOT, 'src'), os.path.join(ROOT, 'test')]
+
+
+@pytest.mark.flake8
+@pytest.mark.linter
+def test_flake8():
+    rc, errors = main_with_errors(argv=PATHS)
+    assert rc == 0, 'Found %d code style errors / warnings:\n' % len(errors) + \
+        '\n'.join(errors)
+
+
+@pytest.mark.linter
+@pytest.mark.pep257
+def test_pep257():
+    rc = pep257_main(argv=PATHS)
+    assert rc == 0, 'Found code style errors / warnings'
