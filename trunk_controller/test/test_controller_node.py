@@ -14,8 +14,9 @@ from trunk_controller import SetpointController
 from trunk_controller.controller_node import ControllerNode
 from trunk_kinematics import load_parameters, quaternion_from_matrix
 from trunk_kinematics.ros_interface import (LATCHED_QOS, make_joint_state, pose_stamped,
-                                            RELIABLE_QOS)
+                                            RELIABLE_QOS, sphere_markers)
 from trunk_kinematics.testing import RosHarness
+from visualization_msgs.msg import MarkerArray
 
 T0_NS = 100 * 10 ** 9
 
@@ -262,3 +263,28 @@ def test_goal_pose_orientation_maps_to_tangent_angles(ros):
     loop.goal_pub.publish(msg)
     assert ros.spin_until(lambda: loop.node.goal is not None, timeout=5.0)
     assert_allclose(loop.node.goal, model.task_pose(q), atol=1e-9)
+
+
+def test_obstacles_reach_the_controller(ros):
+    loop = Loop(ros)
+    model = loop.node.model
+    pub = loop.probe.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
+    assert ros.wait_for_subscribers(pub)
+    loop.start()
+    q = model.sample_q(np.random.default_rng(9), bend=0.6)
+    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(10), bend=0.6)))
+    point = model.backbone(q, 5)[10]
+    obstacles = [(point + np.array([0.0, 0.0, 0.09]), 0.04), (np.array([1.0, 1.0, 1.0]), 0.1)]
+    pub.publish(sphere_markers(obstacles, _stamp(T0_NS), replace=True))
+    assert ros.spin_until(lambda: len(loop.node.obstacles) == 2, timeout=5.0)
+    cmd = loop.send_estimate(q, T0_NS + 10 ** 7)
+    core = _core(loop.node)
+    out = core.compute(q, loop.node.goal, loop.node.obstacles)
+    assert_allclose(cmd.velocity, out.qdot, rtol=1e-6, atol=1e-9)
+    assert out.min_clearance < 0.05   # the near sphere is in the penalty's zone
+    assert np.linalg.norm(out.qdot - core.compute(q, loop.node.goal).qdot) > 1e-3
+    assert loop.node.last.min_clearance == pytest.approx(out.min_clearance)
+    # markers in another frame are refused as a whole; the set stays
+    pub.publish(sphere_markers(obstacles[:1], _stamp(T0_NS), frame_id='trunk_camera_optical'))
+    assert ros.spin_until(lambda: loop.node.obstacle_drops.total == 1, timeout=5.0)
+    assert len(loop.node.obstacles) == 2

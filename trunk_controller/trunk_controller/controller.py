@@ -245,12 +245,15 @@ def clearance_penalty(model: TrunkModel, q: ArrayLike, centres: np.ndarray,
     q = model.check_q(q)
     if centres.shape[0] == 0:
         return 0.0, np.zeros(model.n_joints), math.inf
-    points, J_points = model.backbone_jacobians(q, points_per_section)
+    points = model.backbone(q, points_per_section)
     diff = points[:, None, :] - centres[None, :, :]
     dist = np.linalg.norm(diff, axis=2)
     d = dist - radii[None, :] - body_radius
     depth = np.maximum(activation - d, 0.0)
     penalty = 0.5 * float(np.sum(depth * depth))
+    if penalty == 0.0:  # nothing near: the backbone Jacobians are not needed
+        return 0.0, np.zeros(model.n_joints), float(d.min())
+    _, J_points = model.backbone_jacobians(q, points_per_section)
     normal = diff / np.maximum(dist, 1e-12)[:, :, None]
     # dd_ik/dq = n_ik^T J_i; dP/dq = -sum depth n^T J
     weighted = np.einsum('mk,mkj->mj', depth, normal)

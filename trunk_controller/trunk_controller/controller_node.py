@@ -14,7 +14,8 @@ trunk/goal_pose (geometry_msgs/PoseStamped in trunk_base), transient local depth
     zero quaternion or another frame are refused with a reason (the last good goal
     stays).
 trunk/obstacles (visualization_msgs/MarkerArray of SPHERE markers in trunk_base),
-    transient local depth 1.
+    transient local depth 1: replaces the set; markers in another frame refuse the
+    whole message.
 
 Publications
 ------------
@@ -94,7 +95,8 @@ _GAINS = {
                            'J# = J^+ (> 0).'),
     'damping': (2e-4, 'Damping of the filtered singular values (> 0).'),
     'escape_gain': (1.0, 'Rate of the straight-pose singularity escape (1/s), >= 0.'),
-    'tolerance': (1e-5, '||e|| at or below this counts as converged (> 0).'),
+    'tolerance': (5e-3, '||e|| at or below this counts as converged (> 0); above the '
+                  "estimate's noise, or a noisy plateau reads as GOAL_UNREACHABLE."),
     'stall_time': (2.0, 'GOAL_UNREACHABLE when ||e|| has not fallen for this long (s).'),
 }
 
@@ -228,7 +230,11 @@ class ControllerNode(Node):
         self.get_logger().info(f'goal p_d = {np.array2string(p_d, precision=4)}')
 
     def on_obstacles(self, msg: MarkerArray) -> None:
-        """Take the obstacle spheres (refused markers counted)."""
+        """Take the obstacle spheres (refused markers counted; another frame: all)."""
+        frames = {m.header.frame_id for m in msg.markers} - {'', BASE_FRAME}
+        if frames:
+            self.obstacle_drops.drop(f'frame {sorted(frames)[0]!r} is not {BASE_FRAME}')
+            return
         spheres, refused = spheres_from_markers(msg)
         for _ in range(refused):
             self.obstacle_drops.drop('not a finite ADD SPHERE')
