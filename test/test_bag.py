@@ -80,6 +80,11 @@ def recorded(tmp_path_factory):
     rec = subprocess.Popen(
         [sys.executable, '-m', 'trunk_tools.recorder', '-o', bag, IMAGE, 'trunk/joint_states',
          POSE], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    everything = str(tmp_path_factory.mktemp('bags') / 'all')
+    rec_all = subprocess.Popen(
+        [sys.executable, '-m', 'trunk_tools.recorder', '-o', everything, '--all', '--exclude',
+         '^/(rosout|parameter_events)$'], env=env, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
     expected = {IMAGE: [], JOINTS: [], POSE: []}
     msgs = {IMAGE: [], JOINTS: [], POSE: []}
     deep = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -92,7 +97,8 @@ def recorded(tmp_path_factory):
                     JOINTS: node.create_publisher(JointState, JOINTS, deep),
                     POSE: node.create_publisher(PoseStamped, POSE, latched)}
             for pub in pubs.values():
-                assert ros.wait_for_subscribers(pub, timeout=WAIT), 'recorder did not subscribe'
+                assert ros.wait_for_subscribers(pub, 2, timeout=WAIT), \
+                    'the recorders did not subscribe'
             for topic, msg in _messages(np.random.default_rng(6)):
                 pubs[topic].publish(msg)
                 msgs[topic].append(msg)
@@ -102,17 +108,20 @@ def recorded(tmp_path_factory):
                 assert pub.wait_for_all_acked(Duration(seconds=10.0))
         rc, out = _stop(rec)
         assert rc == 0, out
+        rc_all, out_all = _stop(rec_all)
+        assert rc_all == 0, out_all
         # The bytes as they came over the wire (rclpy's serialize_message may pad
         # differently); that they are the messages sent is checked by decoding them.
         with Reader(bag) as reader:
             for connection, _, data in reader.messages():
                 expected[connection.topic].append(bytes(data))
     finally:
-        if rec.poll() is None:
-            rec.kill()
-            rec.communicate()
-    assert rc == 0, out
-    return {'bag': bag, 'expected': expected, 'msgs': msgs, 'out': out}
+        for proc in (rec, rec_all):
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    return {'bag': bag, 'expected': expected, 'msgs': msgs, 'out': out,
+            'all_bag': everything, 'all_out': out_all}
 
 
 def _counts(out):
@@ -218,7 +227,7 @@ def test_player_publishes_the_same_bytes_in_order(recorded):
         try:
             assert ros.spin_until(lambda: all(len(got[t]) >= len(recorded['expected'][t])
                                               for t in got), timeout=30.0), \
-                {t: len(v) for t, v in got.items()}
+                {t: (len(v), [i for i, b in enumerate(recorded["expected"][t]) if b not in v]) for t, v in got.items()}
             out, _ = player.communicate(timeout=30.0)   # it ends after one pass
             rc = player.returncode
         finally:
@@ -267,3 +276,29 @@ def test_player_topics_remap_offset_rate_clock(recorded):
     t = np.array([c.clock.sec * 1_000_000_000 + c.clock.nanosec for c in clock])
     assert np.all(np.diff(t) >= 0)
     assert t[0] >= start + int(offset * 1e9) - 1 and t[-1] <= end
+
+
+def test_recorder_all_topics_with_exclude(recorded):
+    got = {}
+    with Reader(recorded['all_bag']) as reader:
+        for connection, _, data in reader.messages():
+            got.setdefault(connection.topic, []).append(bytes(data))
+    assert got == recorded['expected']
+    counts = _counts(recorded['all_out'])
+    assert sorted(counts) == sorted(recorded['expected'])
+
+
+def test_recorder_stops_at_duration_with_a_valid_bag(tmp_path):
+    env = dds_domain('bag: duration')
+    bag = str(tmp_path / 'empty')
+    proc = subprocess.run([sys.executable, '-m', 'trunk_tools.recorder', '-o', bag,
+                           '/nobody/publishes', '--duration', '0.5'], env=env,
+                          capture_output=True, text=True, timeout=WAIT)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    with Reader(bag) as reader:
+        assert reader.message_count == 0
+    # An existing bag is never overwritten.
+    again = subprocess.run([sys.executable, '-m', 'trunk_tools.recorder', '-o', bag,
+                            '/x', '--duration', '0.1'], env=env, capture_output=True,
+                           text=True, timeout=WAIT)
+    assert again.returncode == 2 and 'exists already' in again.stderr

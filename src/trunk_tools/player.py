@@ -10,7 +10,8 @@ Usage::
 The messages are published as the raw bytes stored in the bag (no decoding), in the
 order of their bag timestamps and with the recorded spacing divided by ``--rate``.
 Each publisher takes the QoS the topic's publishers offered when it was recorded (the
-first entry of offered_qos_profiles; reliable depth 10 when the bag gives none).
+first entry of offered_qos_profiles, keep-last 100 where it gives no history;
+reliable depth 100 when the bag gives none).
 ``--clock`` publishes rosgraph_msgs/Clock on /clock at HZ (default 40) with the bag
 time, for nodes run with use_sim_time. SIGINT / SIGTERM stop it.
 """
@@ -34,7 +35,7 @@ from rosgraph_msgs.msg import Clock
 from .bagio import message_class, qos_from_bag, split_ros_args
 from .dds import dds_environment
 
-DEFAULT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+DEFAULT_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def _absolute(topic: str) -> str:
@@ -71,9 +72,9 @@ class Player(Node):
                             if not wanted or c.topic in wanted]
         missing = wanted - {c.topic for c in self.reader.connections}
         if missing:
+            have = ', '.join(sorted(c.topic for c in self.reader.connections))
             self.reader.close()
-            raise ValueError(f'not in the bag: {", ".join(sorted(missing))} (it has '
-                             f'{", ".join(sorted(c.topic for c in self.reader.connections))})')
+            raise ValueError(f'not in the bag: {", ".join(sorted(missing))} (it has {have})')
         self.publishers_by_id = {}
         self.published: Dict[str, int] = {}
         by_topic = {}
@@ -81,7 +82,9 @@ class Player(Node):
             target = remaps.get(c.topic, c.topic)
             if target not in by_topic:
                 offered = c.ext.offered_qos_profiles
-                qos = qos_from_bag(offered[0]) if offered else DEFAULT_QOS
+                # Recorded profiles have no history (discovery does not carry it): keep
+                # the last 100, so that a burst can still be repaired (reliable).
+                qos = qos_from_bag(offered[0], default_depth=100) if offered else DEFAULT_QOS
                 by_topic[target] = self.create_publisher(message_class(c.msgtype), target,
                                                          qos)
                 self.published[target] = 0

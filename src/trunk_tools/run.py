@@ -99,7 +99,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     print(f'{name} {exe}')
             return 0
         if len(argv) < 2:
-            print('usage:\n' + _usage(), file=sys.stderr)
+            found = executables(argv[0])
+            print(f'trunk_run: give an executable of {argv[0]} '
+                  f'(it has: {", ".join(found) or "none"})\nusage:\n{_usage()}',
+                  file=sys.stderr)
             return 2
         cmd = command(argv[0], argv[1], argv[2:], prefix)
     except ExecutableNotFound as e:
