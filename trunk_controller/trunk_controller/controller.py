@@ -18,8 +18,15 @@ with what a real servo needs on top:
   twist columns of J vanish, and the tip can only move in the plane the twists
   select. There, those twists are free (moving them does not move anything), and an
   escape term turns the straight distal sections' twists, in the null space, so that
-  their bending plane contains the tip's error; the loop then bends out of the
-  singularity instead of freezing.
+  their bending plane contains the tip's error, and draws their curvatures towards a
+  small alternating (S) bend, which the projection keeps from moving the tip at
+  first order; the lost directions of J reappear and the loop bends out of the
+  singularity instead of freezing (even for a goal straight above the base). The
+  escape acts only while the smallest singular value is below the threshold.
+* A goal that stops making progress (step(): ||e|| not falling for stall_time) is
+  reported GOAL_UNREACHABLE; from then on, for that goal, a damped least-squares
+  inverse (always a descent direction for ||e||) replaces J# and the escape is off,
+  so the robot settles at the nearest reachable pose (a local minimum of ||e||).
 * g is the paper's posture term ``gamma (q_r - q)`` [35], and/or the negative
   gradient of a clearance penalty over backbone points (spheres of a given radius,
   the body's radius and a margin), projected into the null space, so that the tip
