@@ -118,7 +118,8 @@ def main() -> int:
     p.add_argument('--repeat', type=int, default=1)
     p.add_argument('--workdir', default=None, help='where the bags go (default: a tmp dir)')
     p.add_argument('--default-dds', action='store_true',
-                   help="Fast DDS's default profile instead of the workspace's")
+                   help="this publisher with Fast DDS's default profile (0.5 MiB "
+                   "shared-memory segment) instead of the workspace's")
     args = p.parse_args()
     if args.default_dds:
         os.environ.pop('FASTRTPS_DEFAULT_PROFILES_FILE', None)

@@ -227,7 +227,8 @@ def test_player_publishes_the_same_bytes_in_order(recorded):
         try:
             assert ros.spin_until(lambda: all(len(got[t]) >= len(recorded['expected'][t])
                                               for t in got), timeout=30.0), \
-                {t: (len(v), [i for i, b in enumerate(recorded["expected"][t]) if b not in v]) for t, v in got.items()}
+                {t: (len(v), [i for i, b in enumerate(recorded['expected'][t]) if b not in v])
+                 for t, v in got.items()}
             out, _ = player.communicate(timeout=30.0)   # it ends after one pass
             rc = player.returncode
         finally:

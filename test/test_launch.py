@@ -142,14 +142,14 @@ def test_restart_kills_one_child_and_starts_it_again(tmp_path):
         nodes.add('victim', [sys.executable, '-c', CHILD])
         nodes.start()
         log = tmp_path / 'victim.log'
-        assert _wait_until(lambda: _ready(log))
+        assert nodes.wait_for_log('victim', 'ready', timeout=WAIT)
         old = nodes.children['victim'].pid
         other = nodes.children['other'].pid
         nodes.restart('victim')
         assert not _alive(old) or nodes.children['victim'].pid != old
         new = nodes.children['victim'].pid
         assert new != old and nodes.children['victim'].running
-        assert _wait_until(lambda: log.read_text().count('ready') == 2)
+        assert nodes.wait_for_log('victim', 'ready', timeout=WAIT, count=2)
         assert '--- restarted (1) ---' in log.read_text()
         assert nodes.children['other'].pid == other and nodes.children['other'].running
         assert nodes.poll() is None

@@ -317,6 +317,22 @@ class NodeSet:
             self._spawn(child)
             return child
 
+    def wait_for_log(self, name: str, text: str, timeout: float = 10.0,
+                     count: int = 1) -> bool:
+        """Wait (bounded) until a child's log holds ``text`` ``count`` times; return whether."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                with open(self.children[name].log_path, errors='replace') as f:
+                    if f.read().count(text) >= count:
+                        return True
+            except OSError:
+                pass
+            if time.monotonic() >= deadline or (self.children[name].process is not None and
+                                                not self.children[name].running):
+                return False
+            time.sleep(0.02)
+
     def returncodes(self) -> Dict[str, Optional[int]]:
         """Return {name: exit code or None while running}."""
         return {n: c.returncode for n, c in self.children.items()}
