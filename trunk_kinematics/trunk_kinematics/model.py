@@ -439,28 +439,24 @@ class TrunkModel:
         if not with_jacobians:
             return points, None
         omega, v_end = self._joint_twists(q, T)
-        J = np.zeros((m, 3, 2 * n))
-        for s in range(n):
-            idx = np.nonzero(section == s)[0]
-            if s == 0:
-                idx = idx[1:] if idx.size and arc[idx[0]] == 0.0 else idx
-            if idx.size == 0:
-                continue
-            # Joints of earlier sections: rigid motion of everything beyond their end.
-            for j in range(2 * s):
-                o_end = T[j // 2 + 1, :3, 3]
-                J[idx, :, j] = v_end[j] + _cross(omega[j], points[idx] - o_end)
-            # This section's own joints, at partial arc length u.
-            R_prev = T[s, :3, :3]
-            o_prev = T[s, :3, 3]
-            z_prev = R_prev[:, 2]
-            J[idx, :, 2 * s] = _cross(z_prev, points[idx] - o_prev)
-            u = arc[idx]
-            th = kappa[idx] * u
-            dx = u * u * _df(th)
-            ph = phi[idx]
-            dt_local = np.stack([np.cos(ph) * dx, np.sin(ph) * dx, u * u * _dg(th)], axis=1)
-            J[idx, :, 2 * s + 1] = dt_local @ R_prev.T
+        # Joints of earlier sections move a point rigidly about their section's end:
+        # v_end_j + omega_j x (point - o_end_j), for every (point, joint) pair at once.
+        joint_section = np.repeat(np.arange(n), 2)
+        o_end = T[joint_section + 1, :3, 3]
+        rel = points[:, None, :] - o_end[None, :, :]
+        J = v_end[None, :, :] + _cross(np.broadcast_to(omega, rel.shape), rel)  # (M, 2N, 3)
+        J[joint_section[None, :] >= section[:, None]] = 0.0
+        # The point's own section: phi turns it about the start frame's z axis; kappa
+        # moves it along d t(u) / d kappa at its partial arc length u.
+        rows = np.arange(m)
+        own_phi = 2 * section
+        z_prev = T[section, :3, 2]
+        J[rows, own_phi] = _cross(z_prev, points - o_start)
+        dx = arc * arc * _df(theta)
+        dt_local = np.stack([np.cos(phi) * dx, np.sin(phi) * dx, arc * arc * _dg(theta)],
+                            axis=1)
+        J[rows, own_phi + 1] = np.einsum('mij,mj->mi', R_start, dt_local)
+        J = J.transpose(0, 2, 1).copy()
         return points, J
 
     # ---------------------------------------------- inverse of one section [27]
