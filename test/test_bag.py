@@ -303,3 +303,28 @@ def test_recorder_stops_at_duration_with_a_valid_bag(tmp_path):
                             '/x', '--duration', '0.1'], env=env, capture_output=True,
                            text=True, timeout=WAIT)
     assert again.returncode == 2 and 'exists already' in again.stderr
+
+
+def test_message_definitions_from_the_installed_msg_files():
+    from trunk_tools.bagio import MessageDefinitions
+    reference = MessageDefinitions().definition('sensor_msgs/msg/JointState')
+    defs = MessageDefinitions()
+    # Types the type store does not know are read from share/<package>/msg/*.msg.
+    for name in ('sensor_msgs/msg/JointState', 'std_msgs/msg/Header',
+                 'builtin_interfaces/msg/Time'):
+        del defs.typestore.fielddefs[name]
+    assert defs.definition('sensor_msgs/msg/JointState') == reference
+    assert reference[1].startswith('RIHS01_')
+
+
+def test_qos_survives_the_metadata_round_trip():
+    from rclpy.qos import qos_profile_sensor_data
+    from trunk_tools.bagio import qos_from_bag, qos_to_bag
+    for profile in (qos_profile_sensor_data,
+                    QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                               durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                               deadline=Duration(seconds=2, nanoseconds=5))):
+        back = qos_from_bag(qos_to_bag(profile))
+        assert (back.reliability, back.durability, back.history, back.depth) == (
+            profile.reliability, profile.durability, profile.history, profile.depth)
+        assert back.deadline == profile.deadline
