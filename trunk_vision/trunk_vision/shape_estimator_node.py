@@ -32,6 +32,7 @@ reference_file (str): YAML of reference corners to load at start-up ('' : predic
 them from the model at q_ref).
 debug_period (s, >= 0): minimum time between debug images (0: none).
 diagnostics_period (s, > 0).
+
 """
 
 import time
