@@ -97,3 +97,31 @@ def test_obstacles_hide_what_is_behind_them(cfg):
     # the sphere is drawn where it projects
     u, v = np.rint(cam.project(sphere[0][None])[0]).astype(int)
     assert blocked.image[v, u] != clear.image[v, u]
+
+
+def test_distorted_image_agrees_with_project(cfg):
+    distortion = np.array([-0.6, 0.25, 0.004, -0.006, 0.0])
+    scale = 4  # finer than 256 px, so that the detector's own error is small
+    cam = TrunkCamera.from_config(cfg, distortion=distortion, scale=scale)
+    ideal = TrunkCamera.from_config(cfg, distortion=np.zeros(5), scale=scale)
+    model = cfg.model()
+    rng = np.random.default_rng(8)
+    detector = _detector()
+    errors, shifts = [], []
+    for _ in range(25):
+        q = model.sample_q(rng, bend=cfg.workspace_bend)
+        frame = cam.render_frame(q)
+        plain = ideal.render_frame(q)
+        found = _detect(detector, frame.image)
+        for s, seen in frame.seen().items():
+            if seen and s in found:
+                errors.append(np.linalg.norm(found[s] - frame.corners[s], axis=1) / scale)
+                shifts.append(np.linalg.norm(plain.corners[s] - frame.corners[s], axis=1)
+                              / scale)
+    errors, shifts = np.concatenate(errors), np.concatenate(shifts)
+    print(f'distorted, 1024 px: {errors.size} corners, median error {np.median(errors):.3f} '
+          f'px, max {errors.max():.3f}; distortion moves them by {np.median(shifts):.2f} px '
+          '(median; 256-px units)')
+    assert errors.size >= 60
+    assert np.median(shifts) > 1.0           # the distortion matters ...
+    assert np.median(errors) <= 0.1          # ... and the image follows project()

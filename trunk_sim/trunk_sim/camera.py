@@ -207,6 +207,9 @@ class TrunkCamera:
         Tube segments per section.
     quiet_zone : float
         White border around each marker on its plate, in marker cells.
+    occlusion_margin : float
+        Share of the quiet border that must be uncovered, besides the marker square,
+        for a plate to count as unhidden (0: the marker square only).
     background : int
         Background grey level.
     min_facing_cos : float
@@ -222,6 +225,7 @@ class TrunkCamera:
                  distortion=None, body_radius: float = 0.03, noise_sigma: float = 0.0,
                  blur: float = 0.0, brightness: float = 1.0, seed: Optional[int] = None,
                  points_per_section: int = 6, quiet_zone: float = 1.0,
+                 occlusion_margin: float = 0.5,
                  background: int = 60, min_facing_cos: float = 0.3,
                  border_margin: float = 3.0) -> None:
         self.model = model
@@ -264,7 +268,8 @@ class TrunkCamera:
         c = self.marker_offset
         h = 0.5 * self.marker_size
         self._plate_local = self._square(c, h + grow)
-        self._check_local = self._square(c, h + 0.5 * grow)
+        self.occlusion_margin = float(occlusion_margin)
+        self._check_local = self._square(c, h + self.occlusion_margin * grow)
         self._centre_local = np.array([c[0], c[1], 0.0])
         self._plate_points = np.vstack([self.corners_local, self._plate_local,
                                         self._check_local, self._centre_local])
