@@ -94,8 +94,15 @@ def _dg(theta):
     return np.where(np.abs(theta) < _SERIES, series, direct)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return the cross product over the last axis (broadcast; faster than np.cross)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def plate_points_jacobian(model: TrunkModel, q: np.ndarray, local: np.ndarray,
-                          n_active: Optional[int] = None):
+                          n_active: Optional[int] = None, with_jacobian: bool = True):
     """
     Return points fixed in each section's end frame, in base, with dX/dq.
 
@@ -109,6 +116,8 @@ def plate_points_jacobian(model: TrunkModel, q: np.ndarray, local: np.ndarray,
         Points in an end frame (the same for every section: the plate corners).
     n_active : int, optional
         Only sections 1..n_active (default all).
+    with_jacobian : bool
+        False: J is None.
 
     Returns
     -------
@@ -125,6 +134,8 @@ def plate_points_jacobian(model: TrunkModel, q: np.ndarray, local: np.ndarray,
     R = T[:, :3, :3]
     o = T[:, :3, 3]
     X = np.einsum('sij,pj->spi', R[1:na + 1], local) + o[1:na + 1, None, :]
+    if not with_jacobian:
+        return T, X, None
     lengths = model.section_lengths
     phi = q[0::2]
     theta = q[1::2] * lengths
@@ -135,11 +146,14 @@ def plate_points_jacobian(model: TrunkModel, q: np.ndarray, local: np.ndarray,
     w_kappa = -lengths[:, None] * R[1:, :, 1]               # rotation rate per kappa_k
     z_prev = R[:-1, :, 2]
     J = np.zeros((na, local.shape[0], 3, 2 * n))
-    for k in range(na):
-        d_start = X[k:] - o[k]            # plates k+1.. relative to section k+1's start
-        J[k:, :, :, 2 * k] = np.cross(z_prev[k], d_start)
-        d_end = X[k:] - o[k + 1]
-        J[k:, :, :, 2 * k + 1] = v_kappa[k] + np.cross(w_kappa[k], d_end)
+    # plate s (rows) moves with the joints of every section k <= s (columns)
+    d_start = X[:, None] - o[None, :na, None, :]                   # (s, k, P, 3)
+    d_end = X[:, None] - o[None, 1:na + 1, None, :]
+    j_phi = _cross(z_prev[None, :na, None, :], d_start)
+    j_kappa = v_kappa[None, :na, None, :] + _cross(w_kappa[None, :na, None, :], d_end)
+    lower = (np.arange(na)[:, None] >= np.arange(na)[None, :])[:, :, None, None]
+    J[..., 0:2 * na:2] = np.moveaxis(np.where(lower, j_phi, 0.0), 1, -1)
+    J[..., 1:2 * na:2] = np.moveaxis(np.where(lower, j_kappa, 0.0), 1, -1)
     return T, X, J
 
 
@@ -202,6 +216,8 @@ class ShapeEstimator:
         self.reference_corners = {int(s): np.asarray(c, dtype=float).reshape(4, 2)
                                   for s, c in reference_corners.items()}
         self.q_prev: Optional[np.ndarray] = None
+        self._local_origin = np.vstack([self.local, np.zeros((1, 3))])
+        self._origin_jacobian = None
         self._scale = np.ones(2 * n)
         self._scale[1::2] = model.section_lengths
 
@@ -262,8 +278,8 @@ class ShapeEstimator:
             q = self.q_prev.copy() if self.q_prev is not None else self.q_ref.copy()
             return ShapeEstimate(q, np.zeros(n, bool), np.inf, method,
                                  EstimateStatus.NO_PLATES, (), 0, np.full(n, np.inf))
-        q_h, valid_h, known_R = self._homography(obs)
         if method == Method.HOMOGRAPHY:
+            q_h, valid_h, _ = self._homography(obs)
             rms = self._rms(q_h, obs)
             status = EstimateStatus.OK if valid_h.all() else (
                 EstimateStatus.PARTIAL if valid_h.any() else EstimateStatus.FAILED)
@@ -273,13 +289,13 @@ class ShapeEstimator:
                                  np.full(n, np.inf))
         starts = []
         if q_init is not None:
-            starts.append(lambda: self.model.check_q(q_init))
+            starts.append((lambda: self.model.check_q(q_init), True))
         elif self.q_prev is not None:
-            starts.append(lambda: self.q_prev)
-        starts.append(lambda: self._grid_init(obs, q_h))
+            starts.append((lambda: self.q_prev, True))
+        starts.append((lambda: self._grid_init(obs, self._homography(obs)[0]), False))
         best = None
-        for start in starts:
-            result = self._refine(obs, start())
+        for start, fast in starts:
+            result = self._refine(obs, start(), fast)
             if best is None or result.reprojection_rms < best.reprojection_rms:
                 best = result
             if result.reprojection_rms <= self.max_rms_px:
@@ -414,8 +430,9 @@ class ShapeEstimator:
     def _residuals_jacobian(self, q: np.ndarray, plates: np.ndarray, meas: np.ndarray,
                             n_active: int, with_jacobian: bool = True):
         """Return corner residuals (2 P,) and their Jacobian (2 P, 2 n_active)."""
-        _, X, J = plate_points_jacobian(self.model, q, self.local, n_active)
-        X = X[plates - 1]                                   # (V, 4, 3)
+        _, X, J = plate_points_jacobian(self.model, q, self._local_origin, n_active,
+                                        with_jacobian)
+        X = X[plates - 1, :4]                               # (V, 4, 3)
         m = X @ self.R0.T + self.x0
         p = m @ self.K.T
         w = p[..., 2:3]
@@ -423,13 +440,15 @@ class ShapeEstimator:
         r = (uv - meas).reshape(-1)
         if not with_jacobian:
             return r, None
-        Jq = J[plates - 1][..., :2 * n_active]              # (V, 4, 3, n)
+        self._origin_jacobian = J[:, 4, :, :2 * n_active]   # (n_active, 3, n)
+        Jq = J[plates - 1, :4][..., :2 * n_active]          # (V, 4, 3, n)
         KR = self.K @ self.R0
         dp = np.einsum('ij,vpjn->vpin', KR, Jq)             # (V, 4, 3, n)
         duv = (dp[:, :, :2, :] - uv[..., None] * dp[:, :, 2:3, :]) / w[..., None]
         return r, duv.reshape(-1, 2 * n_active)
 
-    def _refine(self, obs: Dict[int, np.ndarray], q0: np.ndarray) -> ShapeEstimate:
+    def _refine(self, obs: Dict[int, np.ndarray], q0: np.ndarray,
+                fast: bool = False) -> ShapeEstimate:
         n = self.model.n_sections
         plates = np.array(sorted(obs), dtype=int)
         meas = np.stack([obs[s] for s in plates])
@@ -458,11 +477,16 @@ class ShapeEstimator:
         hi = np.full(na, np.inf)
         lo[1::2], hi[1::2] = -kmax, kmax
         x_start = np.clip(x_prior, lo + 1e-9, hi - 1e-9)
-        sol = least_squares(fun, x_start, jac=jac, method='trf', loss=self.loss,
-                            f_scale=self.f_scale, max_nfev=self.max_nfev, x_scale='jac',
-                            bounds=(lo, hi))
+        if fast:
+            x, nfev = self._levenberg_marquardt(x_start, plates, meas, n_active, lo, hi,
+                                                prior_w * scale, x_prior)
+        else:
+            sol = least_squares(fun, x_start, jac=jac, method='trf', loss=self.loss,
+                                f_scale=self.f_scale, max_nfev=self.max_nfev,
+                                x_scale='jac', bounds=(lo, hi))
+            x, nfev = sol.x, sol.nfev
         q = q0.copy()
-        q[:na] = sol.x
+        q[:na] = x
         q[0:na:2] = np.arctan2(np.sin(q[0:na:2]), np.cos(q[0:na:2]))
         r, Jr = self._residuals_jacobian(q, plates, meas, n_active, True)
         rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2.0))
@@ -475,9 +499,9 @@ class ShapeEstimator:
         except np.linalg.LinAlgError:
             cov = None
         if cov is not None:
-            T, _, Jo = plate_points_jacobian(self.model, q, np.zeros((1, 3)), n_active)
+            Jo = self._origin_jacobian
             for s in range(n_active):
-                Js = Jo[s, 0, :, :na]
+                Js = Jo[s]
                 pos_std[s] = float(np.sqrt(max(np.trace(Js @ cov @ Js.T), 0.0)))
             valid[:n_active] = pos_std[:n_active] <= self.max_position_std
             # a section with its own plate and the one before it seen is always valid
@@ -488,4 +512,63 @@ class ShapeEstimator:
         status = EstimateStatus.OK if valid.all() else (
             EstimateStatus.PARTIAL if valid.any() else EstimateStatus.FAILED)
         return ShapeEstimate(q, valid, rms, Method.REFINED, status, tuple(int(s) for s in plates),
-                             int(sol.nfev), pos_std)
+                             int(nfev), pos_std)
+
+    def _levenberg_marquardt(self, x0, plates, meas, n_active, lo, hi, prior_scale, x_prior,
+                             max_iterations: int = 12):
+        """
+        Minimise the Huber-weighted corner error by Levenberg-Marquardt (warm starts).
+
+        The same problem as the scipy path (corners through model and camera, analytic
+        Jacobian, weak prior, curvature bounds, Huber loss of scale ``f_scale`` px per
+        corner by iteratively reweighted normal equations), written out in numpy
+        because a warm start needs a few iterations and scipy's overhead per call is
+        larger than the whole solve. Returns ``(x, evaluations)``.
+        """
+        na = 2 * n_active
+        q = np.array(self.q_ref if self.q_prev is None else self.q_prev, dtype=float)
+        q[:na] = x0
+        P2 = prior_scale * prior_scale
+
+        def cost_of(r, x):
+            e = np.sqrt((r.reshape(-1, 2) ** 2).sum(axis=1))
+            fs = self.f_scale
+            rho = np.where(e <= fs, e * e, 2.0 * fs * e - fs * fs)
+            return float(rho.sum() + (P2 * (x - x_prior) ** 2).sum())
+
+        x = x0.copy()
+        r, J = self._residuals_jacobian(q, plates, meas, n_active, True)
+        cost = cost_of(r, x)
+        lam = 1e-4
+        evals = 1
+        for _ in range(max_iterations):
+            e = np.sqrt((r.reshape(-1, 2) ** 2).sum(axis=1))
+            w = np.repeat(np.where(e <= self.f_scale, 1.0, self.f_scale / np.maximum(e, 1e-12)),
+                          2)
+            Jw = J * w[:, None]
+            A = Jw.T @ J + np.diag(P2)
+            g = Jw.T @ r + P2 * (x - x_prior)
+            improved = False
+            for _ in range(6):
+                step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+                x_new = np.clip(x + step, lo, hi)
+                q[:na] = x_new
+                r_new, J_new = self._residuals_jacobian(q, plates, meas, n_active, True)
+                evals += 1
+                c_new = cost_of(r_new, x_new)
+                if c_new <= cost:
+                    improved = True
+                    break
+                lam *= 10.0
+            if not improved:
+                q[:na] = x
+                break
+            x = x_new
+            lam = max(lam * 0.1, 1e-9)
+            small = np.max(np.abs(step * prior_scale)) < 1e-9 or \
+                cost - c_new < 1e-6 * max(cost, 1e-30)
+            cost = c_new
+            r, J = r_new, J_new
+            if small:
+                break
+        return x, evals
