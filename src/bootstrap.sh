@@ -84,6 +84,12 @@ _trunk_bootstrap() {
     # shellcheck disable=SC1091
     _trunk_source "$root/install/setup.bash"
     export TRUNK_WS="$root"
+    # Fast DDS's default 0.5 MiB shared-memory segment holds ~7 frames of 64 KiB: a
+    # reader that stalls ~7 ms at 955 Hz loses images. The workspace profile raises it
+    # to 16 MiB (src/trunk_tools/fastdds_profile.xml); a profile already chosen wins.
+    if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ] && [ -z "${FASTDDS_DEFAULT_PROFILES_FILE:-}" ]; then
+        export FASTRTPS_DEFAULT_PROFILES_FILE="$root/src/trunk_tools/fastdds_profile.xml"
+    fi
     return 0
 }
 

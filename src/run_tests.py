@@ -1,7 +1,9 @@
 """
-Run the workspace's tests: each package's test/ folder in its own pytest process (as
-`colcon test` does, from the package's folder, so the linters see that package), then
-the workspace-level test/. Prints one closing line 'N passed, N failed, N skipped' and
+Run the workspace's tests, package by package, then the workspace tests.
+
+Each package's test/ folder runs in its own pytest process (as `colcon test` does,
+from the package's folder, so the linters see that package), then the workspace-level
+test/. Prints one closing line 'N passed, N failed, N skipped' and
 exits non-zero when anything failed or when no test ran at all.
 
 Run through src/run_tests, which sets the environment up first.
@@ -38,7 +40,7 @@ def _counts(junit_path):
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
     parser.add_argument('suites', nargs='*', help='packages to test (default: all), '
                         'or "test" for the workspace tests')
     parser.add_argument('pytest_args', nargs=argparse.REMAINDER,

@@ -1,0 +1,189 @@
+"""
+The closed loop seen from outside: goal and obstacles in, progress and latency out.
+
+``LoopMonitor`` is a node the main job and the end-to-end benchmark run beside the
+simulator, the estimator and the controller. It publishes the goal (PoseStamped) and
+the obstacles (MarkerArray, transient local), and watches the loop without taking
+part in it: images (raw subscription; only the header stamp is read), estimates,
+commands and the simulator's ground truth (for evaluation only; nothing it computes
+is fed back). Per image stamp it keeps the wall time at which the image, the estimate
+and the command answering it arrived here, which gives the end-to-end latency and the
+drops at each stage.
+"""
+
+import math
+import struct
+import threading
+import time
+from typing import Dict, List, Optional, Sequence, Tuple
+
+from geometry_msgs.msg import PoseStamped
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import Image, JointState
+from trunk_kinematics import RobotConfig, rot_x, rot_y
+from trunk_kinematics.ros_interface import (BASE_FRAME, joint_state_vector, LATCHED_QOS,
+                                            RELIABLE_QOS, SENSOR_QOS, sphere_markers)
+from visualization_msgs.msg import MarkerArray
+
+
+def stamp_of_raw_header(raw: bytes) -> Tuple[int, int]:
+    """Return (sec, nanosec) of a serialized message that starts with a std_msgs/Header."""
+    # CDR: 4-byte encapsulation header, then int32 sec, uint32 nanosec.
+    little = raw[1] == 1
+    return struct.unpack('<iI' if little else '>iI', raw[4:12])
+
+
+def goal_pose_msg(p_d: Sequence[float], stamp) -> PoseStamped:
+    """Return a PoseStamped whose position and z axis are those of p_d."""
+    from trunk_kinematics import quaternion_from_matrix
+
+    R = rot_y(p_d[4]) @ rot_x(p_d[3])  # a = Ry(theta_y) Rx(theta_x) e_z
+    x, y, z, w = quaternion_from_matrix(R)
+    msg = PoseStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = BASE_FRAME
+    msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in p_d[:3])
+    msg.pose.orientation.x, msg.pose.orientation.y = float(x), float(y)
+    msg.pose.orientation.z, msg.pose.orientation.w = float(z), float(w)
+    return msg
+
+
+class LoopMonitor(Node):
+    """Publish goal and obstacles; record arrivals of images, estimates and commands."""
+
+    def __init__(self, config: RobotConfig, p_d: Sequence[float],
+                 obstacles: Sequence[Tuple[Sequence[float], float]] = (),
+                 watch_images: bool = True, **kwargs) -> None:
+        """Create the publishers (latched) and the watching subscriptions."""
+        super().__init__('trunk_monitor', **kwargs)
+        self.config = config
+        self.model = config.model()
+        self.names = self.model.joint_names()
+        self.p_d = np.asarray(p_d, dtype=float)
+        self.obstacles = [(np.asarray(c, float), float(r)) for c, r in obstacles]
+        self.lock = threading.Lock()
+        self.image_wall: Dict[Tuple[int, int], float] = {}
+        self.estimate_wall: Dict[Tuple[int, int], float] = {}
+        self.command_wall: Dict[Tuple[int, int], float] = {}
+        self.truth: List[Tuple[float, np.ndarray]] = []
+        self.last_estimate: Optional[np.ndarray] = None
+        self.last_command: Optional[np.ndarray] = None
+        self.goal_pub = self.create_publisher(PoseStamped, 'trunk/goal_pose', LATCHED_QOS)
+        self.obstacle_pub = self.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
+        if watch_images:
+            self.create_subscription(Image, 'camera/image_raw', self._on_image, SENSOR_QOS,
+                                     raw=True)
+        self.create_subscription(JointState, 'trunk/joint_states', self._on_estimate,
+                                 RELIABLE_QOS)
+        self.create_subscription(JointState, 'trunk/velocity_command', self._on_command,
+                                 RELIABLE_QOS)
+        self.create_subscription(JointState, 'trunk/joint_states_true', self._on_truth,
+                                 RELIABLE_QOS)
+        self.publish_setpoint()
+
+    def publish_setpoint(self) -> None:
+        """(Re)publish the goal and the obstacles."""
+        stamp = self.get_clock().now().to_msg()
+        self.goal_pub.publish(goal_pose_msg(self.p_d, stamp))
+        self.obstacle_pub.publish(sphere_markers(self.obstacles, stamp, replace=True))
+
+    # -- callbacks: cheap, they only note what arrived when
+    def _on_image(self, raw: bytes) -> None:
+        now = time.monotonic()
+        key = stamp_of_raw_header(raw)
+        with self.lock:
+            self.image_wall.setdefault(key, now)
+
+    def _on_estimate(self, msg: JointState) -> None:
+        now = time.monotonic()
+        key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        q, problem = joint_state_vector(msg, self.names)
+        with self.lock:
+            self.estimate_wall.setdefault(key, now)
+            if problem is None:
+                self.last_estimate = q
+
+    def _on_command(self, msg: JointState) -> None:
+        now = time.monotonic()
+        key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        v, problem = joint_state_vector(msg, self.names, 'velocity')
+        with self.lock:
+            self.command_wall.setdefault(key, now)
+            if problem is None:
+                self.last_command = v
+
+    def _on_truth(self, msg: JointState) -> None:
+        q, problem = joint_state_vector(msg, self.names)
+        if problem is None:
+            t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+            with self.lock:
+                self.truth.append((t, q))
+
+    # -- what the main job asks
+    def true_error(self) -> Optional[Tuple[float, float, float]]:
+        """Return (sim time, tip position error (m), direction error (rad)), or None."""
+        with self.lock:
+            if not self.truth:
+                return None
+            t, q = self.truth[-1]
+        p = self.model.task_pose(q)
+        e = p - self.p_d
+        e[3:] = np.angle(np.exp(1j * e[3:]))
+        return t, float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+
+    def converged_since(self, position_tol: float, angle_tol: float) -> Optional[float]:
+        """Return how long (sim s) the true tip has stayed within tolerance, or None."""
+        with self.lock:
+            truth = list(self.truth[-4000:])
+        if not truth:
+            return None
+        t_last = truth[-1][0]
+        start = None
+        for t, q in reversed(truth):
+            p = self.model.task_pose(q)
+            e = p - self.p_d
+            e[3:] = np.angle(np.exp(1j * e[3:]))
+            if np.linalg.norm(e[:3]) < position_tol and np.linalg.norm(e[3:]) < angle_tol:
+                start = t
+            else:
+                break
+        return None if start is None else t_last - start
+
+    def counts(self) -> Dict[str, int]:
+        """Return how many images, estimates, commands and true states arrived."""
+        with self.lock:
+            return {'images': len(self.image_wall), 'estimates': len(self.estimate_wall),
+                    'commands': len(self.command_wall), 'truth': len(self.truth)}
+
+    def latency_stats(self, skip_first: int = 0) -> Dict[str, float]:
+        """
+        Return end-to-end figures per image stamp, in ms and counts.
+
+        latency = arrival here of the command answering an image - arrival here of
+        that image (both on this process's monotonic clock); stages count the
+        images that got an estimate and a command.
+        """
+        with self.lock:
+            images = dict(self.image_wall)
+            estimates = dict(self.estimate_wall)
+            commands = dict(self.command_wall)
+        keys = sorted(images)[skip_first:]
+        lat = np.array([commands[k] - images[k] for k in keys if k in commands]) * 1e3
+        est_lat = np.array([estimates[k] - images[k] for k in keys if k in estimates]) * 1e3
+        out = {
+            'images': len(keys),
+            'estimated': int(sum(k in estimates for k in keys)),
+            'commanded': int(sum(k in commands for k in keys)),
+        }
+        if lat.size:
+            out.update({'latency_ms_median': float(np.median(lat)),
+                        'latency_ms_p99': float(np.percentile(lat, 99)),
+                        'latency_ms_max': float(lat.max())})
+        if est_lat.size:
+            out.update({'image_to_estimate_ms_median': float(np.median(est_lat)),
+                        'image_to_estimate_ms_p99': float(np.percentile(est_lat, 99))})
+        if len(keys) >= 2:
+            span = images[keys[-1]] - images[keys[0]]
+            out['image_rate_hz'] = (len(keys) - 1) / span if span > 0 else math.nan
+        return out
