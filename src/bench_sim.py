@@ -40,7 +40,9 @@ def _stats(times_s):
 
 
 def bench_render(frames: int) -> None:
-    """Print render times at 256 x 256 and 640 x 480, noise on."""
+    """Print render times at 256 x 256 and 640 x 480, noise on (OpenCV on one thread)."""
+    import cv2
+    cv2.setNumThreads(1)  # as the simulator node does
     cfg = RobotConfig.from_yaml()
     model = cfg.model()
     rng = np.random.default_rng(0)

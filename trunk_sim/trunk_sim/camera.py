@@ -22,7 +22,6 @@ same seed gives the same images, bit for bit.
 
 from dataclasses import dataclass
 import enum
-import heapq
 from typing import Dict, Optional, Sequence, Tuple
 
 import cv2
@@ -118,7 +117,10 @@ def _paint_order(depths, extents, pads, planes) -> list:
     Depth (descending) decides, except where a plate's plane separates two things:
     whatever lies wholly on the camera's side of a drawn plate is painted after it,
     whatever lies wholly behind it before it (exact for the tube sections that end
-    or start at the plate). A cycle of such constraints falls back to depth.
+    or start at the plate). The other items go in depth order; each plate, nearest
+    last, is inserted at its depth's place moved just enough to meet its plane's
+    constraints (and those of the plates already placed); where they contradict
+    each other, depth decides.
 
     Parameters
     ----------
@@ -133,45 +135,42 @@ def _paint_order(depths, extents, pads, planes) -> list:
 
     """
     n = len(depths)
-    after = [[] for _ in range(n)]   # after[i]: items to paint after i
-    indeg = [0] * n
-    if planes:
-        idx = np.array([p[0] for p in planes])
-        normals = np.array([p[1] for p in planes])
-        offsets = np.einsum('pc,pc->p', normals, np.array([p[2] for p in planes]))
-        d = np.einsum('pc,ikc->pik', normals, extents) - offsets[:, None, None]
-        lo = d.min(axis=2) - pads
-        hi = d.max(axis=2) + pads
-        front = lo >= -1e-9
-        behind = (hi <= 1e-9) & ~front
-        rows = np.arange(len(planes))
-        front[rows, idx] = False
-        behind[rows, idx] = False
-        for a, j in zip(*np.nonzero(front)):
-            after[idx[a]].append(int(j))
-            indeg[j] += 1
-        for a, j in zip(*np.nonzero(behind)):
-            after[j].append(int(idx[a]))
-            indeg[idx[a]] += 1
-    heap = [(-depths[i], i) for i in range(n) if indeg[i] == 0]
-    heapq.heapify(heap)
-    order = []
-    done = [False] * n
-    while len(order) < n:
-        if not heap:  # a cycle: take the farthest remaining item
-            i = max((k for k in range(n) if not done[k]), key=lambda k: depths[k])
-            indeg[i] = 0
-            heap.append((-depths[i], i))
-        _, i = heapq.heappop(heap)
-        if done[i]:
-            continue
-        done[i] = True
-        order.append(i)
-        for j in after[i]:
-            indeg[j] -= 1
-            if indeg[j] == 0 and not done[j]:
-                heapq.heappush(heap, (-depths[j], j))
-    return order
+    order = sorted(range(n), key=lambda k: -depths[k])
+    if not planes:
+        return order
+    idx = [p[0] for p in planes]
+    normals = np.array([p[1] for p in planes])
+    offsets = np.einsum('pc,pc->p', normals, np.array([p[2] for p in planes]))
+    d = (extents.reshape(-1, 3) @ normals.T - offsets).reshape(n, 4, -1)   # (n, 4, P)
+    a, b, c, e = d[:, 0], d[:, 1], d[:, 2], d[:, 3]
+    pad = pads[:, None]
+    front_np = np.minimum(np.minimum(a, b), np.minimum(c, e)) - pad >= -1e-9
+    behind_np = (np.maximum(np.maximum(a, b), np.maximum(c, e)) + pad <= 1e-9) & ~front_np
+    front, behind = front_np.T.tolist(), behind_np.T.tolist()
+    plates = set(idx)
+    result = [k for k in order if k not in plates]
+    inserted = []  # (row, item) of the plates placed so far
+    for row, item in sorted(enumerate(idx), key=lambda x: -depths[x[1]]):
+        lo, hi = 0, len(result)
+        f_row, b_row = front[row], behind[row]
+        for pos, k in enumerate(result):
+            if b_row[k]:
+                lo = pos + 1          # k lies behind this plate: paint it first
+            elif f_row[k] and hi == len(result):
+                hi = pos              # k lies in front: paint it after
+        for other_row, other in inserted:
+            pos = result.index(other)
+            if front[other_row][item]:
+                lo = max(lo, pos + 1)
+            elif behind[other_row][item]:
+                hi = min(hi, pos)
+        at = next((pos for pos, k in enumerate(result) if depths[k] < depths[item]),
+                  len(result))
+        if lo <= hi:
+            at = min(max(at, lo), hi)
+        result.insert(at, item)       # (contradictory constraints: depth decides)
+        inserted.append((row, item))
+    return result
 
 
 class TrunkCamera:
@@ -224,7 +223,7 @@ class TrunkCamera:
                  marker_size: float, marker_offset=(0.0, 0.0), *,
                  distortion=None, body_radius: float = 0.03, noise_sigma: float = 0.0,
                  blur: float = 0.0, brightness: float = 1.0, seed: Optional[int] = None,
-                 points_per_section: int = 6, quiet_zone: float = 1.0,
+                 points_per_section: int = 5, quiet_zone: float = 1.0,
                  occlusion_margin: float = 0.5,
                  background: int = 60, min_facing_cos: float = 0.3,
                  border_margin: float = 3.0) -> None:

@@ -63,6 +63,7 @@ about (throttled); so are refused obstacle markers. No callback raises.
 import math
 import time
 
+import cv2
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 from rcl_interfaces.msg import IntegerRange
@@ -407,6 +408,9 @@ class TrunkSimulator(Node):
 
 def main(args=None) -> int:
     """Run the node (ros2 run trunk_sim simulator)."""
+    # OpenCV's thread pool costs more than it gains on small images: one thread
+    # renders a 256 x 256 frame faster and leaves the other cores to other nodes.
+    cv2.setNumThreads(1)
     return spin_node(TrunkSimulator, args)
 
 
