@@ -102,7 +102,12 @@ def test_hidden_middle_plate(setup):
         assert list(h.valid) == [True, False, False, True]
         est.reset()
         r = est.estimate_full(corners, method='refined')
-        assert r.valid[0] and r.valid[2] and r.valid[3]
+        # sections 2 and 3 share plate 3's pose: valid when that fixes their shapes
+        assert r.valid[0] and r.valid[3]
+        for s in (1, 2):
+            # valid implies a well-determined shape; near-ambiguous pairs are not valid
+            assert not r.valid[s] or r.section_shape_std[s] <= est.max_chord_std
+        assert r.end_valid[3]
         assert_allclose(model.frames(r.q)[-1], model.frames(q)[-1], atol=1e-6)
         tested += 1
     assert tested >= 15
@@ -115,6 +120,7 @@ def test_unobservable_sections_not_valid(setup):
     est.reset()
     r = est.estimate_full({1: corners[1], 2: corners[2]})
     assert list(r.valid) == [True, True, False, False]
+    assert list(r.end_valid) == [True, True, False, False]
     assert r.status == EstimateStatus.PARTIAL
     assert np.all(np.isinf(r.section_position_std[2:]))
     r = est.estimate_full({})

@@ -54,7 +54,7 @@ class ShapeEstimate:
     q: np.ndarray
     """Joint vector (2N,); entries of sections not valid hold the prior guess."""
     valid: np.ndarray
-    """Per section (N,) bool: observed and trustworthy."""
+    """Per section (N,) bool: its joints (phi_s, kappa_s) are determined."""
     reprojection_rms: float
     """RMS pixel error of the model's corners against the measured ones (px)."""
     method: Method
@@ -62,7 +62,12 @@ class ShapeEstimate:
     plates_used: Tuple[int, ...] = ()
     iterations: int = 0
     section_position_std: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    """Posterior std of each section end position (m), refined method; inf if unknown."""
+    """Posterior std of each section end position in base (m); inf if unknown."""
+    section_shape_std: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Posterior std of each section's chord in its start frame (m): its own shape."""
+    end_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    """Per section (N,): its end position in base is determined: its plate is seen or
+    every section up to it is valid, and the position std is within the limit."""
 
 
 # Derivative series of the section translation near kappa = 0.
@@ -185,7 +190,11 @@ class ShapeEstimator:
     corner_sigma : float
         Assumed corner noise (px) for the posterior uncertainty.
     max_position_std : float
-        A section whose end position std exceeds this (m) is not valid.
+        A section end whose position std in base exceeds this (m) is not end_valid.
+    max_chord_std : float
+        A section whose own chord std exceeds this (m) is not valid; nor is one that
+        does not lie between two seen anchors (base or plates) with at most one hidden
+        plate between them.
 
     """
 
@@ -193,7 +202,8 @@ class ShapeEstimator:
                  marker_size: float, marker_offset=(0.0, 0.0), q_ref=None,
                  reference_corners: Optional[Corners] = None, method='refined',
                  loss: str = 'huber', f_scale: float = 1.0, max_nfev: int = 20,
-                 corner_sigma: float = 0.5, max_position_std: float = 0.01,
+                 corner_sigma: float = 0.2, max_position_std: float = 0.01,
+                 max_chord_std: float = 0.005,
                  max_rms_px: float = 3.0) -> None:
         self.model = model
         self.K = np.asarray(K, dtype=float).reshape(3, 3)
@@ -208,6 +218,7 @@ class ShapeEstimator:
         self.max_nfev = int(max_nfev)
         self.corner_sigma = float(corner_sigma)
         self.max_position_std = float(max_position_std)
+        self.max_chord_std = float(max_chord_std)
         self.max_rms_px = float(max_rms_px)
         T_ref = model.frames(self.q_ref)
         self.R_ref = np.einsum('ij,sjk->sik', self.R0, T_ref[1:, :3, :3])
@@ -277,7 +288,8 @@ class ShapeEstimator:
         if not obs:
             q = self.q_prev.copy() if self.q_prev is not None else self.q_ref.copy()
             return ShapeEstimate(q, np.zeros(n, bool), np.inf, method,
-                                 EstimateStatus.NO_PLATES, (), 0, np.full(n, np.inf))
+                                 EstimateStatus.NO_PLATES, (), 0, np.full(n, np.inf),
+                                 np.full(n, np.inf), np.zeros(n, bool))
         if method == Method.HOMOGRAPHY:
             q_h, valid_h, _ = self._homography(obs)
             rms = self._rms(q_h, obs)
@@ -286,7 +298,8 @@ class ShapeEstimator:
             if valid_h.any():
                 self.q_prev = q_h.copy()
             return ShapeEstimate(q_h, valid_h, rms, method, status, tuple(sorted(obs)), 0,
-                                 np.full(n, np.inf))
+                                 np.full(n, np.inf), np.full(n, np.inf),
+                                 np.logical_and.accumulate(valid_h))
         starts = []
         if q_init is not None:
             starts.append((lambda: self.model.check_q(q_init), True))
@@ -300,8 +313,15 @@ class ShapeEstimator:
                 best = result
             if result.reprojection_rms <= self.max_rms_px:
                 break
+        for s in self._ambiguous_sections(obs, best):
+            best.valid[s - 1] = False
+        seen = np.array([s in obs for s in range(1, len(best.valid) + 1)])
+        best.end_valid &= np.logical_and.accumulate(best.valid) | seen
+        best.status = EstimateStatus.OK if best.valid.all() else (
+            EstimateStatus.PARTIAL if best.valid.any() else EstimateStatus.FAILED)
         if best.reprojection_rms > self.max_rms_px:
             best.valid[:] = False
+            best.end_valid[:] = False
             best.status = EstimateStatus.FAILED
         elif best.valid.any():
             self.q_prev = best.q.copy()
@@ -421,6 +441,50 @@ class ShapeEstimator:
             q = best[1]
         return q
 
+    def _chords(self, q: np.ndarray) -> np.ndarray:
+        """Return each section's chord in its start frame, (N, 3)."""
+        T = self.model.frames(q)
+        return np.einsum('sji,sj->si', T[:-1, :3, :3], T[1:, :3, 3] - T[:-1, :3, 3])
+
+    def _ambiguous_sections(self, obs: Dict[int, np.ndarray], best: ShapeEstimate,
+                            tolerance_px: float = 0.1, starts: int = 6) -> set:
+        """
+        Return the sections around hidden plates whose shape the image does not fix.
+
+        A small plate's rotation is nearly ambiguous (the two-fold planar pose
+        ambiguity), so two sections that share one plate's pose may have another
+        solution that fits the corners as well. The refinement is restarted from the
+        best grid candidates of the pair; when a solution within ``tolerance_px`` of
+        the best RMS gives a different shape (chord farther than max_chord_std),
+        both sections are reported not valid.
+        """
+        flagged = set()
+        q_sol = best.q
+        chords = self._chords(q_sol)
+        for s in range(1, max(obs)):
+            if s in obs or (s + 1) not in obs or not (s == 1 or (s - 1) in obs):
+                continue
+            if not (best.valid[s - 1] or best.valid[s]):
+                continue
+            T = self.model.frames(q_sol)
+            A1, c1 = self._candidates(s, 12, 9)
+            A2, c2 = self._candidates(s + 1, 24, 13)
+            Tc = np.einsum('ij,ajk,bkl->abil', T[s - 1], A1, A2)
+            cost = self._plate_cost(Tc, obs[s + 1]).reshape(-1)
+            for k in np.argsort(cost)[:starts]:
+                qa = q_sol.copy()
+                qa[2 * s - 2:2 * s] = c1[k // len(c2)]
+                qa[2 * s:2 * s + 2] = c2[k % len(c2)]
+                alt = self._refine(obs, qa, True)
+                if alt.reprojection_rms > best.reprojection_rms + tolerance_px:
+                    continue
+                diff = np.linalg.norm(self._chords(alt.q)[s - 1:s + 1] - chords[s - 1:s + 1],
+                                      axis=1)
+                if np.any(diff > self.max_chord_std):
+                    flagged |= {s, s + 1}
+                    break
+        return flagged
+
     # ------------------------------------------------------------ refinement
     def _rms(self, q: np.ndarray, obs: Dict[int, np.ndarray]) -> float:
         pred = self.predict_corners(q)
@@ -492,27 +556,48 @@ class ShapeEstimator:
         rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2.0))
         # posterior std of each section end position from the Gauss-Newton covariance.
         pos_std = np.full(n, np.inf)
+        chord_std = np.full(n, np.inf)
         valid = np.zeros(n, bool)
         JtJ = Jr.T @ Jr + (prior_w * np.diag(scale)) ** 2
         try:
             cov = np.linalg.inv(JtJ) * self.corner_sigma ** 2
         except np.linalg.LinAlgError:
             cov = None
+        end_valid = np.zeros(n, bool)
         if cov is not None:
             Jo = self._origin_jacobian
+            T = self.model.frames(q)
             for s in range(n_active):
                 Js = Jo[s]
                 pos_std[s] = float(np.sqrt(max(np.trace(Js @ cov @ Js.T), 0.0)))
-            valid[:n_active] = pos_std[:n_active] <= self.max_position_std
-            # a section with its own plate and the one before it seen is always valid
-            # when the fit is consistent
-            for s in plates:
-                if s == 1 or (s - 1) in obs:
-                    valid[s - 1] = True
+                # the section's own shape: its chord t_{s-1}^s in its start frame as a
+                # function of (phi_s, kappa_s) alone
+                R_prev = T[s, :3, :3]
+                chord = R_prev.T @ (T[s + 1, :3, 3] - T[s, :3, 3])
+                length = self.model.section_lengths[s]
+                theta = q[2 * s + 1] * length
+                phi = q[2 * s]
+                dx = length * length * _df(theta)
+                Jc = np.column_stack([
+                    [-chord[1], chord[0], 0.0],
+                    [np.cos(phi) * dx, np.sin(phi) * dx, length * length * _dg(theta)]])
+                C = cov[2 * s:2 * s + 2, 2 * s:2 * s + 2]
+                chord_std[s] = float(np.sqrt(max(np.trace(Jc @ C @ Jc.T), 0.0)))
+            # structurally observable: the section lies between two seen anchors (the
+            # base or plates) with at most one hidden plate between them
+            anchors = [0] + sorted(obs)
+            for s in range(1, n_active + 1):
+                a = max(k for k in anchors if k < s)
+                b = min((k for k in anchors if k >= s), default=None)
+                valid[s - 1] = b is not None and b - a <= 2 and \
+                    chord_std[s - 1] <= self.max_chord_std
+            seen = np.array([s in obs for s in range(1, n + 1)])
+            end_valid[:] = (np.logical_and.accumulate(valid) | seen) & \
+                (pos_std <= self.max_position_std)
         status = EstimateStatus.OK if valid.all() else (
             EstimateStatus.PARTIAL if valid.any() else EstimateStatus.FAILED)
         return ShapeEstimate(q, valid, rms, Method.REFINED, status, tuple(int(s) for s in plates),
-                             int(nfev), pos_std)
+                             int(nfev), pos_std, chord_std, end_valid)
 
     def _levenberg_marquardt(self, x0, plates, meas, n_active, lo, hi, prior_scale, x_prior,
                              max_iterations: int = 12):
