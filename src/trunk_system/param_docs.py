@@ -1,0 +1,130 @@
+"""
+Write the README's tables of node parameters from the nodes' own declarations.
+
+Usage (after `source src/bootstrap.sh`)::
+
+    python -m trunk_system.param_docs            # print the tables
+    python -m trunk_system.param_docs --readme   # replace the README's block
+
+Each node is constructed in-process (private context, default parameters file) and
+its declared parameters are listed with their descriptor: type, default, read-only,
+range and description. So the README cannot drift from the code.
+"""
+
+import argparse
+import importlib
+import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
+
+NODES = [
+    ('trunk_sim', 'simulator', 'trunk_sim.simulator_node', 'SimulatorNode'),
+    ('trunk_vision', 'shape_estimator', 'trunk_vision.shape_estimator_node',
+     'ShapeEstimatorNode'),
+    ('trunk_controller', 'controller', 'trunk_controller.controller_node', 'ControllerNode'),
+    ('trunk_kinematics', 'shape_publisher', 'trunk_kinematics.shape_publisher_node',
+     'ShapePublisher'),
+]
+SHARED = {'section_lengths', 'max_bend', 'workspace_bend', 'body_radius', 'q_ref',
+          'camera_rotation', 'camera_translation', 'image_width', 'image_height',
+          'camera_matrix', 'distortion', 'marker_size', 'marker_offset', 'use_sim_time'}
+
+
+def _node_class(module: str, name: str):
+    mod = importlib.import_module(module)
+    if hasattr(mod, name):
+        return getattr(mod, name)
+    from rclpy.node import Node
+    classes = [v for v in vars(mod).values()
+               if isinstance(v, type) and issubclass(v, Node) and v is not Node
+               and v.__module__ == mod.__name__]
+    if len(classes) != 1:
+        raise RuntimeError(f'cannot tell the node class of {module}')
+    return classes[0]
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f'{value:g}'
+    if isinstance(value, (list, tuple)):
+        return '[' + ', '.join(_fmt(v) for v in value) + ']'
+    if isinstance(value, str):
+        return repr(value)
+    return str(value)
+
+
+def tables() -> str:
+    """Return markdown: one table per node, then the shared description."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from trunk_kinematics import load_parameters
+    from trunk_kinematics.testing import RosHarness
+
+    overrides = [Parameter(k, value=v) for k, v in load_parameters().items()]
+    out = []
+    shared_rows = {}
+    with RosHarness() as ros:
+        for package, executable, module, cls_name in NODES:
+            cls = _node_class(module, cls_name)
+            node = cls(context=ros.context, parameter_overrides=overrides)
+            rows = []
+            for name in sorted(node._parameters):
+                if name in ('use_sim_time', 'start_type_description_service'):
+                    continue
+                desc = node.describe_parameters([name])[0]
+                value = node.get_parameter(name).value
+                extra = []
+                if desc.read_only:
+                    extra.append('read-only')
+                for r in desc.floating_point_range:
+                    extra.append(f'range [{r.from_value:g}, {r.to_value:g}]')
+                for r in desc.integer_range:
+                    extra.append(f'range [{r.from_value}, {r.to_value}]')
+                text = desc.description.replace('|', '\\|')
+                row = (f'| `{name}` | {_fmt(value)} | {text}'
+                       f'{" (" + "; ".join(extra) + ")" if extra else ""} |')
+                if name in SHARED:
+                    shared_rows[name] = row
+                else:
+                    rows.append(row)
+            node_name = node.get_name()
+            node.destroy_node()
+            out.append(f'**{package}/{executable}** (node `{node_name}`)\n')
+            out.append('| parameter | default | description |')
+            out.append('| --- | --- | --- |')
+            out += rows or ['| (none beyond the shared ones) | | |']
+            out.append('')
+    out.append('**Shared by every node** (the `/**` section of the parameters file; '
+               'read-only)\n')
+    out.append('| parameter | default | description |')
+    out.append('| --- | --- | --- |')
+    out += [shared_rows[k] for k in sorted(shared_rows)]
+    del rclpy
+    return '\n'.join(out) + '\n'
+
+
+def main(argv=None) -> int:
+    """Print the tables or write them into the README."""
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
+    p.add_argument('--readme', action='store_true', help='replace the README block')
+    args = p.parse_args(argv)
+    text = tables()
+    if not args.readme:
+        print(text)
+        return 0
+    sys.path.insert(0, os.path.dirname(HERE))
+    from refresh_figures import README, replace_block
+    with open(README, 'r', encoding='utf-8') as f:
+        readme = f.read()
+    readme = replace_block(readme, 'parameters',
+                           '(written by `python -m trunk_system.param_docs --readme` from '
+                           'the nodes\' declarations)\n\n' + text)
+    with open(README, 'w', encoding='utf-8') as f:
+        f.write(readme)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
