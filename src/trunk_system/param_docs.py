@@ -120,7 +120,7 @@ def main(argv=None) -> int:
         readme = f.read()
     readme = replace_block(readme, 'parameters',
                            '(written by `python -m trunk_system.param_docs --readme` from '
-                           'the nodes\' declarations)\n\n' + text)
+                           "the nodes' declarations)\n\n" + text)
     with open(README, 'w', encoding='utf-8') as f:
         f.write(readme)
     return 0
