@@ -27,17 +27,26 @@ def _stats(name, ms):
 
 
 def main() -> None:
+    """Render, then time detection and estimation per frame."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     parser.add_argument('--frames', type=int, default=500)
     args = parser.parse_args()
     cfg = RobotConfig.from_yaml()
     model = cfg.model()
     cam = TrunkCamera.from_config(cfg, noise_sigma=1.0, seed=3)
-    # a slow smooth trajectory through near-straight shapes, where plates are seen
+    # a slow smooth motion about a near-straight shape whose four plates are all seen
+    # (the default camera sees few plates of strongly bent shapes), and a second run
+    # through bent shapes where plates hide each other
+    rng = np.random.default_rng(4)
+    probe = MarkerDetector(model.n_sections, tracking=False)
+    for _ in range(500):
+        q_c = model.sample_q(rng, 0.25)
+        if len(probe.detect(cam.render(q_c)).corners) == model.n_sections:
+            break
     t = np.linspace(0.0, 2.0 * np.pi, args.frames)
-    q_a = np.array([0.4, 1.0, -0.6, 1.2, 0.8, -1.0, 0.2, 1.5])
-    q_b = np.array([1.4, -0.5, 0.3, 0.8, -0.4, 1.2, 1.0, -0.8])
-    images = [cam.render(np.sin(ti) * q_a + (1 - np.cos(ti)) * 0.5 * q_b) for ti in t]
+    d_a = np.array([0.05, 0.2, -0.05, 0.2, 0.05, -0.2, 0.05, 0.3])
+    d_b = np.array([0.02, -0.1, 0.03, 0.2, -0.02, 0.2, 0.05, -0.2])
+    images = [cam.render(q_c + np.sin(ti) * d_a + (1 - np.cos(ti)) * d_b) for ti in t]
     print(f'{args.frames} frames 256x256, noise 1 grey level')
     for method in ('refined', 'homography'):
         est = ShapeEstimator(model, cfg.K, cfg.R0, cfg.x0, cfg.marker_size,

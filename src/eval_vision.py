@@ -7,7 +7,8 @@ by the default 256 x 256 camera at pixel noise sigma 0, 0.5, 1 and 2 grey levels
 for the true corners with 0.5 px Gaussian corner noise, both methods
 (homography, refined): errors of q (phi in rad, kappa in 1/m, over valid sections),
 tip position (mm and % of the robot's length) and tip direction (deg), over the
-frames whose tip section is estimated valid; plus the share of such frames. Also the
+frames whose tip position is estimated valid (end_valid); plus the share of such
+frames and the valid sections per frame. Also the
 per-corner error of the detector (ours, ArUco's raw, cv2.cornerSubPix) against the
 true corners of the plates the simulator reports seen. Prints markdown tables.
 
@@ -30,6 +31,7 @@ def _angle_deg(a, b):
 
 
 def main() -> None:
+    """Render, detect, estimate and tabulate the errors."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     parser.add_argument('--n', type=int, default=200)
     parser.add_argument('--seed', type=int, default=1)
@@ -51,7 +53,8 @@ def main() -> None:
     for kind, sigma in conditions:
         cam = TrunkCamera.from_config(cfg, noise_sigma=sigma if kind == 'image' else 0.0,
                                       seed=args.seed)
-        stats = {m: {'phi': [], 'kappa': [], 'tip': [], 'dir': [], 'valid': 0, 'all': 0}
+        stats = {m: {'phi': [], 'kappa': [], 'tip': [], 'dir': [], 'valid': 0, 'all': 0,
+                     'sections': 0}
                  for m in ('homography', 'refined')}
         plates_used = []
         for i, q in enumerate(qs):
@@ -89,7 +92,8 @@ def main() -> None:
                     bent = np.abs(q[1::2] * model.section_lengths)[ok] > 0.05
                     st['phi'] += list(dphi[bent])
                     st['kappa'] += list(np.abs(r.q[1::2] - q[1::2])[ok])
-                if not r.valid[-1]:
+                st['sections'] += int(r.valid.sum())
+                if not r.end_valid[-1]:
                     continue
                 st['valid'] += 1
                 T = model.frames(r.q)
@@ -103,17 +107,18 @@ def main() -> None:
 
     print(f'\n## trunk_vision accuracy: {args.n} random q, |kappa l| <= '
           f'{cfg.workspace_bend} rad, 256x256 default camera, length {length:.2f} m\n')
-    print('| input | noise | method | frames with tip valid | plates/frame '
+    print('| input | noise | method | frames with tip valid | plates/frame | valid sections/frame '
           '| phi err med (rad) | kappa err med (1/m) | tip err med (mm) | tip err p90 (mm) '
           '| tip err med (% L) | tip dir med (deg) |')
-    print('|---|---|---|---|---|---|---|---|---|---|---|')
+    print('|---|---|---|---|---|---|---|---|---|---|---|---|')
     for kind, sigma, method, st, plates in rows:
         unit = 'grey' if kind == 'image' else 'px'
         tip = np.array(st['tip']) * 1e3
         med = (lambda a: float(np.median(a)) if len(a) else float('nan'))
         p90 = float(np.percentile(tip, 90)) if tip.size else float('nan')
         print(f"| {kind} | {sigma} {unit} | {method} | {st['valid']}/{st['all']} "
-              f"| {plates:.2f} | {med(st['phi']):.4f} | {med(st['kappa']):.4f} "
+              f"| {plates:.2f} | {st['sections'] / st['all']:.2f} "
+              f"| {med(st['phi']):.4f} | {med(st['kappa']):.4f} "
               f'| {med(tip):.2f} | {p90:.2f} | {med(tip) / (length * 1e3) * 100:.3f} '
               f"| {med(st['dir']):.2f} |")
     print('\n## per-corner error against the true corners (image noise 1 grey level, '

@@ -229,6 +229,7 @@ class ShapeEstimator:
         self.q_prev: Optional[np.ndarray] = None
         self._local_origin = np.vstack([self.local, np.zeros((1, 3))])
         self._origin_jacobian = None
+        self._ambiguity_cache = None
         self._scale = np.ones(2 * n)
         self._scale[1::2] = model.section_lengths
 
@@ -261,8 +262,9 @@ class ShapeEstimator:
         return np.einsum('si,si->s', axis, m) < 0.0
 
     def reset(self) -> None:
-        """Forget the previous estimate (the next refinement starts from homography)."""
+        """Forget the previous estimate (the next refinement starts from a grid search)."""
         self.q_prev = None
+        self._ambiguity_cache = None
 
     # ------------------------------------------------------------ public API
     def estimate(self, corners: Corners) -> Tuple[np.ndarray, np.ndarray]:
@@ -307,13 +309,23 @@ class ShapeEstimator:
             starts.append((lambda: self.q_prev, True))
         starts.append((lambda: self._grid_init(obs, self._homography(obs)[0]), False))
         best = None
+        warm = False
         for start, fast in starts:
             result = self._refine(obs, start(), fast)
             if best is None or result.reprojection_rms < best.reprojection_rms:
                 best = result
+                warm = fast
             if result.reprojection_rms <= self.max_rms_px:
                 break
-        for s in self._ambiguous_sections(obs, best):
+        # while tracking (warm start, same plates seen) the ambiguity verdict of the
+        # previous frame stands; otherwise it is checked by restarts
+        key = tuple(sorted(obs))
+        if warm and self._ambiguity_cache is not None and self._ambiguity_cache[0] == key:
+            flagged = self._ambiguity_cache[1]
+        else:
+            flagged = self._ambiguous_sections(obs, best)
+        self._ambiguity_cache = (key, flagged)
+        for s in flagged:
             best.valid[s - 1] = False
         seen = np.array([s in obs for s in range(1, len(best.valid) + 1)])
         best.end_valid &= np.logical_and.accumulate(best.valid) | seen
