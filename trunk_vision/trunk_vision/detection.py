@@ -8,7 +8,7 @@ In tracking mode the detector runs on a window around the last frame's plates an
 falls back to the full frame when a plate is missing.
 
 Corner refinement (as AprilTag's edge refinement): along each of the four sides of
-the quad, intensity profiles are sampled across the edge (bilinear); each profile
+the quad, intensity profiles are sampled across the edge (bilinear, cv2.remap); each profile
 gives a subpixel edge point (the centroid of the intensity step's derivative); a
 line is fitted to each side's points (total least squares); the corners are the
 intersections of adjacent lines. Two passes.
@@ -60,22 +60,6 @@ def _quad_ok(c: np.ndarray, width: int, height: int, min_side: float) -> Optiona
             c[:, 1].max() > height - 1:
         return 'quad off the image'
     return None
-
-
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Sample img (float) at (x, y) bilinearly, clamped to the image."""
-    h, w = img.shape
-    x = np.clip(x, 0.0, w - 1.001)
-    y = np.clip(y, 0.0, h - 1.001)
-    x0 = x.astype(np.intp)
-    y0 = y.astype(np.intp)
-    fx = x - x0
-    fy = y - y0
-    a = img[y0, x0]
-    b = img[y0, x0 + 1]
-    c = img[y0 + 1, x0]
-    d = img[y0 + 1, x0 + 1]
-    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
 
 
 def refine_corners(img: np.ndarray, corners: np.ndarray, passes: int = 2,
@@ -130,7 +114,11 @@ def refine_corners(img: np.ndarray, corners: np.ndarray, passes: int = 2,
         base = a[:, :, None, :] + sl[..., None] * t[:, :, None, :]     # (M, 4, k, 2)
         pts = base[:, :, :, None, :] + offsets[None, None, None, :, None] * \
             nrm[:, :, None, None, :]                                    # (M, 4, k, m, 2)
-        prof = _bilinear(f, pts[..., 0], pts[..., 1])
+        shape = pts.shape[:-1]
+        mx = np.ascontiguousarray(pts[..., 0].reshape(-1, shape[-1]), dtype=np.float32)
+        my = np.ascontiguousarray(pts[..., 1].reshape(-1, shape[-1]), dtype=np.float32)
+        prof = cv2.remap(f, mx, my, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE).reshape(shape)
         der = np.diff(prof, axis=-1)
         wgt = np.clip(der, 0.0, None)
         tot = wgt.sum(axis=-1)                                       # (M, 4, k)
