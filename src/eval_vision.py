@@ -12,7 +12,7 @@ frames and the valid sections per frame. Also the
 per-corner error of the detector (ours, ArUco's raw, cv2.cornerSubPix) against the
 true corners of the plates the simulator reports seen. Prints markdown tables.
 
-Usage: python src/eval_vision.py [--n 200] [--seed 1]
+Usage: python src/eval_vision.py [--n 200] [--seed 1] [--bend RAD]
 """
 
 import argparse
@@ -35,12 +35,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     parser.add_argument('--n', type=int, default=200)
     parser.add_argument('--seed', type=int, default=1)
+    parser.add_argument('--bend', type=float, default=None,
+                        help='|kappa l| bound of the random shapes (rad); default workspace')
     args = parser.parse_args()
     cfg = RobotConfig.from_yaml()
     model = cfg.model()
     length = model.total_length
     rng = np.random.default_rng(args.seed)
-    qs = [model.sample_q(rng, cfg.workspace_bend) for _ in range(args.n)]
+    bend = cfg.workspace_bend if args.bend is None else args.bend
+    qs = [model.sample_q(rng, bend) for _ in range(args.n)]
     est = ShapeEstimator(model, cfg.K, cfg.R0, cfg.x0, cfg.marker_size, cfg.marker_offset,
                          q_ref=cfg.q_ref)
     detector = MarkerDetector(model.n_sections, tracking=False)
@@ -106,7 +109,7 @@ def main() -> None:
             rows.append((kind, sigma, method, st, float(np.mean(plates_used))))
 
     print(f'\n## trunk_vision accuracy: {args.n} random q, |kappa l| <= '
-          f'{cfg.workspace_bend} rad, 256x256 default camera, length {length:.2f} m\n')
+          f'{bend} rad, 256x256 default camera, length {length:.2f} m\n')
     print('| input | noise | method | frames with tip valid | plates/frame | valid sections/frame '
           '| phi err med (rad) | kappa err med (1/m) | tip err med (mm) | tip err p90 (mm) '
           '| tip err med (% L) | tip dir med (deg) |')

@@ -107,7 +107,7 @@ def test_hidden_middle_plate(setup):
         for s in (1, 2):
             # valid implies a well-determined shape; near-ambiguous pairs are not valid
             assert not r.valid[s] or r.section_shape_std[s] <= est.max_chord_std
-        assert r.end_valid[3]
+        assert r.end_valid[3] == r.valid.all()
         assert_allclose(model.frames(r.q)[-1], model.frames(q)[-1], atol=1e-6)
         tested += 1
     assert tested >= 15

@@ -71,8 +71,27 @@ def test_refined_tip_error_on_rendered_images(rendered):
             section_err.append(np.linalg.norm(chord - chord_true))
         if r.end_valid[-1]:
             tip_err.append(np.linalg.norm(T[-1, :3, 3] - T_true[-1, :3, 3]))
-    assert len(tip_err) >= 5
+    # the default camera rarely sees all four plates of a random workspace shape (they
+    # hide each other): add shapes drawn nearer straight until 12 tips are determined
+    cam = rendered[2]
+    detector = MarkerDetector(model.n_sections, tracking=False)
+    rng = np.random.default_rng(8)
+    for _ in range(400):
+        if len(tip_err) >= 12:
+            break
+        q = model.sample_q(rng, 0.3)
+        frame = cam.render_frame(q)
+        det = detector.detect(frame.image)
+        if len(det.corners) < model.n_sections:
+            continue
+        est.reset()
+        r = est.estimate_full(det.corners, method='refined')
+        if r.end_valid[-1]:
+            T = model.frames(r.q)
+            tip_err.append(np.linalg.norm(T[-1, :3, 3] - model.frames(q)[-1, :3, 3]))
+    assert len(tip_err) >= 12
     assert np.median(tip_err) <= 0.0036 * length
+    assert np.max(tip_err) <= 0.01 * length
     # what is reported valid is never far off
     assert len(section_err) >= 10
     assert np.max(section_err) < 0.01 * length

@@ -66,8 +66,10 @@ class ShapeEstimate:
     section_shape_std: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """Posterior std of each section's chord in its start frame (m): its own shape."""
     end_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-    """Per section (N,): its end position in base is determined: its plate is seen or
-    every section up to it is valid, and the position std is within the limit."""
+    """Per section (N,): its end position in base is determined: every section up to
+    it is valid and the position std is within the limit. (A seen plate alone does
+    not fix its section's end: the end lies off the marker, and a small marker's
+    rotation is nearly ambiguous.)"""
 
 
 # Derivative series of the section translation near kappa = 0.
@@ -327,8 +329,7 @@ class ShapeEstimator:
         self._ambiguity_cache = (key, flagged)
         for s in flagged:
             best.valid[s - 1] = False
-        seen = np.array([s in obs for s in range(1, len(best.valid) + 1)])
-        best.end_valid &= np.logical_and.accumulate(best.valid) | seen
+        best.end_valid &= np.logical_and.accumulate(best.valid)
         best.status = EstimateStatus.OK if best.valid.all() else (
             EstimateStatus.PARTIAL if best.valid.any() else EstimateStatus.FAILED)
         if best.reprojection_rms > self.max_rms_px:
@@ -603,9 +604,7 @@ class ShapeEstimator:
                 b = min((k for k in anchors if k >= s), default=None)
                 valid[s - 1] = b is not None and b - a <= 2 and \
                     chord_std[s - 1] <= self.max_chord_std
-            seen = np.array([s in obs for s in range(1, n + 1)])
-            end_valid[:] = (np.logical_and.accumulate(valid) | seen) & \
-                (pos_std <= self.max_position_std)
+            end_valid[:] = np.logical_and.accumulate(valid) & (pos_std <= self.max_position_std)
         status = EstimateStatus.OK if valid.all() else (
             EstimateStatus.PARTIAL if valid.any() else EstimateStatus.FAILED)
         return ShapeEstimate(q, valid, rms, Method.REFINED, status, tuple(int(s) for s in plates),
