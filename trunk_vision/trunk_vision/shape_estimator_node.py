@@ -16,7 +16,9 @@ trunk/tip_pose (geometry_msgs/PoseStamped), trunk/section_poses (PoseArray).
 vision/debug_image (sensor_msgs/Image, mono8, throttled): detections and the fitted
 model's corners drawn over the image.
 /diagnostics (diagnostic_msgs/DiagnosticArray): rate, time per frame, plates seen,
-reprojection RMS, frames dropped and why.
+reprojection RMS, which sections were valid in the last estimate (a section that
+cannot be observed keeps its previous value in q and is reported not valid here),
+frames dropped and why.
 
 Services
 --------
@@ -120,6 +122,7 @@ class ShapeEstimatorNode(Node):
         self.frame_times = []
         self.last_plates = 0
         self.last_rms = float('nan')
+        self.last_valid = ''
         self.last_debug = -np.inf
         self.t_start = time.monotonic()
         self.image_drops = DropCounter(self, 'images')
@@ -198,6 +201,7 @@ class ShapeEstimatorNode(Node):
             self._no_estimate(result.status.value)
             return
         self.last_rms = result.reprojection_rms
+        self.last_valid = ''.join('1' if v else '0' for v in result.valid)
         stamp = msg.header.stamp
         frames = self.model.frames(result.q)
         self.joint_pub.publish(make_joint_state(self.names, stamp, position=result.q))
@@ -270,6 +274,7 @@ class ShapeEstimatorNode(Node):
             'time per frame median (ms)': float(np.median(times)) if times.size else 0.0,
             'time per frame p99 (ms)': float(np.percentile(times, 99)) if times.size else 0.0,
             'plates seen': self.last_plates, 'reprojection RMS (px)': self.last_rms,
+            'sections valid (1..N)': self.last_valid,
             'method': self.get_parameter('method').value,
         }
         for k, v in sorted(self.no_estimate.items()):
