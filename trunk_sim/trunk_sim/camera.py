@@ -69,8 +69,9 @@ class RenderResult:
         and its plate (quiet border included) lies wholly inside the image, at least
         ``border_margin`` px from its edges.
     unhidden : dict section -> bool
-        No nearer tube, plate or obstacle covers the marker square or the inner half
-        of its quiet border (meaningful only where ``visible``).
+        No nearer tube, plate or obstacle covers the marker square or the inner
+        ``occlusion_margin`` (default half) of its quiet border (False where not
+        ``visible``).
     view : dict section -> PlateView
 
     """
