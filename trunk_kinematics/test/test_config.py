@@ -11,7 +11,7 @@ def test_default_yaml_is_the_elephant_trunk():
     model = cfg.model()
     assert model.n_sections == 4
     assert model.total_length == pytest.approx(0.84)
-    R0, x0 = look_at((0.55, 0.0, 1.55), (0.0, 0.0, 0.42), up=(1.0, 0.0, 0.0))
+    R0, x0 = look_at((0.8, 0.0, 1.4), (0.0, 0.0, 0.42), up=(1.0, 0.0, 0.0))
     assert_allclose(cfg.R0, R0, atol=1e-11)
     assert_allclose(cfg.x0, x0, atol=1e-11)
     # the straight trunk's tip lies in front of the camera, inside the image

@@ -25,7 +25,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data,
                        ReliabilityPolicy)
 from sensor_msgs.msg import JointState
 
-from .config import RobotConfig
+from .config import load_parameters, RobotConfig
 from .transforms import quaternion_from_matrix
 
 BASE_FRAME = 'trunk_base'
@@ -54,27 +54,23 @@ def describe(description: str, read_only: bool = False,
     return d
 
 
-# name, default, description; the defaults are the simulated Elephant Trunk's.
+# name, description; the defaults come from the installed default parameters file
+# (the simulated Elephant Trunk), so a node started without --params-file describes it.
 _ROBOT_PARAMETERS = (
-    ('section_lengths', [0.24, 0.22, 0.20, 0.18],
-     'Arc length of each section l_s (m); the number of entries is N.'),
-    ('max_bend', [1.2, 1.2, 1.2, 1.2],
-     'Mechanical limit of |kappa_s l_s| per section (rad), in (0, pi].'),
-    ('workspace_bend', 0.6,
+    ('section_lengths', 'Arc length of each section l_s (m); the number of entries is N.'),
+    ('max_bend', 'Mechanical limit of |kappa_s l_s| per section (rad), in (0, pi].'),
+    ('workspace_bend',
      'Default workspace: |kappa_s l_s| <= this (rad), for random goals and tests.'),
-    ('body_radius', 0.03, 'Radius of the trunk body (m), for drawing and clearance.'),
-    ('q_ref', [0.0] * 8, 'Reference configuration of the reference image, q (rad, 1/m).'),
-    ('camera_rotation', [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-     'R0, row-major 3x3: base -> camera optical frame, m = R0 X + x0.'),
-    ('camera_translation', [0.0, 0.0, 1.0], 'x0 (m): base origin in the camera frame.'),
-    ('image_width', 256, 'Image width (px).'),
-    ('image_height', 256, 'Image height (px).'),
-    ('camera_matrix', [270.0, 0.0, 128.0, 0.0, 270.0, 128.0, 0.0, 0.0, 1.0],
-     'Intrinsics K, row-major 3x3 (px), skew allowed (paper [17]).'),
-    ('distortion', [0.0, 0.0, 0.0, 0.0, 0.0], 'plumb_bob distortion k1 k2 p1 p2 k3.'),
-    ('marker_size', 0.10, "Side of each plate's ArUco marker (m)."),
-    ('marker_offset', [0.0, 0.09],
-     'Centre (o_x, o_y) of the marker in its section end frame (m).'),
+    ('body_radius', 'Radius of the trunk body (m), for drawing and clearance.'),
+    ('q_ref', 'Reference configuration of the reference image, q (rad, 1/m).'),
+    ('camera_rotation', 'R0, row-major 3x3: base -> camera optical frame, m = R0 X + x0.'),
+    ('camera_translation', 'x0 (m): base origin in the camera frame.'),
+    ('image_width', 'Image width (px).'),
+    ('image_height', 'Image height (px).'),
+    ('camera_matrix', 'Intrinsics K, row-major 3x3 (px), skew allowed (paper [17]).'),
+    ('distortion', 'plumb_bob distortion k1 k2 p1 p2 k3.'),
+    ('marker_size', "Side of each plate's ArUco marker (m)."),
+    ('marker_offset', 'Centre (o_x, o_y) of the marker in its section end frame (m).'),
 )
 
 
@@ -89,9 +85,10 @@ def declare_robot_parameters(node: Node) -> RobotConfig:
         on a bad configuration.
 
     """
+    defaults = load_parameters()
     values = {}
-    for name, default, description in _ROBOT_PARAMETERS:
-        node.declare_parameter(name, default, describe(description, read_only=True))
+    for name, description in _ROBOT_PARAMETERS:
+        node.declare_parameter(name, defaults[name], describe(description, read_only=True))
         values[name] = node.get_parameter(name).value
     return RobotConfig.from_parameters(values)
 

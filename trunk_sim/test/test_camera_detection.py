@@ -100,7 +100,7 @@ def test_obstacles_hide_what_is_behind_them(cfg):
 
 
 def test_distorted_image_agrees_with_project(cfg):
-    distortion = np.array([-0.6, 0.25, 0.004, -0.006, 0.0])
+    distortion = np.array([-1.0, 0.5, 0.004, -0.006, 0.0])
     scale = 4  # finer than 256 px, so that the detector's own error is small
     cam = TrunkCamera.from_config(cfg, distortion=distortion, scale=scale)
     ideal = TrunkCamera.from_config(cfg, distortion=np.zeros(5), scale=scale)

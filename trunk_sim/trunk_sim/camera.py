@@ -48,6 +48,7 @@ class PlateView(enum.Enum):
     OUTSIDE = 'facing the camera, plate not wholly inside the image'
     FACING_AWAY = 'facing away from the camera (not drawn)'
     OBLIQUE = 'facing the camera too obliquely to be read (drawn)'
+    TOO_SMALL = 'facing the camera, but its marker too small in the image to be read (drawn)'
     BEHIND = 'behind the camera'
 
 
@@ -217,6 +218,10 @@ class TrunkCamera:
         line of sight below this) is drawn but not reported visible.
     border_margin : float
         A plate nearer the image edge than this (px) is not reported visible.
+    min_marker_px : float
+        A marker whose shortest side in the image is below this (px) is drawn but not
+        reported visible: a 4x4 ArUco pattern (6 cells across with its black border)
+        below about 14 px, 2.3 px a cell, is not read reliably.
 
     """
 
@@ -227,7 +232,7 @@ class TrunkCamera:
                  points_per_section: int = 5, quiet_zone: float = 1.0,
                  occlusion_margin: float = 0.5,
                  background: int = 60, min_facing_cos: float = 0.3,
-                 border_margin: float = 3.0) -> None:
+                 border_margin: float = 3.0, min_marker_px: float = 14.0) -> None:
         self.model = model
         self.K = np.array(K, dtype=float).reshape(3, 3)
         if self.K[2, 2] != 1.0 or self.K[1, 0] != 0 or self.K[2, 0] != 0 or \
@@ -254,6 +259,7 @@ class TrunkCamera:
         self.background = int(background)
         self.min_facing_cos = float(min_facing_cos)
         self.border_margin = float(border_margin)
+        self.min_marker_px = float(min_marker_px)
         self.seed = seed
         self._rng = np.random.default_rng(seed)
         self.brightness = 1.0
@@ -497,6 +503,8 @@ class TrunkCamera:
         cos_view = -np.einsum('si,si->s', R[:, :, 2], centre) / np.linalg.norm(centre, axis=1)
         facing = cos_view > 0.0
         readable = cos_view >= self.min_facing_cos
+        sides = np.linalg.norm(marker_px - np.roll(marker_px, 1, axis=1), axis=2).min(axis=1)
+        large = sides >= self.min_marker_px
         if self._maps is not None:
             plate_px = self._pixels(self._distort(xn)).reshape(n, -1, 2)[:, 4:8]
         else:
@@ -515,6 +523,8 @@ class TrunkCamera:
             else:
                 if not readable[k]:
                     view[s] = PlateView.OBLIQUE
+                elif not large[k]:
+                    view[s] = PlateView.TOO_SMALL
                 else:
                     view[s] = PlateView.SEEN if inside[k] else PlateView.OUTSIDE
                 check[s] = ideal[k, 8:12]
