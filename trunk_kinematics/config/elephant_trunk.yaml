@@ -44,3 +44,16 @@
     distortion: [0.0, 0.0, 0.0, 0.0, 0.0]
     marker_size: 0.10
     marker_offset: [0.0, 0.14]
+
+# The controller on vision estimates: the estimate's noise near the straight pose
+# (kappa ~ 0.03 1/m, so the phi columns of J are ~1e-3, not 0) would otherwise be
+# inverted into saturating twist rates; singular values below 0.02 are filtered.
+trunk_controller:
+  ros__parameters:
+    singular_threshold: 0.02
+    damping: 0.02
+
+# Lockstep: a frame the estimator cannot estimate gets no command; do not wait long.
+trunk_sim:
+  ros__parameters:
+    lockstep_timeout: 0.05

@@ -1,6 +1,7 @@
 """The shape_estimator node in-process, fed rendered images with stamps."""
 
 from builtin_interfaces.msg import Time
+import cv2
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
@@ -159,3 +160,35 @@ def test_capture_reference_service(ros, tmp_path):
 def test_bad_method_refuses_to_start(ros):
     with pytest.raises(ValueError, match='method'):
         ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides(method='x'))
+
+
+@pytest.mark.parametrize('publish_partial', [False, True])
+def test_partial_estimates_are_withheld_unless_asked(ros, publish_partial):
+    cfg = RobotConfig.from_yaml()
+    model = cfg.model()
+    cam = TrunkCamera.from_config(cfg, seed=3)
+    node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides(
+        publish_partial=publish_partial)))
+    probe = ros.node('probe')
+    got = []
+    probe.create_subscription(JointState, 'trunk/joint_states', got.append, RELIABLE_QOS)
+    pub = probe.create_publisher(Image, 'camera/image_raw', SENSOR_QOS)
+    assert ros.wait_for_subscribers(pub)
+    q, img = _fully_seen(cam, model, np.random.default_rng(2))
+    pub.publish(_image(img, Time(sec=1)))
+    assert ros.spin_until(lambda: len(got) == 1, timeout=10.0)
+    # paint the tip plate over: section 4 cannot be observed any more
+    corners = cam.plate_corners(q)[4]
+    centre = corners.mean(axis=0)
+    box = np.rint(centre + 1.6 * (corners - centre)).astype(np.int32)
+    hidden = img.copy()
+    cv2.fillConvexPoly(hidden, box, int(cam.background))
+    pub.publish(_image(hidden, Time(sec=2)))
+    assert ros.spin_until(lambda: node.received == 2, timeout=10.0)
+    ros.spin_for(0.2)
+    assert node.last_valid == '1110'
+    if publish_partial:
+        assert len(got) == 2 and got[1].header.stamp.sec == 2
+    else:
+        assert len(got) == 1
+        assert node.no_estimate.get('some sections not observable') == 1

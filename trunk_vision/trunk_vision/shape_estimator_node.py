@@ -11,14 +11,16 @@ error) and plumb_bob distortion, removed from the corners (cv2.undistortPoints).
 Publications
 ------------
 trunk/joint_states (sensor_msgs/JointState, position = q), stamped with the image's
-stamp; exactly one per image that gives an estimate.
+stamp; exactly one per image that gives an estimate of every section (with
+publish_partial false, the default: a JointState carries no validity, so a consumer
+such as the controller must never be handed a section that was not observed).
 trunk/tip_pose (geometry_msgs/PoseStamped), trunk/section_poses (PoseArray).
 vision/debug_image (sensor_msgs/Image, mono8, throttled): detections and the fitted
 model's corners drawn over the image.
 /diagnostics (diagnostic_msgs/DiagnosticArray): rate, time per frame, plates seen,
 reprojection RMS, which sections were valid in the last estimate (a section that
 cannot be observed keeps its previous value in q and is reported not valid here),
-frames dropped and why.
+frames without an estimate and why, frames dropped and why.
 
 Services
 --------
@@ -34,6 +36,8 @@ reference_file (str): YAML of reference corners to load at start-up ('' : predic
 them from the model at q_ref).
 debug_period (s, >= 0): minimum time between debug images (0: none).
 diagnostics_period (s, > 0).
+publish_partial (bool): also publish estimates in which some section could not be
+observed (it keeps its previous value); default false.
 
 """
 
@@ -93,6 +97,10 @@ class ShapeEstimatorNode(Node):
             range_max=3600.0))
         self.declare_parameter('diagnostics_period', 1.0, describe(
             'Period of /diagnostics (s).', range_min=0.01, range_max=3600.0))
+        self.declare_parameter('publish_partial', False, describe(
+            'Also publish estimates in which some section was not observed (it keeps '
+            'its previous value; a JointState cannot say so). Default false: safe for a '
+            'controller.'))
         self.add_on_set_parameters_callback(refuse_unless({
             'method': lambda v: None if v in ('refined', 'homography')
             else "must be 'refined' or 'homography'",
@@ -202,6 +210,9 @@ class ShapeEstimatorNode(Node):
             return
         self.last_rms = result.reprojection_rms
         self.last_valid = ''.join('1' if v else '0' for v in result.valid)
+        if not all(result.valid) and not self.get_parameter('publish_partial').value:
+            self._no_estimate(EstimateStatus.PARTIAL.value)
+            return
         stamp = msg.header.stamp
         frames = self.model.frames(result.q)
         self.joint_pub.publish(make_joint_state(self.names, stamp, position=result.q))
