@@ -34,9 +34,12 @@ from trunk_tools.dds import apply_dds_environment  # noqa: E402
 from trunk_tools.launch import Launcher, NodeSet, Reason  # noqa: E402
 
 # The default scenario: reach the tip pose of DEFAULT_GOAL_Q from the straight home
-# pose, with one sphere beside the way.
-DEFAULT_GOAL_Q = [0.6, 1.2, -0.8, 1.6, 0.4, 1.4, 1.0, 1.5]
-DEFAULT_OBSTACLE = [0.16, 0.10, 0.30, 0.05]
+# pose (87 mm and 12 deg away) with a sphere beside the way. Chosen so that the one
+# camera sees all four plates along the whole path (with the obstacle drawn): on the
+# model alone, the body passes 7 mm from the sphere without the obstacle subtask and
+# 42 mm with it (margin 20 mm).
+DEFAULT_GOAL_Q = [-0.747, 0.738, 0.551, -0.201, 0.068, -0.487, -0.18, -0.357]
+DEFAULT_OBSTACLE = [-0.116, 0.049, 0.452, 0.04]
 
 
 def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
@@ -61,7 +64,7 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     p.add_argument('--rate', type=float, default=955.0, help='camera frame rate (Hz)')
     p.add_argument('--method', choices=['refined', 'homography'], default='refined',
                    help='shape estimation method')
-    p.add_argument('--duration', type=float, default=15.0,
+    p.add_argument('--duration', type=float, default=20.0,
                    help="time limit (s of the loop's clock: sim time in lockstep)")
     p.add_argument('--wall-limit', type=float, default=600.0,
                    help="wall-clock limit (s) whatever the loop's clock says")
@@ -132,7 +135,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params,
                    parameters=sim_params)
     nodes.add_node('shape_estimator', 'trunk_vision', 'shape_estimator', params_file=params,
-                   parameters={**common, 'method': args.method})
+                   parameters={**common, 'method': args.method, 'diagnostics_period': 0.01})
     nodes.add_node('controller', 'trunk_controller', 'controller', params_file=params,
                    parameters=common)
     topics = ['/camera/image_raw', '/camera/camera_info', '/trunk/joint_states',

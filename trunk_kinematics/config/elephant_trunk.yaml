@@ -50,6 +50,7 @@
 # inverted into saturating twist rates; singular values below 0.02 are filtered.
 trunk_controller:
   ros__parameters:
+    beta: [2.0]
     singular_threshold: 0.02
     damping: 0.02
 

@@ -1,5 +1,6 @@
 """Detection and estimation on images rendered by trunk_sim (256 x 256, noise on)."""
 
+import cv2
 import numpy as np
 import pytest
 from trunk_kinematics import RobotConfig
@@ -128,3 +129,29 @@ def test_hidden_middle_plate_on_rendered_images(rendered):
         assert not h.valid[1] and not h.valid[2]
         checked += 1
     assert checked == 5
+
+
+def test_tracking_finds_a_plate_again_after_losing_it():
+    cfg = RobotConfig.from_yaml()
+    cam = TrunkCamera.from_config(cfg, noise_sigma=1.0, seed=4)
+    model = cfg.model()
+    rng = np.random.default_rng(21)
+    plain = MarkerDetector(model.n_sections, tracking=False)
+    for _ in range(400):
+        q = model.sample_q(rng, 0.25)
+        img = cam.render(q)
+        if len(plain.detect(img).corners) == model.n_sections:
+            break
+    tracker = MarkerDetector(model.n_sections, tracking=True)
+    first = tracker.detect(img)
+    assert sorted(first.corners) == [1, 2, 3, 4] and first.full_frame
+    again = tracker.detect(img)
+    assert sorted(again.corners) == [1, 2, 3, 4] and not again.full_frame  # windowed
+    corners = cam.plate_corners(q)[2]
+    centre = corners.mean(axis=0)
+    hidden = img.copy()
+    cv2.fillConvexPoly(hidden, np.rint(centre + 1.6 * (corners - centre)).astype(np.int32),
+                       int(cam.background))
+    assert sorted(tracker.detect(hidden).corners) == [1, 3, 4]
+    back = tracker.detect(img)
+    assert sorted(back.corners) == [1, 2, 3, 4] and back.full_frame

@@ -210,7 +210,10 @@ class MarkerDetector:
         h, w = img.shape
         raw = None
         full = True
-        if self.tracking and self.last:
+        # Windowed search only while every plate is tracked: a plate lost once (noise,
+        # a passing occlusion) would otherwise never be looked for again outside the
+        # window of the others.
+        if self.tracking and len(self.last) == self.n_sections:
             pts = np.concatenate(list(self.last.values()))
             xa = max(int(pts[:, 0].min()) - self.window_margin, 0)
             ya = max(int(pts[:, 1].min()) - self.window_margin, 0)
