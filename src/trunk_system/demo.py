@@ -68,9 +68,9 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                    help="time limit (s of the loop's clock: sim time in lockstep)")
     p.add_argument('--wall-limit', type=float, default=600.0,
                    help="wall-clock limit (s) whatever the loop's clock says")
-    p.add_argument('--position-tol', type=float, default=3e-3,
+    p.add_argument('--position-tol', type=float, default=1e-3,
                    help='converged: true tip position error below this (m) ...')
-    p.add_argument('--angle-tol', type=float, default=1.0,
+    p.add_argument('--angle-tol', type=float, default=0.5,
                    help='... and tip direction error below this (deg) ...')
     p.add_argument('--hold', type=float, default=0.2,
                    help="... for this long (s of the loop's clock)")
@@ -222,7 +222,8 @@ def main(argv: Optional[List[str]] = None) -> int:
              'monitor': {**monitor_latency, **monitor_counts}}
     beta = _controller_lambda(params)
     summary = write_report(bag, out, params, beta=beta,
-                           margin=_controller_margin(params), extra=extra)
+                           margin=_controller_margin(params), extra=extra,
+                           position_tol=args.position_tol, angle_tol=angle_tol)
     converged = bool(summary.get('converged')) and not state.get('timed_out')
     print('[run_demo] summary:')
     rows = [

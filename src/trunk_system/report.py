@@ -186,7 +186,7 @@ def converge_time(t: np.ndarray, ok: np.ndarray) -> Optional[float]:
     return float(t[first])
 
 
-def analyse(run: RunData, cfg, lam: float, position_tol: float = 2e-3,
+def analyse(run: RunData, cfg, lam: float, position_tol: float = 1e-3,
             angle_tol: float = math.radians(0.5), margin: float = 0.0) -> dict:
     """Compute the run's figures (a JSON-ready dict)."""
     model = cfg.model()
@@ -383,15 +383,16 @@ def make_plots(run: RunData, cfg, lam: float, summary: dict, out_dir: str,
 
 
 def write_report(bag_path: str, out_dir: Optional[str] = None, params: Optional[str] = None,
-                 beta: float = 1.0, margin: float = 0.0, extra: Optional[dict] = None
-                 ) -> dict:
+                 beta: float = 1.0, margin: float = 0.0, extra: Optional[dict] = None,
+                 position_tol: float = 1e-3, angle_tol: float = math.radians(0.5)) -> dict:
     """Analyse a bag, write the plots and summary.json; return the summary."""
     from trunk_kinematics import RobotConfig
 
     cfg = RobotConfig.from_yaml(params)
     out_dir = out_dir or os.path.dirname(os.path.abspath(bag_path))
     run = load_run(bag_path, cfg.model().joint_names())
-    summary = analyse(run, cfg, beta, margin=margin)
+    summary = analyse(run, cfg, beta, position_tol=position_tol, angle_tol=angle_tol,
+                      margin=margin)
     if extra:
         summary.update(extra)
     summary['plots'] = [os.path.basename(p)
