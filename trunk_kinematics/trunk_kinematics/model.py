@@ -69,6 +69,11 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
+# Public names of the section functions above, for packages that differentiate
+# through the model themselves (trunk_vision's projection Jacobians).
+arc_f, arc_g, arc_df, arc_dg, cross3 = _f, _g, _df, _dg, _cross
+
+
 def rot_x(angle: float) -> np.ndarray:
     """Return the rotation about x by ``angle`` (rad), (3, 3)."""
     c, s = np.cos(angle), np.sin(angle)

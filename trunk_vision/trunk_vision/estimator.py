@@ -25,6 +25,8 @@ from typing import Dict, Mapping, Optional, Tuple
 import numpy as np
 from scipy.optimize import least_squares
 from trunk_kinematics import marker_corners_local, TrunkModel
+from trunk_kinematics.model import arc_df as _df, arc_dg as _dg, arc_f as _f, arc_g as _g
+from trunk_kinematics.model import cross3 as _cross
 
 from .homography import plane_rotation_full, PlaneStatus
 
@@ -70,42 +72,6 @@ class ShapeEstimate:
     it is valid and the position std is within the limit. (A seen plate alone does
     not fix its section's end: the end lies off the marker, and a small marker's
     rotation is nearly ambiguous.)"""
-
-
-# Derivative series of the section translation near kappa = 0.
-_SERIES = 2e-2
-
-
-def _f(theta):
-    half = 0.5 * theta
-    return -np.sin(half) * np.sinc(half / np.pi)
-
-
-def _g(theta):
-    return np.sinc(theta / np.pi)
-
-
-def _df(theta):
-    t2 = theta * theta
-    series = -0.5 + t2 / 8.0 - t2 * t2 / 144.0 + 7.0 * t2 ** 3 / 40320.0
-    safe = np.where(np.abs(theta) < _SERIES, 1.0, theta)
-    direct = (1.0 - np.cos(safe) - safe * np.sin(safe)) / (safe * safe)
-    return np.where(np.abs(theta) < _SERIES, series, direct)
-
-
-def _dg(theta):
-    t2 = theta * theta
-    series = theta * (-1.0 / 3.0 + t2 / 30.0 - t2 * t2 / 840.0 + t2 ** 3 / 45360.0)
-    safe = np.where(np.abs(theta) < _SERIES, 1.0, theta)
-    direct = (safe * np.cos(safe) - np.sin(safe)) / (safe * safe)
-    return np.where(np.abs(theta) < _SERIES, series, direct)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Return the cross product over the last axis (broadcast; faster than np.cross)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def plate_points_jacobian(model: TrunkModel, q: np.ndarray, local: np.ndarray,
