@@ -35,6 +35,8 @@ BENCHMARKS = {
     'controller_timing': (['src/bench_controller.py'], 'velocity() per call'),
     'record': (['src/bench_record.py'], 'recorder at 955 Hz'),
     'loop': (['src/bench_loop.py', '--duration', '10'], 'the closed loop in real time'),
+    'demo': (['src/trunk_system/demo.py', '--quiet', '--no-images-in-bag'],
+             'the main job, lockstep, default scenario'),
 }
 
 
