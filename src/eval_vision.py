@@ -16,6 +16,7 @@ Usage: python src/eval_vision.py [--n 200] [--seed 1] [--bend RAD]
 """
 
 import argparse
+import sys
 import time
 
 import cv2
@@ -104,7 +105,7 @@ def main() -> None:
                 st['dir'].append(_angle_deg(T[-1, :3, 2], T_true[-1, :3, 2]))
             if (i + 1) % 50 == 0:
                 print(f'  {kind} sigma {sigma}: {i + 1}/{len(qs)} '
-                      f'({time.time() - t_start:.0f} s)', flush=True)
+                      f'({time.time() - t_start:.0f} s)', file=sys.stderr, flush=True)
         for method, st in stats.items():
             rows.append((kind, sigma, method, st, float(np.mean(plates_used))))
 
