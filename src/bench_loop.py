@@ -68,7 +68,8 @@ def main() -> int:
     monitor = LoopMonitor(cfg, cfg.model().task_pose(DEFAULT_GOAL_Q))
     executor = SingleThreadedExecutor()
     executor.add_node(monitor)
-    threading.Thread(target=executor.spin, daemon=True).start()
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    spin.start()
     try:
         nodes.start()
         deadline = time.monotonic() + 30.0
@@ -95,11 +96,14 @@ def main() -> int:
         with monitor.lock:
             total = len(monitor.image_wall)
         stats = monitor.latency_stats(skip_first=skip)
+        with monitor.lock:
+            diagnostics = dict(monitor.diagnostics)
         # the last few images may still be in flight: do not count them as drops
         in_flight = 5
     finally:
         nodes.stop()
         executor.shutdown(timeout_sec=1.0)
+        spin.join(timeout=2.0)
         monitor.destroy_node()
         rclpy.try_shutdown()
     measured = total - skip
@@ -119,6 +123,16 @@ def main() -> int:
           f'{stats.get("latency_ms_max", float("nan")):.2f} |')
     print(f'| image -> estimate | {stats.get("image_to_estimate_ms_median", float("nan")):.2f}'
           f' | {stats.get("image_to_estimate_ms_p99", float("nan")):.2f} | |')
+    print()
+    print('| node | what its /diagnostics said last |')
+    print('|---|---|')
+    keys = ('message', 'frame rate achieved (Hz)', 'render time median (ms)', 'received',
+            'published', 'time per frame median (ms)', 'time per frame p99 (ms)',
+            'lockstep timeouts', 'status')
+    for name, values in sorted(diagnostics.items()):
+        said = '; '.join(f'{k}: {v}' for k, v in values.items()
+                         if k in keys or k.startswith('no estimate'))
+        print(f'| {name} | {said} |')
     print()
     print('| process | CPU (% of one core) |')
     print('|---|---|')

@@ -201,6 +201,7 @@ def main(argv: Optional[List[str]] = None) -> int:
                                       progress=progress)
     finally:
         executor.shutdown(timeout_sec=1.0)
+        spin.join(timeout=2.0)
         monitor_latency = monitor.latency_stats(skip_first=10)
         monitor_counts = monitor.counts()
         monitor.destroy_node()

@@ -17,6 +17,7 @@ import threading
 import time
 from typing import Dict, List, Optional, Sequence, Tuple
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rclpy.node import Node
@@ -80,6 +81,9 @@ class LoopMonitor(Node):
                                  RELIABLE_QOS)
         self.create_subscription(JointState, 'trunk/joint_states_true', self._on_truth,
                                  RELIABLE_QOS)
+        self.diagnostics: Dict[str, Dict[str, str]] = {}
+        self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
+                                 RELIABLE_QOS)
         self.publish_setpoint()
 
     def publish_setpoint(self) -> None:
@@ -112,6 +116,12 @@ class LoopMonitor(Node):
             self.command_wall.setdefault(key, now)
             if problem is None:
                 self.last_command = v
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        with self.lock:
+            for status in msg.status:
+                self.diagnostics[status.name] = {
+                    'message': status.message, **{kv.key: kv.value for kv in status.values}}
 
     def _on_truth(self, msg: JointState) -> None:
         q, problem = joint_state_vector(msg, self.names)
