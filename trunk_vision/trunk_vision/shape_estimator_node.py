@@ -3,7 +3,8 @@ shape_estimator: the shape of the trunk (q) from the images of one fixed camera.
 
 Subscriptions
 -------------
-camera/image_raw (sensor_msgs/Image, sensor-data QoS): mono8; rgb8/bgr8 converted;
+camera/image_raw (sensor_msgs/Image, sensor-data QoS with a queue of one: the newest
+image, no backlog): mono8; rgb8/bgr8 converted;
 other encodings, empty images and size != step * height are dropped and counted.
 camera/camera_info (sensor_msgs/CameraInfo): K (a K of zeros is refused with an
 error) and plumb_bob distortion, removed from the corners (cv2.undistortPoints).
@@ -48,6 +49,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
 from trunk_kinematics.ros_interface import (CAMERA_FRAME, declare_robot_parameters, describe,
@@ -141,7 +143,13 @@ class ShapeEstimatorNode(Node):
                                                   RELIABLE_QOS)
         self.debug_pub = self.create_publisher(Image, 'vision/debug_image', SENSOR_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
-        self.create_subscription(Image, 'camera/image_raw', self.on_image, SENSOR_QOS)
+        # Sensor-data QoS with a queue of one: a servo wants the newest image, not a
+        # backlog (with the default depth 5, a slow frame queued up to five images,
+        # ~30 ms of latency at 100 Hz in bench_loop).
+        newest_only = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
+                                 durability=DurabilityPolicy.VOLATILE,
+                                 history=HistoryPolicy.KEEP_LAST)
+        self.create_subscription(Image, 'camera/image_raw', self.on_image, newest_only)
         self.create_subscription(CameraInfo, 'camera/camera_info', self.on_camera_info,
                                  RELIABLE_QOS)
         self.create_service(Trigger, 'capture_reference', self.on_capture_reference)
