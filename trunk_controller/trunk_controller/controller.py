@@ -492,10 +492,19 @@ class SetpointController:
             points = self.model.backbone(q, self.points_per_section)
             min_clearance = float(clearances(points, centres, radii, self.body_radius).min())
         near_singular = bool(sigma[-1] < self.singular_threshold)
-        if escape and near_singular and self.escape_gain > 0.0:
-            g += self._escape(q, e, sigma)
+        # The subtasks go through the exact null-space projector I - J^+ J: with the
+        # filtered J# in its place, J (I - J# J) g is not 0 in the filtered directions,
+        # and a strong obstacle gradient then holds the tip off the goal (2.6 mm at
+        # threshold 0.02 in the default scenario).
         if np.any(g):
-            qdot += g - J_pinv @ (J @ g)
+            J_exact = np.linalg.pinv(J, rcond=1e-10)
+            qdot += g - J_exact @ (J @ g)
+        if escape and near_singular and self.escape_gain > 0.0:
+            # the escape is meant to act where J is singular: its filtered projection
+            # lets it bend the straight sections out of the singularity
+            g_escape = self._escape(q, e, sigma)
+            qdot += g_escape - J_pinv @ (J @ g_escape)
+            g = g + g_escape
 
         qdot, limited = self._curvature_limits(q, qdot, J, inverse, e, g)
         scale = 1.0
