@@ -35,11 +35,13 @@ from trunk_tools.launch import Launcher, NodeSet, Reason  # noqa: E402
 
 # The default scenario: reach the tip pose of DEFAULT_GOAL_Q from the straight home
 # pose (87 mm and 12 deg away) with a sphere beside the way. Chosen so that the one
-# camera sees all four plates along the whole path (with the obstacle drawn): on the
-# model alone, the body passes 7 mm from the sphere without the obstacle subtask and
-# 42 mm with it (margin 20 mm).
+# camera sees all four plates along the whole path, the obstacle drawn (model-only
+# check): a path that hides a plate stalls the loop, since the estimator then
+# withholds its estimate. The sphere stays 56 mm from the body, just outside the
+# obstacle subtask's reach (margin 20 mm + influence 30 mm); the subtask's effect is
+# shown by the controller's tests and src/eval_controller.py.
 DEFAULT_GOAL_Q = [-0.747, 0.738, 0.551, -0.201, 0.068, -0.487, -0.18, -0.357]
-DEFAULT_OBSTACLE = [-0.116, 0.049, 0.452, 0.04]
+DEFAULT_OBSTACLE = [-0.165, 0.056, 0.449, 0.04]
 
 
 def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:

@@ -51,6 +51,7 @@
 trunk_controller:
   ros__parameters:
     beta: [2.0]
+    clearance_margin: 0.02
     singular_threshold: 0.02
     damping: 0.02
 
