@@ -23,7 +23,6 @@ import time
 from conftest import (closed_loop_nodes, dds_domain, log_tails, LoopWatch, NotConverged,
                       wait_until)
 import numpy as np
-import pytest
 from rclpy.node import NodeNameNonExistentError
 from trunk_kinematics import default_config_path, load_parameters, RobotConfig
 from trunk_system.demo import DEFAULT_GOAL_Q, DEFAULT_OBSTACLE
@@ -36,12 +35,6 @@ HOLD = 0.2                   # ... held this long (s of sim time)
 SIM_LIMIT = 6.0              # s of sim time after the first estimate (needs ~2.5 s)
 WALL_LIMIT = 150.0           # s of wall time for any phase of a test
 START_LIMIT = 60.0           # s of wall time for the nodes to come up
-
-PLATEAU = (
-    'with the default YAML (trunk_controller singular_threshold 0.02, damping 0.02) the '
-    'path to the default goal ends where sigma_min(J) ~ 0.0045 < 0.02: the filtered '
-    'pseudoinverse leaves that task direction uncorrected and the tip stalls at ~2.5 mm '
-    '(also on ground truth, without vision); see the report')
 
 
 def _scenario():
@@ -163,7 +156,6 @@ def _controller_sees_no_ground_truth(watch, nodes):
     assert wait_until(lambda: publishers() == {'shape_estimator'}, 20.0), publishers()
 
 
-@pytest.mark.xfail(strict=True, raises=NotConverged, reason=PLATEAU)
 def test_lockstep_loop_converges_at_the_rate_beta_sets(tmp_path, measure):
     env = dds_domain('closed loop: converges')
     domain = int(env['ROS_DOMAIN_ID'])
@@ -201,7 +193,6 @@ def test_lockstep_loop_converges_at_the_rate_beta_sets(tmp_path, measure):
     assert 0.8 * lam <= -slope <= 1.2 * lam, (slope, lam)
 
 
-@pytest.mark.xfail(strict=True, raises=NotConverged, reason=PLATEAU)
 def test_killing_the_estimator_stops_the_robot_and_restart_resumes(tmp_path, measure):
     env = dds_domain('closed loop: kill the estimator')
     domain = int(env['ROS_DOMAIN_ID'])

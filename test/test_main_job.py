@@ -19,7 +19,6 @@ import subprocess
 
 from conftest import dds_domain, ROOT
 import numpy as np
-import pytest
 from trunk_controller.controller_node import ControllerNode
 from trunk_kinematics import default_config_path, load_parameters
 from trunk_kinematics.testing import RosHarness
@@ -28,13 +27,6 @@ TIMEOUT = 400.0  # s; a default run takes ~30-60 s here
 PLOTS = ['error_norm.png', 'task_pose.png', 'joints.png', 'estimation_error.png',
          'backbone_3d.png', 'clearance.png']
 PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
-
-PLATEAU = (
-    'the main job does not converge with the default YAML: trunk_controller '
-    'singular_threshold 0.02 filters the task direction of sigma_min ~ 0.0045 at the '
-    'default goal, the tip stalls at ~2.5 mm, then the estimator loses a plate and the '
-    'lockstep loop crawls at 1 frame per lockstep_timeout until --wall-limit (600 s): '
-    'running it costs the whole time-out; see the report')
 
 
 def _controller_parameters(domain, names):
@@ -48,7 +40,6 @@ def _controller_parameters(domain, names):
         return {n: node.get_parameter(n).value for n in names}
 
 
-@pytest.mark.xfail(run=False, reason=PLATEAU)
 def test_readme_main_job_exits_0_and_leaves_bag_plots_summary(tmp_path, measure):
     env = dds_domain('main job: README command')
     domain = int(env['ROS_DOMAIN_ID'])
