@@ -13,7 +13,8 @@ new publisher 1-2 s late, so the first estimates are not in the bag; the estimat
 diagnostics (in the bag) count the images it had received, which leaves two
 candidates for its first image. When the live estimator itself missed images (best
 effort; the lockstep simulator goes on after lockstep_timeout), its sequence cannot
-be replayed: LiveRunIncomplete, an expected failure on a loaded machine.
+be replayed: the test is skipped then, saying so (the simulator's default
+lockstep_timeout of 0.5 s makes that rare).
 The estimator is deterministic given the same image sequence (it warm-starts from its
 previous estimate, so every image must reach it, in order): the replayed estimates
 must be the recorded ones, stamp by stamp, as many, the same q to 1e-9. The bag's
@@ -56,21 +57,11 @@ SIM_SECONDS = 1.0       # of the loop, after the first estimate
 ANSWER_WAIT = 3.0       # s to wait for the estimate of a replayed image
 NO_ANSWER = 0.5         # ... of one that had no estimate in the recorded run
 WAIT = 60.0
-LIVE_DROPS = (
-    'in the lockstep loop on this loaded machine the estimator (best-effort image '
-    "subscription) misses some of the simulator's frames (the simulator goes on after "
-    'lockstep_timeout), and the recorder matches a new publisher ~1-2 s late: then the '
-    "live estimator's image sequence is not the bag's and cannot be replayed; when it "
-    'is (checked from its diagnostics), the replay must reproduce it exactly')
 # What the simulator offers for images and camera_info (reliable depth 5, volatile):
 # placeholders with it make the topics exist before the simulator starts, so that the
 # recorder has subscribed to them when the first frame goes out.
 CAMERA_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE,
                         history=HistoryPolicy.KEEP_LAST)
-
-
-class LiveRunIncomplete(AssertionError):
-    """The live estimator did not get every image of the bag (nothing to compare)."""
 
 
 def _ns(stamp) -> int:
@@ -238,12 +229,12 @@ def _play_paced(player, start_ns, expected, replayed, lock):
         # reader has matched), or an image that gives no estimate (not again, then)
         if stamp in wanted or images == 1:
             pub.publish(bytes(data))
+            player.published[target] += 1
             resent += 1
             wait_until(lambda: answered(stamp), ANSWER_WAIT)
     return count, resent
 
 
-@pytest.mark.xfail(raises=LiveRunIncomplete, strict=False, reason=LIVE_DROPS)
 def test_replayed_images_give_the_recorded_estimates(tmp_path, measure):
     wall0 = time.monotonic()
     params = default_config_path()
@@ -297,8 +288,10 @@ def test_replayed_images_give_the_recorded_estimates(tmp_path, measure):
     lost = in_window - len(window) - failed
     measure('live_images_not_received_S0_to_t_d', lost)
     if lost > 0:
-        raise LiveRunIncomplete(f'the live estimator did not receive {lost} of the '
-                                f'{in_window} images of the bag from S0 to t_d')
+        # a precondition of the comparison, not the property under test: the live
+        # image sequence is not the bag's, so no replay can reproduce it
+        pytest.skip(f'the live estimator did not receive {lost} of the {in_window} '
+                    'images of the bag from S0 to t_d (loaded machine)')
     tried = []
     for x in (0, 1):
         before = received - in_window - x
@@ -320,7 +313,7 @@ def test_replayed_images_give_the_recorded_estimates(tmp_path, measure):
     measure('replays', tried)
     assert tried, (received, in_window, i_first)
     if not (tried[-1]['same_stamps'] and tried[-1]['max_abs_q_difference'] <= 1e-9):
-        raise LiveRunIncomplete(f'no replay gave the recorded estimates: {tried}')
+        raise AssertionError(f'no replay gave the recorded estimates: {tried}')
     best = tried[-1]
     assert best['published']['/camera/image_raw'] == \
         all_images.size - i_first + best['images_before_S0'] + best['published_again']

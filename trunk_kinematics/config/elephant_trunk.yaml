@@ -54,8 +54,3 @@ trunk_controller:
     clearance_margin: 0.02
     singular_threshold: 0.02
     damping: 0.02
-
-# Lockstep: a frame the estimator cannot estimate gets no command; do not wait long.
-trunk_sim:
-  ros__parameters:
-    lockstep_timeout: 0.05
