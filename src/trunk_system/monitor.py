@@ -143,22 +143,30 @@ class LoopMonitor(Node):
         return t, float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
 
     def converged_since(self, position_tol: float, angle_tol: float) -> Optional[float]:
-        """Return how long (sim s) the true tip has stayed within tolerance, or None."""
+        """
+        Return how long (sim s) the true tip has stayed within tolerance, or None.
+
+        Incremental: each call looks only at the true states that arrived since the
+        last one (a rescan of thousands of states per poll starved the executor
+        thread of the interpreter and lost messages).
+        """
+        tol = (position_tol, angle_tol)
         with self.lock:
-            truth = list(self.truth[-4000:])
-        if not truth:
-            return None
-        t_last = truth[-1][0]
-        start = None
-        for t, q in reversed(truth):
-            p = self.model.task_pose(q)
-            e = p - self.p_d
+            if getattr(self, '_conv_tol', None) != tol:
+                self._conv_tol, self._conv_index, self._conv_start = tol, 0, None
+            new = self.truth[self._conv_index:]
+            self._conv_index = len(self.truth)
+        for t, q in new:
+            e = self.model.task_pose(q) - self.p_d
             e[3:] = np.angle(np.exp(1j * e[3:]))
             if np.linalg.norm(e[:3]) < position_tol and np.linalg.norm(e[3:]) < angle_tol:
-                start = t
+                if self._conv_start is None:
+                    self._conv_start = t
             else:
-                break
-        return None if start is None else t_last - start
+                self._conv_start = None
+        if self._conv_start is None or not self.truth:
+            return None
+        return self.truth[-1][0] - self._conv_start
 
     def counts(self) -> Dict[str, int]:
         """Return how many images, estimates, commands and true states arrived."""
