@@ -92,8 +92,8 @@ class LoopWatch:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from sensor_msgs.msg import JointState
-        from trunk_kinematics.ros_interface import joint_state_vector, RELIABLE_QOS
-        from trunk_system.monitor import LoopMonitor
+        from trunk_kinematics.ros_interface import joint_state_vector
+        from trunk_system.monitor import LoopMonitor, WATCH_QOS
 
         self.lock = threading.Lock()
         self.context = Context()
@@ -112,9 +112,9 @@ class LoopWatch:
             return callback
 
         self.probe.create_subscription(JointState, 'trunk/joint_states',
-                                       keep(self.estimates, 'position'), RELIABLE_QOS)
+                                       keep(self.estimates, 'position'), WATCH_QOS)
         self.probe.create_subscription(JointState, 'trunk/velocity_command',
-                                       keep(self.commands, 'velocity'), RELIABLE_QOS)
+                                       keep(self.commands, 'velocity'), WATCH_QOS)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.monitor)
         self.executor.add_node(self.probe)

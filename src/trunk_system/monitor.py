@@ -21,11 +21,19 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState
 from trunk_kinematics import RobotConfig, rot_x, rot_y
 from trunk_kinematics.ros_interface import (BASE_FRAME, joint_state_vector, LATCHED_QOS,
                                             RELIABLE_QOS, SENSOR_QOS, sphere_markers)
 from visualization_msgs.msg import MarkerArray
+
+
+WATCH_QOS = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
+                       history=HistoryPolicy.KEEP_LAST)
+"""A watcher must lose nothing: a deep reader queue, so that a thread held up for a
+while (the interpreter lock, a loaded machine) catches up instead of dropping states
+(depth 10 lost ~100 of 600 true states under a CI load)."""
 
 
 def stamp_of_raw_header(raw: bytes) -> Tuple[int, int]:
@@ -75,12 +83,10 @@ class LoopMonitor(Node):
         if watch_images:
             self.create_subscription(Image, 'camera/image_raw', self._on_image, SENSOR_QOS,
                                      raw=True)
-        self.create_subscription(JointState, 'trunk/joint_states', self._on_estimate,
-                                 RELIABLE_QOS)
-        self.create_subscription(JointState, 'trunk/velocity_command', self._on_command,
-                                 RELIABLE_QOS)
-        self.create_subscription(JointState, 'trunk/joint_states_true', self._on_truth,
-                                 RELIABLE_QOS)
+        deep = WATCH_QOS
+        self.create_subscription(JointState, 'trunk/joint_states', self._on_estimate, deep)
+        self.create_subscription(JointState, 'trunk/velocity_command', self._on_command, deep)
+        self.create_subscription(JointState, 'trunk/joint_states_true', self._on_truth, deep)
         self.diagnostics: Dict[str, Dict[str, str]] = {}
         self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
                                  RELIABLE_QOS)
