@@ -13,6 +13,8 @@ Shared pieces of the recorder and the player: types, QoS, message definitions.
 import importlib
 import os
 import re
+import signal
+import threading
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 from rclpy.duration import Duration
@@ -26,6 +28,35 @@ _TYPE_NAME = re.compile(r'^([A-Za-z_][\w]*)/(msg|srv|action)/([A-Za-z_]\w*)$')
 _NS_PER_S = 1_000_000_000
 # rosbag2 writes an infinite duration as the largest int64 nanoseconds.
 _INFINITE_NS = 2 ** 63 - 1
+
+
+def start_cli_context(prog: str, ros_args: Sequence[str]):
+    """
+    Set up a command-line tool's ROS context: a stop event, DDS settings, rclpy init.
+
+    SIGINT and SIGTERM set the returned event (rclpy's own handlers are off, so the
+    tool decides how to stop and can close its bag); the workspace's DDS environment
+    is applied; ``ros_args`` (the --ros-args part) go to rclpy. Returns
+    ``(stop_event, context)``; the caller shuts the context down.
+    """
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    from .dds import dds_environment
+
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    os.environ.update(dds_environment(localhost=False))
+    context = Context()
+    rclpy.init(args=[prog] + list(ros_args), context=context,
+               signal_handler_options=SignalHandlerOptions.NO)
+    return stop, context
 
 
 def split_ros_args(argv: Sequence[str]) -> Tuple[List[str], List[str]]:

@@ -17,23 +17,18 @@ time, for nodes run with use_sim_time. SIGINT / SIGTERM stop it.
 """
 
 import argparse
-import os
-import signal
 import sys
 import threading
 import time
 from typing import Dict, List, Optional, Sequence
 
 import rclpy
-from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rosbags.rosbag2 import Reader
 from rosgraph_msgs.msg import Clock
 
-from .bagio import message_class, qos_from_bag, split_ros_args
-from .dds import dds_environment
+from .bagio import message_class, qos_from_bag, split_ros_args, start_cli_context
 
 DEFAULT_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
@@ -189,17 +184,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except ValueError as e:
         print(f'trunk_play: {e}', file=sys.stderr)
         return 2
-    stop = threading.Event()
-
-    def on_signal(signum, _frame) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    os.environ.update(dds_environment(localhost=False))
-    context = Context()
-    rclpy.init(args=['trunk_play'] + ros_args, context=context,
-               signal_handler_options=SignalHandlerOptions.NO)
+    stop, context = start_cli_context('trunk_play', ros_args)
     player = None
     try:
         try:

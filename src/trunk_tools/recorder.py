@@ -23,24 +23,19 @@ printed.
 import argparse
 import functools
 import json
-import os
 import queue
 import re
-import signal
 import sys
 import threading
 import time
 from typing import Dict, List, Optional, Sequence
 
 import rclpy
-from rclpy.context import Context
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from .bagio import (adapt_qos, message_class, MessageDefinitions, qos_to_bag,
-                    split_ros_args, type_hash_string)
-from .dds import dds_environment
+                    split_ros_args, start_cli_context, type_hash_string)
 
 BAG_VERSION = 9
 
@@ -222,17 +217,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     own, ros_args = split_ros_args(argv)
     args = _parser().parse_args(own)
-    stop = threading.Event()
-
-    def on_signal(signum, _frame) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    os.environ.update(dds_environment(localhost=False))
-    context = Context()
-    rclpy.init(args=['trunk_record'] + ros_args, context=context,
-               signal_handler_options=SignalHandlerOptions.NO)
+    stop, context = start_cli_context('trunk_record', ros_args)
     recorder = None
     try:
         try:
