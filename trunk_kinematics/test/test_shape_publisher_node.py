@@ -87,8 +87,8 @@ def test_malformed_joint_states_are_dropped(ros):
 
 def test_bad_robot_description_refuses_to_start(ros):
     overrides = _overrides() + [Parameter('section_lengths', value=[0.2, -0.1, 0.2, 0.2])]
-    with pytest.raises(ValueError, match='positive'):
+    with pytest.raises(ValueError, match='parameter section_lengths: must lie in'):
         ShapePublisher(context=ros.context, parameter_overrides=overrides)
     overrides = _overrides() + [Parameter('section_lengths', value=[0.2, 0.2])]
-    with pytest.raises(ValueError, match='max_bend has 4 entries for 2 sections'):
+    with pytest.raises(ValueError, match='parameter max_bend: must have 1 or 2 values, got 4'):
         ShapePublisher(context=ros.context, parameter_overrides=overrides)

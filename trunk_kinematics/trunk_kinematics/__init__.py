@@ -1,13 +1,19 @@
 """Constant-curvature kinematics of an N-section continuum robot (ROS-free core)."""
 
-from .config import default_config_path, load_parameters, marker_corners_local, RobotConfig
+from .camera import CameraModel, check_camera_name, LEGACY_CAMERA_NAME
+from .config import (ConfigError, default_config_path, load_parameters, marker_corners_local,
+                     RobotConfig)
+from .markers import (ARUCO_DICTIONARIES, collar_rig, flag_marker, flag_rig, Marker,
+                      MarkerSet, square_corners)
 from .model import (JointFit, rot_x, rot_y, rot_z, section_joints_fit, SectionJoints, skew,
                     tangent_angles, tangent_from_angles, task_pose_from_frame, TrunkModel)
 from .transforms import look_at, matrix_from_quaternion, quaternion_from_matrix
 
 __all__ = [
-    'default_config_path', 'JointFit', 'load_parameters', 'look_at', 'marker_corners_local',
+    'ARUCO_DICTIONARIES', 'CameraModel', 'check_camera_name', 'collar_rig', 'ConfigError',
+    'default_config_path', 'flag_marker', 'flag_rig', 'JointFit', 'LEGACY_CAMERA_NAME',
+    'load_parameters', 'look_at', 'Marker', 'marker_corners_local', 'MarkerSet',
     'matrix_from_quaternion', 'quaternion_from_matrix', 'RobotConfig', 'rot_x', 'rot_y',
-    'rot_z', 'section_joints_fit', 'SectionJoints', 'skew', 'tangent_angles',
-    'tangent_from_angles', 'task_pose_from_frame', 'TrunkModel',
+    'rot_z', 'section_joints_fit', 'SectionJoints', 'skew', 'square_corners',
+    'tangent_angles', 'tangent_from_angles', 'task_pose_from_frame', 'TrunkModel',
 ]

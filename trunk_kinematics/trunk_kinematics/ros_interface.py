@@ -25,7 +25,8 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data,
                        ReliabilityPolicy)
 from sensor_msgs.msg import JointState
 
-from .config import load_parameters, RobotConfig
+from .config import (describe_shared, robot_values, RobotConfig,
+                     shared_parameter_names)
 from .transforms import quaternion_from_matrix
 
 BASE_FRAME = 'trunk_base'
@@ -54,43 +55,37 @@ def describe(description: str, read_only: bool = False,
     return d
 
 
-# name, description; the defaults come from the installed default parameters file
-# (the simulated Elephant Trunk), so a node started without --params-file describes it.
-_ROBOT_PARAMETERS = (
-    ('section_lengths', 'Arc length of each section l_s (m); the number of entries is N.'),
-    ('max_bend', 'Mechanical limit of |kappa_s l_s| per section (rad), in (0, pi].'),
-    ('workspace_bend',
-     'Default workspace: |kappa_s l_s| <= this (rad), for random goals and tests.'),
-    ('body_radius', 'Radius of the trunk body (m), for drawing and clearance.'),
-    ('q_ref', 'Reference configuration of the reference image, q (rad, 1/m).'),
-    ('camera_rotation', 'R0, row-major 3x3: base -> camera optical frame, m = R0 X + x0.'),
-    ('camera_translation', 'x0 (m): base origin in the camera frame.'),
-    ('image_width', 'Image width (px).'),
-    ('image_height', 'Image height (px).'),
-    ('camera_matrix', 'Intrinsics K, row-major 3x3 (px), skew allowed (paper [17]).'),
-    ('distortion', 'plumb_bob distortion k1 k2 p1 p2 k3.'),
-    ('marker_size', "Side of each plate's ArUco marker (m)."),
-    ('marker_offset', 'Centre (o_x, o_y) of the marker in its section end frame (m).'),
-)
-
-
 def declare_robot_parameters(node: Node) -> RobotConfig:
     """
-    Declare the shared robot-and-camera parameters (read-only) and return them checked.
+    Declare the shared robot, markers and cameras parameters (read-only); return them.
+
+    The values come whole from the node's parameters file when it describes a robot,
+    else from the installed default file (config.robot_values); every name used is
+    declared read-only with its value, so ``ros2 param`` shows the description.
 
     Raises
     ------
-    ValueError
-        With the reason, when the description is inconsistent: a node must not start
-        on a bad configuration.
+    ConfigError
+        Naming the parameter, when the description is missing a value or inconsistent:
+        a node must not start on a bad configuration.
 
     """
-    defaults = load_parameters()
-    values = {}
-    for name, description in _ROBOT_PARAMETERS:
-        node.declare_parameter(name, defaults[name], describe(description, read_only=True))
-        values[name] = node.get_parameter(name).value
-    return RobotConfig.from_parameters(values)
+    overrides = {name: p.value for name, p in
+                 getattr(node, '_parameter_overrides', {}).items()}
+    values = robot_values(overrides)
+    config = RobotConfig.from_parameters(values)
+    for name in shared_parameter_names(values):
+        value = values[name]
+        if isinstance(value, (tuple, list)) and value and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+            # a YAML list that mixes 0 and 0.5 is a list of doubles to ROS
+            if any(isinstance(v, float) for v in value):
+                value = [float(v) for v in value]
+        if isinstance(value, tuple):
+            value = list(value)
+        node.declare_parameter(name, value, describe(describe_shared(name),
+                                                     read_only=True))
+    return config
 
 
 def refuse_unless(checks: Dict[str, Callable[[object], Optional[str]]]
