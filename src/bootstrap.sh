@@ -66,8 +66,9 @@ _trunk_bootstrap() {
     flock "$lock_fd"
     local stamp="$root/install/.trunk_build_hash"
     local hash
-    hash="$(cd "$root" && find trunk_* colcon.meta -type f \
+    hash="$(cd "$root" && find trunk_* src/trunk_tools src/trunk_system colcon.meta -type f \
         -not -path '*/__pycache__/*' -not -name '*.pyc' -not -path '*/.pytest_cache/*' \
+        -not -path '*.egg-info/*' -not -path '*/build/*' \
         -print0 2>/dev/null | sort -z | xargs -0 sha1sum | sha1sum | cut -d' ' -f1)"
     if [ ! -f "$root/install/setup.bash" ] || [ ! -f "$stamp" ] || [ "$hash" != "$(cat "$stamp")" ]; then
         echo "[bootstrap] colcon build" >&2
@@ -86,9 +87,12 @@ _trunk_bootstrap() {
     export TRUNK_WS="$root"
     # Fast DDS's default 0.5 MiB shared-memory segment holds ~7 frames of 64 KiB: a
     # reader that stalls ~7 ms at 955 Hz loses images. The workspace profile raises it
-    # to 16 MiB (src/trunk_tools/fastdds_profile.xml); a profile already chosen wins.
+    # to 16 MiB (trunk_tools/fastdds_profile.xml, installed with trunk_tools: its
+    # trunk_tools.dds.PROFILE_PATH); a profile already chosen wins.
     if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ] && [ -z "${FASTDDS_DEFAULT_PROFILES_FILE:-}" ]; then
-        export FASTRTPS_DEFAULT_PROFILES_FILE="$root/src/trunk_tools/fastdds_profile.xml"
+        FASTRTPS_DEFAULT_PROFILES_FILE="$(python -c \
+            'from trunk_tools.dds import PROFILE_PATH; print(PROFILE_PATH)')" || return 1
+        export FASTRTPS_DEFAULT_PROFILES_FILE
     fi
     return 0
 }

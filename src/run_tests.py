@@ -17,11 +17,15 @@ import time
 import xml.etree.ElementTree as ET
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PACKAGES = ['trunk_kinematics', 'trunk_sim', 'trunk_vision', 'trunk_controller']
+# package name -> its folder, relative to the root
+PACKAGES = {'trunk_kinematics': 'trunk_kinematics', 'trunk_sim': 'trunk_sim',
+            'trunk_vision': 'trunk_vision', 'trunk_controller': 'trunk_controller',
+            'trunk_tools': os.path.join('src', 'trunk_tools'),
+            'trunk_system': os.path.join('src', 'trunk_system')}
 
 
 def _suites():
-    out = [p for p in PACKAGES if os.path.isdir(os.path.join(ROOT, p, 'test'))]
+    out = [p for p, d in PACKAGES.items() if os.path.isdir(os.path.join(ROOT, d, 'test'))]
     if os.path.isdir(os.path.join(ROOT, 'test')):
         out.append('test')
     return out
@@ -57,7 +61,7 @@ def main() -> int:
     passed = failed = skipped = 0
     broken = []
     for suite in suites:
-        cwd = os.path.join(ROOT, suite)
+        cwd = os.path.join(ROOT, PACKAGES.get(suite, suite))
         if not os.path.isdir(os.path.join(cwd, 'test')) and suite != 'test':
             print(f'[run_tests] no such test suite: {suite}', flush=True)
             broken.append(suite)

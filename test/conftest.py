@@ -1,5 +1,8 @@
 """
-Workspace tests: src/ on sys.path, the workspace's DDS settings, a domain per test.
+Workspace tests: the workspace's DDS settings, a domain per test.
+
+trunk_tools and trunk_system are imported installed (colcon builds them; run the
+tests through src/run_tests, which sets the workspace up first).
 
 ``dds_domain(salt)`` gives each test its own ROS_DOMAIN_ID (trunk_kinematics.testing's
 test_domain_id, salted, and distinct from every domain already handed out in this
@@ -7,16 +10,11 @@ process) and returns the environment for the test's subprocesses.
 """
 
 import os
-import sys
 
 import pytest
+from trunk_tools.dds import apply_dds_environment, dds_environment
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SRC = os.path.join(ROOT, 'src')
-if SRC not in sys.path:
-    sys.path.insert(0, SRC)
-
-from trunk_tools.dds import apply_dds_environment, dds_environment  # noqa: E402
 
 # The profile must be in the environment before any rclpy Context is made here.
 apply_dds_environment()
@@ -35,15 +33,8 @@ def dds_domain(salt: str) -> dict:
     _USED_DOMAINS.add(domain)
     isolate_dds(domain)
     env = dds_environment(domain_id=domain)
-    env['PYTHONPATH'] = SRC + os.pathsep + env.get('PYTHONPATH', '')
     env['PYTHONUNBUFFERED'] = '1'
     return env
-
-
-@pytest.fixture
-def src_dir() -> str:
-    """Return the path of src/."""
-    return SRC
 
 
 # --- closed-loop helpers (test_closed_loop, test_replay, test_main_job) ---------------
@@ -61,11 +52,6 @@ def wait_until(condition, timeout: float, period: float = 0.02) -> bool:
             return True
         time.sleep(period)
     return bool(condition())
-
-
-def stamp_seconds(stamp) -> float:
-    """Return a builtin_interfaces/Time as seconds."""
-    return stamp.sec + 1e-9 * stamp.nanosec
 
 
 class LoopWatch:
@@ -92,7 +78,7 @@ class LoopWatch:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from sensor_msgs.msg import JointState
-        from trunk_kinematics.ros_interface import joint_state_vector
+        from trunk_kinematics.ros_interface import joint_state_vector, stamp_to_seconds
         from trunk_system.monitor import LoopMonitor, WATCH_QOS
 
         self.lock = threading.Lock()
@@ -108,7 +94,7 @@ class LoopWatch:
                 v, problem = joint_state_vector(msg, names, field)
                 if problem is None:
                     with self.lock:
-                        store.append((stamp_seconds(msg.header.stamp), v))
+                        store.append((stamp_to_seconds(msg.header.stamp), v))
             return callback
 
         self.probe.create_subscription(JointState, 'trunk/joint_states',

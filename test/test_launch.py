@@ -18,7 +18,7 @@ import textwrap
 import time
 
 from builtin_interfaces.msg import Time
-from conftest import dds_domain, ROOT, SRC
+from conftest import dds_domain, ROOT, wait_until
 from geometry_msgs.msg import PoseStamped
 import numpy as np
 import pytest
@@ -46,15 +46,6 @@ CHILD = textwrap.dedent("""
 needs_install = pytest.mark.skipif(
     'trunk_kinematics' not in packages(),
     reason='trunk_kinematics is not in the ament index (source install/setup.bash)')
-
-
-def _wait_until(condition, timeout=WAIT, period=0.02):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(period)
-    return bool(condition())
 
 
 def _ready(path):
@@ -99,7 +90,7 @@ def test_launcher_stops_every_child_on_sigterm(tmp_path):
         line = launcher.stdout.readline()
         assert line.startswith('pids '), line + launcher.stdout.read()
         pids = json.loads(line[len('pids '):])
-        assert _wait_until(lambda: all(_ready(tmp_path / f'{n}.log') for n in pids))
+        assert wait_until(lambda: all(_ready(tmp_path / f'{n}.log') for n in pids), WAIT)
         launcher.send_signal(signal.SIGTERM)
         out, _ = launcher.communicate(timeout=30.0)
     finally:
@@ -197,7 +188,7 @@ def test_runner_lists_and_refuses_unknown_executables():
     if 'trunk_kinematics' in packages():
         with pytest.raises(ExecutableNotFound, match='it has: .*shape_publisher'):
             find_executable('trunk_kinematics', 'no_such_executable')
-        env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get('PYTHONPATH', ''))
+        env = dict(os.environ)
         listed = subprocess.run([sys.executable, '-m', 'trunk_tools.run', '--list'], env=env,
                                 capture_output=True, text=True, timeout=WAIT)
         assert 'trunk_kinematics shape_publisher' in listed.stdout.splitlines()

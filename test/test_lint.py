@@ -1,5 +1,11 @@
-"""ament_flake8 and ament_pep257 over src/ and test/, with the packages' rules."""
+"""
+ament_flake8 and ament_pep257 over src/'s scripts and test/, with the packages' rules.
 
+The packages under src/ (trunk_tools, trunk_system) lint themselves, as every
+package does (their test/test_flake8.py and test/test_pep257.py).
+"""
+
+import glob
 import os
 
 from ament_flake8.main import main_with_errors
@@ -7,7 +13,7 @@ from ament_pep257.main import main as pep257_main
 from conftest import ROOT
 import pytest
 
-PATHS = [os.path.join(ROOT, 'src'), os.path.join(ROOT, 'test')]
+PATHS = sorted(glob.glob(os.path.join(ROOT, 'src', '*.py'))) + [os.path.join(ROOT, 'test')]
 
 
 @pytest.mark.flake8

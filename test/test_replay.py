@@ -28,8 +28,7 @@ import sys
 import threading
 import time
 
-from conftest import (closed_loop_nodes, dds_domain, log_tails, LoopWatch, SRC, stamp_seconds,
-                      wait_until)
+from conftest import closed_loop_nodes, dds_domain, log_tails, LoopWatch, wait_until
 from diagnostic_msgs.msg import DiagnosticArray
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
@@ -44,7 +43,7 @@ from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from trunk_kinematics import default_config_path, RobotConfig
-from trunk_kinematics.ros_interface import RELIABLE_QOS
+from trunk_kinematics.ros_interface import RELIABLE_QOS, stamp_to_seconds
 from trunk_system.demo import DEFAULT_GOAL_Q, DEFAULT_OBSTACLE
 from trunk_system.monitor import stamp_of_raw_header
 from trunk_tools.launch import NodeSet
@@ -85,8 +84,7 @@ def _record(tmp_path, params, cfg):
     bag = str(tmp_path / 'bag')
     nodes = closed_loop_nodes(str(tmp_path / 'logs'), domain, FRAME_RATE, params)
     nodes.add('recorder', [sys.executable, '-m', 'trunk_tools.recorder', '-o', bag,
-                           IMAGE, INFO, JOINTS, DIAGNOSTICS],
-              env={'PYTHONPATH': SRC + os.pathsep + os.environ.get('PYTHONPATH', '')})
+                           IMAGE, INFO, JOINTS, DIAGNOSTICS])
     with LoopWatch(domain, cfg, p_d, [(DEFAULT_OBSTACLE[:3], DEFAULT_OBSTACLE[3])]) as watch:
         try:
             # the topics exist before their publishers start, so that the recorder has
@@ -256,7 +254,7 @@ def test_replayed_images_give_the_recorded_estimates(tmp_path, measure):
     assert len(decoded) == len(recorded)
     for msg, (stamp, ref) in zip(decoded, recorded):
         assert _ns(msg.header.stamp) == stamp
-        assert stamp_seconds(msg.header.stamp) == stamp_seconds(ref.header.stamp)
+        assert stamp_to_seconds(msg.header.stamp) == stamp_to_seconds(ref.header.stamp)
         assert list(msg.name) == list(ref.name)
         np.testing.assert_array_equal(np.array(msg.position), np.array(ref.position))
 

@@ -13,11 +13,7 @@ range and description. So the README cannot drift from the code.
 
 import argparse
 import importlib
-import os
 import sys
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(os.path.dirname(HERE))
 
 NODES = [
     ('trunk_sim', 'simulator', 'trunk_sim.simulator_node', 'SimulatorNode'),
@@ -114,15 +110,15 @@ def main(argv=None) -> int:
     if not args.readme:
         print(text)
         return 0
-    sys.path.insert(0, os.path.dirname(HERE))
-    from refresh_figures import README, replace_block
-    with open(README, 'r', encoding='utf-8') as f:
-        readme = f.read()
-    readme = replace_block(readme, 'parameters',
-                           '(written by `python -m trunk_system.param_docs --readme` from '
-                           "the nodes' declarations)\n\n" + text)
-    with open(README, 'w', encoding='utf-8') as f:
-        f.write(readme)
+    from trunk_system.figures import readme_path, replace_block
+    readme = readme_path()
+    with open(readme, 'r', encoding='utf-8') as f:
+        content = f.read()
+    content = replace_block(content, 'parameters',
+                            '(written by `python -m trunk_system.param_docs --readme` from '
+                            "the nodes' declarations)\n\n" + text)
+    with open(readme, 'w', encoding='utf-8') as f:
+        f.write(content)
     return 0
 
 

@@ -26,12 +26,9 @@ from typing import List, Optional
 
 import numpy as np
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(os.path.dirname(HERE))
-sys.path.insert(0, os.path.dirname(HERE))
-
-from trunk_tools.dds import apply_dds_environment  # noqa: E402
-from trunk_tools.launch import Launcher, NodeSet, Reason  # noqa: E402
+from trunk_system.workspace import workspace_root
+from trunk_tools.dds import apply_dds_environment
+from trunk_tools.launch import Launcher, NodeSet, Reason
 
 # The default scenario: reach the tip pose of DEFAULT_GOAL_Q from the straight home
 # pose (87 mm and 12 deg away) with a sphere beside the way. Chosen so that the one
@@ -121,7 +118,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     obstacles = [] if args.no_obstacles else [
         (o[:3], o[3]) for o in (args.obstacle or [DEFAULT_OBSTACLE])]
     out = os.path.abspath(args.out or os.path.join(
-        ROOT, 'runs', time.strftime('%Y%m%d-%H%M%S')))
+        workspace_root(), 'runs', time.strftime('%Y%m%d-%H%M%S')))
     os.makedirs(out, exist_ok=True)
     bag = os.path.join(out, 'bag')
     if os.path.exists(bag):
@@ -145,9 +142,7 @@ def main(argv: Optional[List[str]] = None) -> int:
               '/trunk/obstacles', '/trunk/tip_pose', '/trunk/section_poses', '/diagnostics']
     if args.no_images_in_bag:
         topics.remove('/camera/image_raw')
-    nodes.add('recorder', [sys.executable, '-m', 'trunk_tools.recorder', '-o', bag] + topics,
-              env={'PYTHONPATH': os.pathsep.join(
-                  [os.path.dirname(HERE), os.environ.get('PYTHONPATH', '')])})
+    nodes.add('recorder', [sys.executable, '-m', 'trunk_tools.recorder', '-o', bag] + topics)
 
     rclpy.init(domain_id=domain)
     monitor = LoopMonitor(cfg, p_d, obstacles)

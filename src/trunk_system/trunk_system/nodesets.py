@@ -24,11 +24,8 @@ import os
 import sys
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(os.path.dirname(HERE))
-sys.path.insert(0, os.path.dirname(HERE))
-
-from trunk_tools.launch import Launcher, NodeSet, Reason  # noqa: E402
+from trunk_system.workspace import workspace_root
+from trunk_tools.launch import Launcher, NodeSet, Reason
 
 SETS = {
     'real': [('shape_estimator', 'trunk_vision', 'shape_estimator'),
@@ -76,7 +73,7 @@ def main(argv=None) -> int:
         key, value = item.split(':=', 1)
         parameters[key] = yaml.safe_load(value)
     params = os.path.abspath(args.params or default_config_path())
-    out = args.out or os.path.join(ROOT, 'log', 'nodes', args.set)
+    out = args.out or os.path.join(workspace_root(), 'log', 'nodes', args.set)
     nodes = build(args.set, params, remaps, out, parameters or None)
     names = ', '.join(nodes.children)
     print(f'[run_nodes] {args.set}: {names}; logs in {out}; Ctrl-C stops', flush=True)

@@ -1,0 +1,175 @@
+#!/usr/bin/env python3
+"""
+Benchmark of trunk_sim: render time per frame, and the frame rate the node holds.
+
+    source .venv/bin/activate; python src/bench_sim.py [--seconds 5] [--frames 400]
+
+Prints:
+- TrunkCamera.render() time per frame (median, p99) at 256 x 256 and 640 x 480 with
+  pixel noise on, over random configurations of the default workspace (and
+  render_frame(), which also works out occlusion, at 256 x 256);
+- the frame rate the simulator node holds in real time at 955 Hz: the node runs in a
+  subprocess (python -m trunk_sim.simulator_node), this process counts the images
+  it receives on camera/image_raw and reads the rate the node reports on /diagnostics;
+- the lockstep rate: frames per second when a stand-in controller (in this process)
+  answers every frame at once.
+No asserts: figures only.
+"""
+
+import argparse
+import subprocess
+import sys
+import time
+
+import numpy as np
+from trunk_kinematics import default_config_path, RobotConfig
+from trunk_sim import TrunkCamera
+
+
+def _stats(times_s):
+    t = np.asarray(times_s) * 1e3
+    return float(np.median(t)), float(np.quantile(t, 0.99))
+
+
+def bench_render(frames: int) -> None:
+    """Print render times at 256 x 256 and 640 x 480, noise on (OpenCV on one thread)."""
+    import cv2
+    cv2.setNumThreads(1)  # as the simulator node does
+    cfg = RobotConfig.from_yaml()
+    model = cfg.model()
+    rng = np.random.default_rng(0)
+    qs = [model.sample_q(rng, bend=cfg.workspace_bend) for _ in range(frames)]
+    cam256 = TrunkCamera.from_config(cfg, noise_sigma=2.0, seed=1)
+    s = 480.0 / 256.0
+    K = np.array(cfg.K, dtype=float)
+    K[:2, :2] *= s
+    K[0, 2], K[1, 2] = 319.5, 239.5
+    cam640 = TrunkCamera(model, K, 640, 480, cfg.R0, cfg.x0, cfg.marker_size,
+                         cfg.marker_offset, body_radius=cfg.body_radius, noise_sigma=2.0,
+                         seed=1)
+    cases = (('render 256x256, noise 2', cam256.render),
+             ('render_frame 256x256, noise 2', cam256.render_frame),
+             ('render 640x480, noise 2', cam640.render))
+    for name, fn in cases:
+        for q in qs[:20]:  # warm up (marker patterns, caches)
+            fn(q)
+        times = []
+        for q in qs:
+            t0 = time.perf_counter()
+            fn(q)
+            times.append(time.perf_counter() - t0)
+        med, p99 = _stats(times)
+        print(f'{name:32s} median {med:6.3f} ms   p99 {p99:6.3f} ms   ({len(qs)} frames)')
+    print(f'(the 955 fps camera period is {1e3 / 955.0:.3f} ms)')
+
+
+def bench_node_realtime(seconds: float) -> None:
+    """Run the node in a subprocess at 955 Hz and count the frames it delivers."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import Image
+    from trunk_kinematics.ros_interface import RELIABLE_QOS, SENSOR_QOS
+    from trunk_kinematics.testing import isolate_dds
+
+    domain = isolate_dds()
+    cmd = [sys.executable, '-m', 'trunk_sim.simulator_node', '--ros-args',
+           '--params-file', default_config_path(), '-p', 'frame_rate:=955.0',
+           '-p', 'pixel_noise:=2.0', '-p', 'diagnostics_period:=1.0']
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    rclpy.init(domain_id=domain)
+    node = rclpy.create_node('bench_sim_counter')
+    stamps = []
+    rates = []
+    node.create_subscription(Image, 'camera/image_raw',
+                             lambda m: stamps.append(time.monotonic()), SENSOR_QOS)
+
+    def on_diag(msg):
+        for status in msg.status:
+            if status.name == 'trunk_sim: simulator':
+                for kv in status.values:
+                    if kv.key == 'frame rate achieved (Hz)':
+                        rates.append(float(kv.value))
+
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, RELIABLE_QOS)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 20.0
+        while not stamps and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        start = time.monotonic()
+        while time.monotonic() - start < seconds + 1.0:
+            executor.spin_once(timeout_sec=0.01)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    if len(stamps) < 2:
+        print('node real time: no images received')
+        return
+    t = np.array(stamps)
+    t = t[t >= t[0] + 1.0]  # skip the first second
+    received = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 else float('nan')
+    steady = rates[1:] if len(rates) > 2 else rates
+    reported = float(np.median(steady)) if steady else float('nan')
+    print(f'node real time at 955 Hz: received {received:7.1f} frames/s over '
+          f'{t[-1] - t[0]:.1f} s (best-effort subscriber in another process); node reports '
+          f'{reported:7.1f} Hz (median of {len(steady)} diagnostics)')
+
+
+def bench_lockstep(frames: int) -> None:
+    """Run the node in-process in lockstep with an answering stand-in controller."""
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+    from trunk_kinematics import load_parameters
+    from trunk_kinematics.ros_interface import make_joint_state, RELIABLE_QOS
+    from trunk_kinematics.testing import RosHarness
+    from trunk_sim.simulator_node import TrunkSimulator
+
+    params = dict(load_parameters(), clock_mode='lockstep', lockstep_timeout=0.2)
+    with RosHarness() as ros:
+        sim = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in params.items()]))
+        probe = ros.node('bench_controller')
+        names = sim.model.joint_names()
+        pub = probe.create_publisher(JointState, 'trunk/velocity_command', RELIABLE_QOS)
+        qdot = np.full(len(names), 0.01)
+        seen = []
+
+        def answer(msg):
+            seen.append(time.monotonic())
+            pub.publish(make_joint_state(names, msg.header.stamp, velocity=qdot))
+
+        probe.create_subscription(JointState, 'trunk/joint_states_true', answer,
+                                  RELIABLE_QOS)
+        ros.wait_for_subscribers(pub)
+        ros.spin_until(lambda: len(seen) >= frames + 10, timeout=60.0)
+        timeouts = sim.counts['lockstep timeouts']
+    t = np.array(seen[10:])
+    if len(t) > 1:
+        rate = (len(t) - 1) / (t[-1] - t[0])
+        print(f'node lockstep (in-process stand-in controller): {rate:7.1f} frames/s over '
+              f'{len(t)} frames, {timeouts} time-outs')
+
+
+def main() -> int:
+    """Run the benchmarks and print their figures."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
+    parser.add_argument('--frames', type=int, default=400, help='frames per render case')
+    parser.add_argument('--seconds', type=float, default=5.0, help='real-time run length')
+    args = parser.parse_args()
+    bench_render(args.frames)
+    bench_node_realtime(args.seconds)
+    bench_lockstep(args.frames)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
