@@ -24,9 +24,10 @@ from conftest import (closed_loop_nodes, dds_domain, log_tails, LoopWatch, NotCo
                       wait_until)
 import numpy as np
 from rclpy.node import NodeNameNonExistentError
+from trunk_controller.controller import task_error
 from trunk_kinematics import default_config_path, load_parameters, RobotConfig
 from trunk_system.demo import DEFAULT_GOAL_Q, DEFAULT_OBSTACLE
-from trunk_system.report import fit_log_slope, task_error
+from trunk_system.report import fit_log_slope
 
 FRAME_RATE = 240.0           # Hz of the lockstep loop: dt = 1/240 s (fewer frames per sim s)
 POSITION_TOL = 1e-3          # m: the main job's convergence criterion ...

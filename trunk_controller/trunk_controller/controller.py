@@ -112,9 +112,9 @@ def wrap_angle(angle: ArrayLike) -> np.ndarray:
 
 
 def task_error(p: ArrayLike, p_d: ArrayLike) -> np.ndarray:
-    """Return e = p - p_d [28] with the angle entries (theta_x, theta_y) wrapped, (5,)."""
+    """Return e = p - p_d [28] with the angle entries (theta_x, theta_y) wrapped, (..., 5)."""
     e = np.asarray(p, dtype=float) - np.asarray(p_d, dtype=float)
-    e[3:] = wrap_angle(e[3:])
+    e[..., 3:] = wrap_angle(e[..., 3:])
     return e
 
 

@@ -23,9 +23,11 @@ import numpy as np
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState
+from trunk_controller.controller import task_error
 from trunk_kinematics import RobotConfig, rot_x, rot_y
 from trunk_kinematics.ros_interface import (BASE_FRAME, joint_state_vector, LATCHED_QOS,
-                                            RELIABLE_QOS, SENSOR_QOS, sphere_markers)
+                                            RELIABLE_QOS, SENSOR_QOS, sphere_markers,
+                                            stamp_to_seconds)
 from visualization_msgs.msg import MarkerArray
 
 
@@ -132,7 +134,7 @@ class LoopMonitor(Node):
     def _on_truth(self, msg: JointState) -> None:
         q, problem = joint_state_vector(msg, self.names)
         if problem is None:
-            t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+            t = stamp_to_seconds(msg.header.stamp)
             with self.lock:
                 self.truth.append((t, q))
 
@@ -143,9 +145,7 @@ class LoopMonitor(Node):
             if not self.truth:
                 return None
             t, q = self.truth[-1]
-        p = self.model.task_pose(q)
-        e = p - self.p_d
-        e[3:] = np.angle(np.exp(1j * e[3:]))
+        e = task_error(self.model.task_pose(q), self.p_d)
         return t, float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
 
     def converged_since(self, position_tol: float, angle_tol: float) -> Optional[float]:
@@ -163,8 +163,7 @@ class LoopMonitor(Node):
             new = self.truth[self._conv_index:]
             self._conv_index = len(self.truth)
         for t, q in new:
-            e = self.model.task_pose(q) - self.p_d
-            e[3:] = np.angle(np.exp(1j * e[3:]))
+            e = task_error(self.model.task_pose(q), self.p_d)
             if np.linalg.norm(e[:3]) < position_tol and np.linalg.norm(e[3:]) < angle_tol:
                 if self._conv_start is None:
                     self._conv_start = t

@@ -27,6 +27,7 @@ import sys
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+from trunk_controller.controller import clearances, obstacle_array, task_error
 
 TOPICS = {
     'estimate': '/trunk/joint_states',
@@ -56,18 +57,15 @@ class RunData:
     counts: Dict[str, int] = field(default_factory=dict)
 
 
-def _stamp(msg) -> float:
-    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-
-
 def load_run(bag_path: str, names: Sequence[str]) -> RunData:
     """Read a run's topics from a rosbag2 bag (any storage rosbags reads)."""
     from geometry_msgs.msg import PoseStamped
     from rclpy.serialization import deserialize_message
     from rosbags.rosbag2 import Reader
     from sensor_msgs.msg import JointState
-    from trunk_kinematics import matrix_from_quaternion, tangent_angles
-    from trunk_kinematics.ros_interface import joint_state_vector, spheres_from_markers
+    from trunk_controller.controller import goal_from_pose
+    from trunk_kinematics.ros_interface import (joint_state_vector, spheres_from_markers,
+                                                stamp_to_seconds)
     from visualization_msgs.msg import MarkerArray
 
     est_t, est_q, true_t, true_q, cmd_t, cmd_v, goals = [], [], [], [], [], [], []
@@ -84,24 +82,21 @@ def load_run(bag_path: str, names: Sequence[str]) -> RunData:
                 msg = deserialize_message(bytes(raw), JointState)
                 q, problem = joint_state_vector(msg, names)
                 if problem is None:
-                    (est_t if topic == TOPICS['estimate'] else true_t).append(_stamp(msg))
-                    (est_q if topic == TOPICS['estimate'] else true_q).append(q)
+                    estimate = topic == TOPICS['estimate']
+                    (est_t if estimate else true_t).append(stamp_to_seconds(msg.header.stamp))
+                    (est_q if estimate else true_q).append(q)
             elif topic == TOPICS['command']:
                 msg = deserialize_message(bytes(raw), JointState)
                 v, problem = joint_state_vector(msg, names, 'velocity')
                 if problem is None:
-                    cmd_t.append(_stamp(msg))
+                    cmd_t.append(stamp_to_seconds(msg.header.stamp))
                     cmd_v.append(v)
             elif topic == TOPICS['goal']:
                 msg = deserialize_message(bytes(raw), PoseStamped)
-                o = msg.pose.orientation
-                try:
-                    R = matrix_from_quaternion([o.x, o.y, o.z, o.w])
-                except ValueError:
-                    continue
-                tx, ty = tangent_angles(R[:, 2])
-                p = msg.pose.position
-                goals.append((_stamp(msg), np.array([p.x, p.y, p.z, tx, ty])))
+                p, o = msg.pose.position, msg.pose.orientation
+                p_d, _ = goal_from_pose([p.x, p.y, p.z], [o.x, o.y, o.z, o.w])
+                if p_d is not None:
+                    goals.append((stamp_to_seconds(msg.header.stamp), p_d))
             elif topic == TOPICS['obstacles']:
                 msg = deserialize_message(bytes(raw), MarkerArray)
                 obstacles, _ = spheres_from_markers(msg)
@@ -117,18 +112,6 @@ def load_run(bag_path: str, names: Sequence[str]) -> RunData:
         t_true=np.asarray(true_t, float)[order_t], q_true=arr(true_q, n)[order_t],
         t_cmd=np.asarray(cmd_t, float), qdot_cmd=arr(cmd_v, n), goals=goals,
         obstacles=obstacles, image_count=image_count, counts=counts)
-
-
-def wrap(angle: np.ndarray) -> np.ndarray:
-    """Wrap angles to (-pi, pi]."""
-    return np.angle(np.exp(1j * np.asarray(angle)))
-
-
-def task_error(p: np.ndarray, p_d: np.ndarray) -> np.ndarray:
-    """Return e = p - p_d with the angle components wrapped, (..., 5)."""
-    e = np.asarray(p, float) - p_d
-    e[..., 3:] = wrap(e[..., 3:])
-    return e
 
 
 def goal_at(goals: List[Tuple[float, np.ndarray]], t: np.ndarray) -> np.ndarray:
@@ -150,12 +133,9 @@ def clearance(model, q: np.ndarray, obstacles, body_radius: float,
     """Return the body's minimum clearance to the obstacle spheres (m); inf if none."""
     if not obstacles:
         return math.inf
-    pts = model.backbone(q, points_per_section)
-    best = math.inf
-    for centre, radius in obstacles:
-        d = np.linalg.norm(pts - centre, axis=1).min() - radius - body_radius
-        best = min(best, float(d))
-    return best
+    centres, radii = obstacle_array(obstacles)
+    return float(clearances(model.backbone(q, points_per_section), centres, radii,
+                            body_radius).min())
 
 
 def fit_log_slope(t: np.ndarray, e: np.ndarray, high: float = 0.5, low: float = 1e-2
