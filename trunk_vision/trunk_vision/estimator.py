@@ -1,36 +1,53 @@
 """
-Shape of the trunk from the plate corners of one image (paper Section 3); ROS-free.
+Shape of the trunk from the marker corners seen by one or several cameras; ROS-free.
+
+The general form, ``MultiCameraEstimator(model, cameras, markers)``, takes per camera
+(``trunk_kinematics.CameraModel``) the undistorted pixel corners of every marker
+(``trunk_kinematics.Marker``, identified by its ArUco id) it sees, and fits q to all of
+them at once. The one-camera form of DESIGN.md, ``ShapeEstimator(model, K, R0, x0,
+marker_size, marker_offset)``, is the same estimator with one camera named ``camera``
+and the flag rig (marker id s on section s): its corners are keyed by section.
 
 Two methods:
 
-``homography`` (the paper's path): per visible plate, ``R_s`` from the homography of
-its reference and current corners (``plane_rotation``), then ``R_{s-1}^s =
-R_{s-1}^T R_s`` from the known ``R0`` [26] and the model's full-range
-``section_joints``. A section needs its own plate and the one before it.
+``homography`` (the paper's path, kept for comparison): per camera and per marker,
+the marker's rotation from the homography of its reference and current corners
+(``plane_rotation_full``), then the section end's rotation in base; the rotations of
+one section end seen through several markers or cameras are averaged (chordal mean);
+then ``R_{s-1}^s = R_{s-1}^T R_s`` [26] and the model's full-range ``section_joints``.
+A section needs its own end and the one before it.
 
-``refined`` (the default): a robust nonlinear least-squares fit of q to all visible
-corners through the model and the camera (``m = R0 X + x0``, ``p = K m``), with the
-analytic Jacobian (frames, joint twists and the chain rule through the projection),
-started from the previous estimate or the homography solution. It uses the plates'
-positions as well as their rotations, and couples all sections, so a section whose
-own plate is hidden is still estimated when plates beyond it are seen. Sections that
-cannot be observed (beyond the last visible plate, or with a large posterior
-uncertainty of their end frame) are reported not valid.
+``refined`` (the default): one robust nonlinear least-squares fit of q to every corner
+of every camera through the model and each camera (``m = R0 X + x0``, ``p = K m``),
+the joint reprojection error, with the analytic Jacobian. It starts from the prior
+(the previous estimate, or a prediction) and, when that fit does not reach the data
+(it stops short, or some marker's corners stay off by more than ``restart_px``), from
+a cold start: a search along the chain, section by section, of (phi, kappa) on a grid
+against that section's markers, each followed by Gauss-Newton steps. A fit that still
+does not converge is reported NOT_CONVERGED, never OK.
+
+Validity: a section is valid when it lies between two observed anchors (the base or
+section ends with a marker seen) with at most one unobserved end between them, and the
+posterior uncertainty of its own shape (its chord) is small; ``end_valid`` also needs
+the end position's posterior std within ``max_position_std``. The posterior covariance
+of q (Gauss-Newton, ``corner_sigma`` px per corner) comes with each estimate.
 """
 
 from dataclasses import dataclass, field
 import enum
-from typing import Dict, Mapping, Optional, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
-from scipy.optimize import least_squares
-from trunk_kinematics import marker_corners_local, TrunkModel
-from trunk_kinematics.model import arc_df as _df, arc_dg as _dg, arc_f as _f, arc_g as _g
+from trunk_kinematics import CameraModel, flag_rig, LEGACY_CAMERA_NAME, MarkerSet, TrunkModel
+from trunk_kinematics.model import arc_df as _df, arc_dg as _dg
 from trunk_kinematics.model import cross3 as _cross
 
 from .homography import plane_rotation_full, PlaneStatus
 
 Corners = Mapping[int, np.ndarray]
+"""Marker id (or section, in the one-camera form) -> (4, 2) undistorted pixels."""
+Observations = Mapping[str, Corners]
+"""Camera name -> its corners."""
 
 
 class Method(enum.Enum):
@@ -45,8 +62,9 @@ class EstimateStatus(enum.Enum):
 
     OK = 'ok'
     PARTIAL = 'some sections not observable'
-    NO_PLATES = 'no usable plates'
+    NO_PLATES = 'no usable markers'
     FAILED = 'no consistent solution'
+    NOT_CONVERGED = 'the fit did not converge'
 
 
 @dataclass
@@ -62,6 +80,7 @@ class ShapeEstimate:
     method: Method
     status: EstimateStatus
     plates_used: Tuple[int, ...] = ()
+    """Marker ids used (sections in the one-camera form)."""
     iterations: int = 0
     section_position_std: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """Posterior std of each section end position in base (m); inf if unknown."""
@@ -69,46 +88,52 @@ class ShapeEstimate:
     """Posterior std of each section's chord in its start frame (m): its own shape."""
     end_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     """Per section (N,): its end position in base is determined: every section up to
-    it is valid and the position std is within the limit. (A seen plate alone does
-    not fix its section's end: the end lies off the marker, and a small marker's
-    rotation is nearly ambiguous.)"""
+    it is valid and the position std is within the limit."""
+    covariance: Optional[np.ndarray] = None
+    """Posterior covariance of q (2N, 2N) (corner_sigma px per corner); rows and
+    columns of sections beyond the last observed one are inf on the diagonal."""
+    converged: bool = False
+    """The least-squares fit met its convergence test (refined)."""
+    marker_rms: Dict[Tuple[str, int], float] = field(default_factory=dict)
+    """(camera, marker id) -> RMS corner error of the fit (px)."""
+    cold_start: bool = False
+    """The fit came from a cold start (the prior's fit did not reach the data)."""
 
 
-def plate_points_jacobian(model: TrunkModel, q: np.ndarray, local: np.ndarray,
-                          n_active: Optional[int] = None, with_jacobian: bool = True):
+# ---------------------------------------------------------------- kinematics of points
+def points_jacobian(model: TrunkModel, q: np.ndarray, sections: np.ndarray,
+                    local: np.ndarray, with_jacobian: bool = True, frames=None):
     """
-    Return points fixed in each section's end frame, in base, with dX/dq.
+    Return points fixed in section end frames, in base, with dX/dq.
 
     Parameters
     ----------
     model : TrunkModel
-        The robot.
     q : (2N,)
-        Joint vector.
+    sections : (P,) int
+        The section (1..N) whose end frame holds each point.
     local : (P, 3)
-        Points in an end frame (the same for every section: the plate corners).
-    n_active : int, optional
-        Only sections 1..n_active (default all).
+        The points in their end frames.
     with_jacobian : bool
         False: J is None.
+    frames : (N+1, 4, 4), optional
+        ``model.frames(q)`` when already computed.
 
     Returns
     -------
     frames : (N+1, 4, 4)
-    X : (n_active, P, 3)
-        The points of plate s (1-based) at X[s-1].
-    J : (n_active, P, 3, 2N)
-        dX/dq; plate s depends on the joints of sections 1..s only.
+    X : (P, 3)
+    J : (P, 3, 2N)
+        A point of section s depends on the joints of sections 1..s only.
 
     """
-    n = model.n_sections
-    na = n if n_active is None else int(n_active)
-    T = model.frames(q)
+    T = model.frames(q) if frames is None else frames
     R = T[:, :3, :3]
     o = T[:, :3, 3]
-    X = np.einsum('sij,pj->spi', R[1:na + 1], local) + o[1:na + 1, None, :]
+    X = np.einsum('pij,pj->pi', R[sections], local) + o[sections]
     if not with_jacobian:
         return T, X, None
+    n = model.n_sections
     lengths = model.section_lengths
     phi = q[0::2]
     theta = q[1::2] * lengths
@@ -118,21 +143,638 @@ def plate_points_jacobian(model: TrunkModel, q: np.ndarray, local: np.ndarray,
     v_kappa = np.einsum('nij,nj->ni', R[:-1], dt_local)     # velocity of o_k per kappa_k
     w_kappa = -lengths[:, None] * R[1:, :, 1]               # rotation rate per kappa_k
     z_prev = R[:-1, :, 2]
-    J = np.zeros((na, local.shape[0], 3, 2 * n))
-    # plate s (rows) moves with the joints of every section k <= s (columns)
-    d_start = X[:, None] - o[None, :na, None, :]                   # (s, k, P, 3)
-    d_end = X[:, None] - o[None, 1:na + 1, None, :]
-    j_phi = _cross(z_prev[None, :na, None, :], d_start)
-    j_kappa = v_kappa[None, :na, None, :] + _cross(w_kappa[None, :na, None, :], d_end)
-    lower = (np.arange(na)[:, None] >= np.arange(na)[None, :])[:, :, None, None]
-    J[..., 0:2 * na:2] = np.moveaxis(np.where(lower, j_phi, 0.0), 1, -1)
-    J[..., 1:2 * na:2] = np.moveaxis(np.where(lower, j_kappa, 0.0), 1, -1)
+    d_start = X[:, None, :] - o[None, :-1, :]                # (P, N, 3)
+    d_end = X[:, None, :] - o[None, 1:, :]
+    j_phi = _cross(z_prev[None], d_start)                    # (P, N, 3)
+    j_kappa = v_kappa[None] + _cross(w_kappa[None], d_end)
+    mask = (np.arange(1, n + 1)[None, :] <= sections[:, None])[:, :, None]
+    J = np.empty((X.shape[0], 3, 2 * n))
+    J[:, :, 0::2] = np.where(mask, j_phi, 0.0).transpose(0, 2, 1)
+    J[:, :, 1::2] = np.where(mask, j_kappa, 0.0).transpose(0, 2, 1)
     return T, X, J
 
 
-class ShapeEstimator:
+def plate_points_jacobian(model: TrunkModel, q: np.ndarray, local: np.ndarray,
+                          n_active: Optional[int] = None, with_jacobian: bool = True):
     """
-    Estimate q from the pixel corners of the plates.
+    Return the same points of every section's end frame, in base, with dX/dq.
+
+    The first design's plates: ``local`` (P, 3) in each end frame. Returns ``frames``,
+    ``X (n_active, P, 3)`` and ``J (n_active, P, 3, 2N)`` (plate s at index s - 1).
+    """
+    n = model.n_sections
+    na = n if n_active is None else int(n_active)
+    p = local.shape[0]
+    sections = np.repeat(np.arange(1, na + 1), p)
+    pts = np.tile(local, (na, 1))
+    T, X, J = points_jacobian(model, q, sections, pts, with_jacobian)
+    X = X.reshape(na, p, 3)
+    return T, X, None if J is None else J.reshape(na, p, 3, 2 * n)
+
+
+@dataclass
+class _Pack:
+    """The observations of one estimate as arrays, in one fixed order."""
+
+    keys: List[Tuple[str, int]]           # (camera, marker id) per observed marker, (V,)
+    sections: np.ndarray                  # (V,)
+    local: np.ndarray                     # (V, 4, 3) corners in the end frame
+    meas: np.ndarray                      # (V, 4, 2) undistorted pixels
+    KR: np.ndarray                        # (V, 3, 3): K R0 of the marker's camera
+    Kx: np.ndarray                        # (V, 3): K x0
+    n_active: int                         # last observed section
+
+    @property
+    def anchors(self) -> List[int]:
+        """Return the sections with at least one observed marker, ascending."""
+        return sorted(set(int(s) for s in self.sections))
+
+
+class MultiCameraEstimator:
+    """
+    Estimate q from the corners of the markers seen by several cameras.
+
+    Parameters
+    ----------
+    model : TrunkModel
+    cameras : sequence of CameraModel
+        Corners are given in their undistorted (ideal pinhole) pixels.
+    markers : MarkerSet
+    q_ref : (2N,), optional
+        Configuration of the reference image (default straight).
+    reference_corners : dict camera -> (dict marker id -> (4, 2)), optional
+        Corners of the reference images (the homography method); predicted from the
+        model at q_ref where not given.
+    method : str or Method
+        'refined' (default) or 'homography'.
+    f_scale : float
+        Huber scale of the refinement (px per corner).
+    max_iterations : int
+        Levenberg-Marquardt iterations of a warm start at most (a cold start gets 4x).
+    corner_sigma : float
+        Assumed corner noise (px) for the posterior covariance.
+    restart_px : float
+        A warm fit any of whose markers keeps an RMS corner error above this (px) is
+        retried from a cold start.
+    max_rms_px : float
+        A fit whose RMS exceeds this (px) is not consistent (FAILED).
+    max_position_std : float
+        A section end whose position std in base exceeds this (m) is not end_valid.
+    max_chord_std : float
+        A section whose own chord std exceeds this (m) is not valid.
+
+    """
+
+    def __init__(self, model: TrunkModel, cameras: Sequence[CameraModel], markers: MarkerSet,
+                 q_ref=None, reference_corners: Optional[Mapping[str, Corners]] = None,
+                 method='refined', f_scale: float = 1.0, max_iterations: int = 12,
+                 corner_sigma: float = 0.1, restart_px: float = 0.3,
+                 max_rms_px: float = 3.0, max_position_std: float = 0.01,
+                 max_chord_std: float = 0.005) -> None:
+        self.model = model
+        self.cameras = tuple(cameras)
+        if not self.cameras:
+            raise ValueError('the estimator needs at least one camera')
+        self.camera_index = {c.name: i for i, c in enumerate(self.cameras)}
+        if len(self.camera_index) != len(self.cameras):
+            raise ValueError('camera names must be distinct')
+        if markers.n_sections != model.n_sections:
+            raise ValueError('the markers are of a robot with another number of sections')
+        self.markers = markers
+        n = model.n_sections
+        self.q_ref = np.zeros(2 * n) if q_ref is None else model.check_q(q_ref).copy()
+        self.method = Method(method)
+        self.f_scale = float(f_scale)
+        self.max_iterations = int(max_iterations)
+        self.corner_sigma = float(corner_sigma)
+        self.restart_px = float(restart_px)
+        self.max_rms_px = float(max_rms_px)
+        self.max_position_std = float(max_position_std)
+        self.max_chord_std = float(max_chord_std)
+        self._KR = np.stack([c.K @ c.R0 for c in self.cameras])
+        self._Kx = np.stack([c.K @ c.x0 for c in self.cameras])
+        # rotation of each marker frame in its end frame, and the end-frame origin
+        self._R_end_marker = np.stack([m.T_end_marker[:3, :3] for m in markers])
+        self.references: Dict[str, Dict[int, np.ndarray]] = {}
+        """Camera -> marker id -> (4, 2) corners of the reference image (homography)."""
+        predicted = self.predict_all(self.q_ref)
+        for cam in self.cameras:
+            given = (reference_corners or {}).get(cam.name, {})
+            ref = dict(predicted[cam.name])
+            ref.update({int(i): np.asarray(c, dtype=float).reshape(4, 2)
+                        for i, c in given.items()})
+            self.references[cam.name] = ref
+        self.q_prev: Optional[np.ndarray] = None
+        self._ambiguity_cache = None
+        self._scale = np.ones(2 * n)
+        self._scale[1::2] = model.section_lengths
+
+    # ------------------------------------------------------------ projection
+    @property
+    def reference_corners(self) -> Dict[str, Dict[int, np.ndarray]]:
+        """Return the reference corners: camera -> marker id -> (4, 2)."""
+        return self.references
+
+    def predict_corners(self, q, undistorted: bool = True) -> Dict[str, Dict[int, np.ndarray]]:
+        """Return every marker's corners projected at q: camera -> id -> (4, 2)."""
+        return self.predict_all(q, undistorted)
+
+    def predict_all(self, q, undistorted: bool = True) -> Dict[str, Dict[int, np.ndarray]]:
+        """
+        Return every marker's corners projected at q, per camera: name -> id -> (4, 2).
+
+        Markers behind a camera are left out; with ``undistorted`` False, the raw
+        (distorted) pixels.
+        """
+        q = self.model.check_q(q)
+        X = self.markers.corners_base(self.model.frames(q))             # (M, 4, 3)
+        out = {}
+        for cam in self.cameras:
+            z = cam.depth(X)
+            ok = np.all(z > 1e-3, axis=1)
+            px = cam.project(np.where(ok[:, None, None], X, cam.position + cam.R0[2]),
+                             distort=not undistorted)
+            out[cam.name] = {m.id: px[i] for i, m in enumerate(self.markers) if ok[i]}
+        return out
+
+    def facing(self, q, min_cos: float = 0.0) -> Dict[str, Dict[int, bool]]:
+        """Tell per camera and marker whether its face is towards the camera at q."""
+        T = self.model.frames(self.model.check_q(q))
+        X = self.markers.corners_base(T).mean(axis=1)
+        normals = np.einsum('mij,mjk->mik', T[self.markers.sections, :3, :3],
+                            self._R_end_marker)[:, :, 2]
+        out = {}
+        for cam in self.cameras:
+            view = cam.position - X
+            cos = np.einsum('mi,mi->m', normals, view) / np.linalg.norm(view, axis=1)
+            out[cam.name] = {m.id: bool(cos[i] > min_cos) for i, m in enumerate(self.markers)}
+        return out
+
+    def reset(self) -> None:
+        """Forget the previous estimate (the next refinement starts cold)."""
+        self.q_prev = None
+        self._ambiguity_cache = None
+
+    # ------------------------------------------------------------ observations
+    def _pack(self, observations: Observations) -> Optional[_Pack]:
+        """Return the usable observations as arrays (None when there is none)."""
+        keys, sections, local, meas, KR, Kx = [], [], [], [], [], []
+        for name, corners in observations.items():
+            ci = self.camera_index.get(name)
+            if ci is None or corners is None:
+                continue
+            for mid, c in corners.items():
+                try:
+                    mid = int(mid)
+                    c = np.asarray(c, dtype=float)
+                except (TypeError, ValueError):
+                    continue
+                k = self.markers.index.get(mid)
+                if k is None or c.shape != (4, 2) or not np.all(np.isfinite(c)):
+                    continue
+                keys.append((name, mid))
+                sections.append(self.markers.sections[k])
+                local.append(self.markers.corners_local[k])
+                meas.append(c)
+                KR.append(self._KR[ci])
+                Kx.append(self._Kx[ci])
+        if not keys:
+            return None
+        sections = np.array(sections, dtype=int)
+        return _Pack(keys, sections, np.array(local), np.array(meas), np.array(KR),
+                     np.array(Kx), int(sections.max()))
+
+    def residuals_jacobian(self, q: np.ndarray, pack: _Pack, with_jacobian: bool = True):
+        """
+        Return the corner residuals (8 V,) and their Jacobian (8 V, 2N) at q.
+
+        The residual of corner i of observation v is its projection minus its
+        measurement (px), in the order of the pack.
+        """
+        V = len(pack.keys)
+        secs = np.repeat(pack.sections, 4)
+        _, X, J = points_jacobian(self.model, q, secs, pack.local.reshape(-1, 3),
+                                  with_jacobian)
+        KR = np.repeat(pack.KR, 4, axis=0)                        # (4V, 3, 3)
+        p = np.einsum('pij,pj->pi', KR, X) + np.repeat(pack.Kx, 4, axis=0)
+        w = p[:, 2:3]
+        uv = p[:, :2] / w
+        r = (uv - pack.meas.reshape(-1, 2)).reshape(-1)
+        if not with_jacobian:
+            return r, None
+        dp = np.einsum('pij,pjn->pin', KR, J)                     # (4V, 3, 2N)
+        duv = (dp[:, :2, :] - uv[:, :, None] * dp[:, 2:3, :]) / w[:, :, None]
+        del V
+        return r, duv.reshape(-1, self.model.n_joints)
+
+    # ------------------------------------------------------------ public API
+    def estimate(self, observations: Observations) -> Tuple[np.ndarray, np.ndarray]:
+        """Return (q (2N,), valid (N,) bool) from the corners of every camera."""
+        result = self.estimate_full(observations)
+        return result.q, result.valid
+
+    def estimate_full(self, observations: Observations, method=None,
+                      q_init: Optional[np.ndarray] = None, allow_cold: bool = True
+                      ) -> ShapeEstimate:
+        """
+        Estimate with every detail (see ShapeEstimate).
+
+        Parameters
+        ----------
+        observations : dict camera name -> (dict marker id -> (4, 2) undistorted px)
+        method : str or Method, optional
+            Overrides the estimator's method.
+        q_init : (2N,), optional
+            The prior of the warm start (default: the previous estimate).
+        allow_cold : bool
+            False: no cold start; a warm fit that does not reach the data is reported
+            NOT_CONVERGED (a real-time caller runs ``estimate_full`` with a cold start
+            in a worker instead).
+
+        """
+        method = self.method if method is None else Method(method)
+        n = self.model.n_sections
+        pack = self._pack(observations)
+        if pack is None:
+            q = self.q_prev.copy() if self.q_prev is not None else self.q_ref.copy()
+            return ShapeEstimate(q, np.zeros(n, bool), np.inf, method,
+                                 EstimateStatus.NO_PLATES, (), 0, np.full(n, np.inf),
+                                 np.full(n, np.inf), np.zeros(n, bool))
+        if method == Method.HOMOGRAPHY:
+            return self._homography_estimate(pack)
+        prior = None
+        if q_init is not None:
+            prior = self.model.check_q(q_init)
+        elif self.q_prev is not None:
+            prior = self.q_prev
+        best = None
+        if prior is not None:
+            best = self._refine(pack, prior, self.max_iterations)
+        if best is None or (allow_cold and not self._reaches_data(best)):
+            if allow_cold:
+                cold = self._refine(pack, self._cold_start(pack, prior),
+                                    4 * self.max_iterations)
+                cold.cold_start = True
+                if best is None or cold.reprojection_rms < best.reprojection_rms or \
+                        (cold.converged and not best.converged):
+                    best = cold
+        key = tuple(pack.anchors)
+        if best.cold_start or self._ambiguity_cache is None or \
+                self._ambiguity_cache[0] != key:
+            flagged = self._ambiguous_sections(pack, best)
+        else:
+            flagged = self._ambiguity_cache[1]
+        self._ambiguity_cache = (key, flagged)
+        for s in flagged:
+            best.valid[s - 1] = False
+        best.end_valid &= np.logical_and.accumulate(best.valid)
+        if not best.converged or not self._reaches_data(best):
+            best.status = EstimateStatus.NOT_CONVERGED
+            best.valid[:] = False
+            best.end_valid[:] = False
+        elif best.reprojection_rms > self.max_rms_px:
+            best.status = EstimateStatus.FAILED
+            best.valid[:] = False
+            best.end_valid[:] = False
+        else:
+            best.status = EstimateStatus.OK if best.valid.all() else (
+                EstimateStatus.PARTIAL if best.valid.any() else EstimateStatus.FAILED)
+            if best.valid.any():
+                self.q_prev = best.q.copy()
+        return best
+
+    def _reaches_data(self, est: ShapeEstimate) -> bool:
+        """Tell whether every marker's corners are fitted within restart_px (RMS)."""
+        return est.converged and all(v <= self.restart_px for v in est.marker_rms.values())
+
+    # ------------------------------------------------------------ homography
+    def _end_rotations(self, pack: _Pack) -> Dict[int, np.ndarray]:
+        """Return each observed section end's rotation in base from the homographies."""
+        sums: Dict[int, np.ndarray] = {}
+        q_ref_T = self.model.frames(self.q_ref)
+        for v, (name, mid) in enumerate(pack.keys):
+            cam = self.cameras[self.camera_index[name]]
+            ref = self.references[name].get(mid)
+            if ref is None:
+                continue
+            k = self.markers.index[mid]
+            s = int(pack.sections[v])
+            R_end_marker = self._R_end_marker[k]
+            R_ref = cam.R0 @ q_ref_T[s, :3, :3] @ R_end_marker
+            res = plane_rotation_full(ref, pack.meas[v], cam.K, R_ref)
+            if res.R is None or res.status not in (PlaneStatus.OK, PlaneStatus.PURE_ROTATION,
+                                                   PlaneStatus.PRIOR_FALLBACK):
+                continue
+            R_end = cam.R0.T @ res.R @ R_end_marker.T
+            sums[s] = sums.get(s, np.zeros((3, 3))) + R_end
+        out = {}
+        for s, M in sums.items():
+            U, _, Vt = np.linalg.svd(M)           # chordal mean of the rotations
+            out[s] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        return out
+
+    def _homography_q(self, pack: _Pack):
+        """Return q from the end rotations and chaining, and valid per section."""
+        n = self.model.n_sections
+        base = self.q_prev if self.q_prev is not None else self.q_ref
+        q = base.copy()
+        valid = np.zeros(n, bool)
+        R = {0: np.eye(3)}
+        R.update(self._end_rotations(pack))
+        lengths = self.model.section_lengths
+        for s in range(1, n + 1):
+            if s in R and (s - 1) in R:
+                phi, kappa = self.model.section_joints(R[s - 1].T @ R[s], lengths[s - 1])
+                q[2 * s - 2], q[2 * s - 1] = phi, kappa
+                valid[s - 1] = True
+            elif s in R:
+                # end s-1 unseen: sections k+1..s share the rotation between the last
+                # known end k and this one (a start for the refinement)
+                k = max(j for j in R if j < s)
+                phi, kappa = self.model.section_joints(R[k].T @ R[s], lengths[k:s].sum())
+                for j in range(k + 1, s + 1):
+                    q[2 * j - 2] = phi if j == k + 1 else 0.0
+                    q[2 * j - 1] = kappa
+        return q, valid
+
+    def _homography_estimate(self, pack: _Pack) -> ShapeEstimate:
+        n = self.model.n_sections
+        q, valid = self._homography_q(pack)
+        r, _ = self.residuals_jacobian(q, pack, False)
+        rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2.0))
+        status = EstimateStatus.OK if valid.all() else (
+            EstimateStatus.PARTIAL if valid.any() else EstimateStatus.FAILED)
+        if valid.any():
+            self.q_prev = q.copy()
+        return ShapeEstimate(q, valid, rms, Method.HOMOGRAPHY, status,
+                             tuple(sorted({k[1] for k in pack.keys})), 0,
+                             np.full(n, np.inf), np.full(n, np.inf),
+                             np.logical_and.accumulate(valid), converged=bool(valid.any()))
+
+    # ------------------------------------------------------------ cold start
+    def _candidates(self, s: int, n_phi: int, n_theta: int):
+        """Return (C, 4, 4) section transforms of section s on a (phi, kappa l) grid."""
+        length = self.model.section_lengths[s - 1]
+        bend = self.model.max_bend[s - 1]
+        phi, theta = np.meshgrid(np.linspace(-np.pi, np.pi, n_phi, endpoint=False),
+                                 np.linspace(-bend, bend, n_theta), indexing='ij')
+        q = np.stack([phi.reshape(-1), theta.reshape(-1) / length], axis=1)   # (C, 2)
+        # the model's section transform for every candidate at once: a chain of C
+        # sections of this length, evaluated section by section without chaining
+        grid = TrunkModel(np.full(q.shape[0], length))
+        return grid.section_transforms(q.reshape(-1)), q
+
+    def _section_cost(self, T: np.ndarray, pack: _Pack, rows: np.ndarray) -> np.ndarray:
+        """Return the squared corner error of observations ``rows`` at end frames T."""
+        local = pack.local[rows]                                      # (v, 4, 3)
+        X = np.einsum('...ij,vpj->...vpi', T[..., :3, :3], local) + \
+            T[..., None, None, :3, 3]
+        p = np.einsum('vij,...vpj->...vpi', pack.KR[rows], X) + pack.Kx[rows][:, None, :]
+        z = p[..., 2]
+        uv = p[..., :2] / np.where(np.abs(z) > 1e-9, z, 1e-9)[..., None]
+        cost = np.sum((uv - pack.meas[rows]) ** 2, axis=(-1, -2, -3))
+        return np.where(np.all(z > 1e-3, axis=(-1, -2)), cost, np.inf)
+
+    def _cold_start(self, pack: _Pack, q_base: Optional[np.ndarray]) -> np.ndarray:
+        """
+        Return a start for the refinement that needs no prior.
+
+        Section by section along the chain: a grid search of (phi, kappa) of the
+        section ending at each observed end (of the two sections ending at it when the
+        end before it is unobserved), against that end's markers in every camera, then
+        a few Gauss-Newton steps on those joints; longer unobserved runs keep
+        ``q_base`` (the prior, or q_ref).
+        """
+        q = (self.q_ref if q_base is None else q_base).copy()
+        anchors = set(pack.anchors)
+        for s in range(1, pack.n_active + 1):
+            if s not in anchors:
+                continue
+            rows = np.flatnonzero(pack.sections == s)
+            T_prev = self.model.frames(q)
+            pair = s >= 2 and (s - 1) not in anchors and (s - 2 == 0 or (s - 2) in anchors)
+            if pair:
+                A1, c1 = self._candidates(s - 1, 12, 9)
+                A2, c2 = self._candidates(s, 24, 13)
+                T = np.einsum('ij,ajk,bkl->abil', T_prev[s - 2], A1, A2)
+                cost = self._section_cost(T, pack, rows).reshape(-1)
+                cand = [np.concatenate([c1[k // len(c2)], c2[k % len(c2)]])
+                        for k in np.argsort(cost)[:6]]
+                cols = [2 * s - 4, 2 * s - 3, 2 * s - 2, 2 * s - 1]
+            else:
+                A, c = self._candidates(s, 24, 13)
+                T = np.einsum('ij,ajk->aik', T_prev[s - 1], A)
+                cost = self._section_cost(T, pack, rows)
+                cand = [c[k] for k in np.argsort(cost)[:3]]
+                cols = [2 * s - 2, 2 * s - 1]
+            sub = _Pack([pack.keys[r] for r in rows], pack.sections[rows], pack.local[rows],
+                        pack.meas[rows], pack.KR[rows], pack.Kx[rows], s)
+            best = None
+            for x in cand:
+                qc = q.copy()
+                qc[cols] = x
+                for _ in range(10):
+                    r, Jr = self.residuals_jacobian(qc, sub)
+                    step = np.linalg.lstsq(Jr[:, cols], -r, rcond=None)[0]
+                    step *= min(1.0, 0.3 / max(np.max(np.abs(step * self._scale[cols])),
+                                               1e-12))
+                    qc[cols] += step
+                    qc = self.model.clip_to_limits(qc)
+                    if np.max(np.abs(step)) < 1e-9:
+                        break
+                r, _ = self.residuals_jacobian(qc, sub, False)
+                c2sum = float(r @ r)
+                if best is None or c2sum < best[0]:
+                    best = (c2sum, qc)
+            q = best[1]
+        return q
+
+    # ------------------------------------------------------------ ambiguity
+    def _chords(self, q: np.ndarray) -> np.ndarray:
+        """Return each section's chord in its start frame, (N, 3)."""
+        T = self.model.frames(q)
+        return np.einsum('sji,sj->si', T[:-1, :3, :3], T[1:, :3, 3] - T[:-1, :3, 3])
+
+    def _ambiguous_sections(self, pack: _Pack, best: ShapeEstimate,
+                            tolerance_px: float = 0.1, starts: int = 6) -> set:
+        """
+        Return the sections around unobserved ends whose shape the images do not fix.
+
+        Two sections that share one observed end (the end between them unseen) may
+        have another solution that fits as well, above all when that end is seen
+        through one small marker (the two-fold planar pose ambiguity). The refinement
+        is restarted from the best grid candidates of the pair; when a solution
+        within ``tolerance_px`` of the best RMS gives a different shape (chord farther
+        than max_chord_std), both sections are reported not valid.
+        """
+        flagged = set()
+        anchors = set(pack.anchors)
+        q_sol = best.q
+        chords = self._chords(q_sol)
+        for s in range(1, pack.n_active):
+            if s in anchors or (s + 1) not in anchors or not (s == 1 or (s - 1) in anchors):
+                continue
+            if not (best.valid[s - 1] or best.valid[s]):
+                continue
+            T = self.model.frames(q_sol)
+            rows = np.flatnonzero(pack.sections == s + 1)
+            A1, c1 = self._candidates(s, 12, 9)
+            A2, c2 = self._candidates(s + 1, 24, 13)
+            Tc = np.einsum('ij,ajk,bkl->abil', T[s - 1], A1, A2)
+            cost = self._section_cost(Tc, pack, rows).reshape(-1)
+            for k in np.argsort(cost)[:starts]:
+                qa = q_sol.copy()
+                qa[2 * s - 2:2 * s] = c1[k // len(c2)]
+                qa[2 * s:2 * s + 2] = c2[k % len(c2)]
+                alt = self._refine(pack, qa, self.max_iterations)
+                if alt.reprojection_rms > best.reprojection_rms + tolerance_px:
+                    continue
+                diff = np.linalg.norm(self._chords(alt.q)[s - 1:s + 1] - chords[s - 1:s + 1],
+                                      axis=1)
+                if np.any(diff > self.max_chord_std):
+                    flagged |= {s, s + 1}
+                    break
+        return flagged
+
+    # ------------------------------------------------------------ refinement
+    def _refine(self, pack: _Pack, q0: np.ndarray, max_iterations: int) -> ShapeEstimate:
+        """Fit q to the pack from q0 (Levenberg-Marquardt, Huber); posterior and validity."""
+        n = self.model.n_sections
+        na = 2 * pack.n_active
+        # a weak prior keeps the twist of straight sections determined (px per rad)
+        prior_w = 1e-3
+        scale = self._scale[:na]
+        kmax = 1.05 * self.model.kappa_limits[:pack.n_active]
+        lo = np.full(na, -np.inf)
+        hi = np.full(na, np.inf)
+        lo[1::2], hi[1::2] = -kmax, kmax
+        x_prior = np.asarray(q0, dtype=float)[:na].copy()
+        x_start = np.clip(x_prior, lo + 1e-9, hi - 1e-9)
+        q_work = np.asarray(q0, dtype=float).copy()
+        x, iterations, converged = self._levenberg_marquardt(
+            x_start, q_work, pack, lo, hi, prior_w * scale, x_prior, max_iterations)
+        q = q_work.copy()
+        q[:na] = x
+        q[0:na:2] = np.arctan2(np.sin(q[0:na:2]), np.cos(q[0:na:2]))
+        r, Jr = self.residuals_jacobian(q, pack, True)
+        Jr = Jr[:, :na]
+        e2 = (r.reshape(-1, 4, 2) ** 2).sum(axis=2)                  # (V, 4)
+        rms = float(np.sqrt(e2.mean()))
+        marker_rms = {k: float(np.sqrt(e2[v].mean())) for v, k in enumerate(pack.keys)}
+        pos_std = np.full(n, np.inf)
+        chord_std = np.full(n, np.inf)
+        valid = np.zeros(n, bool)
+        end_valid = np.zeros(n, bool)
+        cov_full = np.full((2 * n, 2 * n), 0.0)
+        cov_full[np.diag_indices(2 * n)] = np.inf
+        JtJ = Jr.T @ Jr + np.diag((prior_w * scale) ** 2)
+        try:
+            cov = np.linalg.inv(JtJ) * self.corner_sigma ** 2
+        except np.linalg.LinAlgError:
+            cov = None
+        if cov is not None and np.all(np.isfinite(cov)):
+            cov_full[:na, :na] = cov
+            T = self.model.frames(q)
+            _, _, Jo = points_jacobian(self.model, q, np.arange(1, pack.n_active + 1),
+                                       np.zeros((pack.n_active, 3)), True, T)
+            for s in range(pack.n_active):
+                Js = Jo[s][:, :na]
+                pos_std[s] = float(np.sqrt(max(np.trace(Js @ cov @ Js.T), 0.0)))
+                # the section's own shape: its chord in its start frame, a function of
+                # (phi_s, kappa_s) alone
+                chord = T[s, :3, :3].T @ (T[s + 1, :3, 3] - T[s, :3, 3])
+                length = self.model.section_lengths[s]
+                theta = q[2 * s + 1] * length
+                phi = q[2 * s]
+                dx = length * length * _df(theta)
+                Jc = np.column_stack([
+                    [-chord[1], chord[0], 0.0],
+                    [np.cos(phi) * dx, np.sin(phi) * dx, length * length * _dg(theta)]])
+                C = cov[2 * s:2 * s + 2, 2 * s:2 * s + 2]
+                chord_std[s] = float(np.sqrt(max(np.trace(Jc @ C @ Jc.T), 0.0)))
+            # structurally observable: between two observed anchors (the base or
+            # section ends) with at most one unobserved end between them
+            anchors = [0] + pack.anchors
+            for s in range(1, pack.n_active + 1):
+                a = max(k for k in anchors if k < s)
+                b = min((k for k in anchors if k >= s), default=None)
+                valid[s - 1] = b is not None and b - a <= 2 and \
+                    chord_std[s - 1] <= self.max_chord_std
+            end_valid[:] = np.logical_and.accumulate(valid) & (pos_std <= self.max_position_std)
+        status = EstimateStatus.OK if valid.all() else (
+            EstimateStatus.PARTIAL if valid.any() else EstimateStatus.FAILED)
+        return ShapeEstimate(q, valid, rms, Method.REFINED, status,
+                             tuple(sorted({k[1] for k in pack.keys})), int(iterations),
+                             pos_std, chord_std, end_valid, cov_full, bool(converged),
+                             marker_rms)
+
+    def _levenberg_marquardt(self, x0, q_work, pack, lo, hi, prior_scale, x_prior,
+                             max_iterations: int):
+        """
+        Minimise the Huber-weighted corner error by Levenberg-Marquardt.
+
+        Iteratively reweighted normal equations (Huber of scale ``f_scale`` px per
+        corner), a weak prior, curvature bounds. Converged when a step no longer
+        lowers the cost by more than 1e-12 of it, or moves q by less than 1e-12 (in
+        rad and in kappa l). Returns ``(x, iterations, converged)``.
+        """
+        na = x0.size
+        P2 = prior_scale * prior_scale
+        fs = self.f_scale
+
+        def cost_of(r, x):
+            e = np.sqrt((r.reshape(-1, 2) ** 2).sum(axis=1))
+            rho = np.where(e <= fs, e * e, 2.0 * fs * e - fs * fs)
+            return float(rho.sum() + (P2 * (x - x_prior) ** 2).sum())
+
+        x = x0.copy()
+        q_work[:na] = x
+        r, J = self.residuals_jacobian(q_work, pack, True)
+        J = J[:, :na]
+        cost = cost_of(r, x)
+        lam = 1e-4
+        converged = False
+        it = 0
+        for it in range(1, max_iterations + 1):
+            e = np.sqrt((r.reshape(-1, 2) ** 2).sum(axis=1))
+            w = np.repeat(np.where(e <= fs, 1.0, fs / np.maximum(e, 1e-12)), 2)
+            Jw = J * w[:, None]
+            A = Jw.T @ J + np.diag(P2)
+            g = Jw.T @ r + P2 * (x - x_prior)
+            improved = False
+            for _ in range(8):
+                try:
+                    step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+                except np.linalg.LinAlgError:
+                    lam *= 10.0
+                    continue
+                x_new = np.clip(x + step, lo, hi)
+                q_work[:na] = x_new
+                r_new, J_new = self.residuals_jacobian(q_work, pack, True)
+                c_new = cost_of(r_new, x_new)
+                if c_new <= cost:
+                    improved = True
+                    break
+                lam *= 10.0
+            if not improved:
+                q_work[:na] = x
+                # no step lowers the cost: at a minimum (to machine precision) or stuck
+                converged = bool(np.max(np.abs(g)) <= 1e-9 * max(1.0, cost) or cost < 1e-18)
+                break
+            moved = float(np.max(np.abs((x_new - x) * prior_scale / prior_scale[0])))
+            drop = cost - c_new
+            x, cost, r, J = x_new, c_new, r_new, J_new[:, :na]
+            lam = max(lam * 0.1, 1e-12)
+            if moved < 1e-12 or drop <= 1e-12 * max(cost, 1e-300) or cost < 1e-18:
+                converged = True
+                break
+        q_work[:na] = x
+        return x, it, converged
+
+
+class ShapeEstimator(MultiCameraEstimator):
+    """
+    The one-camera form: corners keyed by section, one flag marker per section.
 
     Parameters
     ----------
@@ -151,486 +793,50 @@ class ShapeEstimator:
         Corners of the reference image; predicted from the model at q_ref when None.
     method : str or Method
         'refined' (default) or 'homography'.
-    loss : str
-        Robust loss of the refinement (scipy's names), scale ``f_scale`` px.
-    max_nfev : int
-        Function evaluations per refinement at most.
-    corner_sigma : float
-        Assumed corner noise (px) for the posterior uncertainty.
-    max_position_std : float
-        A section end whose position std in base exceeds this (m) is not end_valid.
-    max_chord_std : float
-        A section whose own chord std exceeds this (m) is not valid; nor is one that
-        does not lie between two seen anchors (base or plates) with at most one hidden
-        plate between them.
+    **options
+        As MultiCameraEstimator's.
 
     """
 
     def __init__(self, model: TrunkModel, K: np.ndarray, R0: np.ndarray, x0: np.ndarray,
                  marker_size: float, marker_offset=(0.0, 0.0), q_ref=None,
                  reference_corners: Optional[Corners] = None, method='refined',
-                 loss: str = 'huber', f_scale: float = 1.0, max_nfev: int = 20,
-                 corner_sigma: float = 0.2, max_position_std: float = 0.01,
-                 max_chord_std: float = 0.005,
-                 max_rms_px: float = 3.0) -> None:
-        self.model = model
-        self.K = np.asarray(K, dtype=float).reshape(3, 3)
-        self.R0 = np.asarray(R0, dtype=float).reshape(3, 3)
-        self.x0 = np.asarray(x0, dtype=float).reshape(3)
-        self.local = marker_corners_local(marker_size, marker_offset)
-        n = model.n_sections
-        self.q_ref = np.zeros(2 * n) if q_ref is None else model.check_q(q_ref)
-        self.method = Method(method)
-        self.loss = loss
-        self.f_scale = float(f_scale)
-        self.max_nfev = int(max_nfev)
-        self.corner_sigma = float(corner_sigma)
-        self.max_position_std = float(max_position_std)
-        self.max_chord_std = float(max_chord_std)
-        self.max_rms_px = float(max_rms_px)
-        T_ref = model.frames(self.q_ref)
-        self.R_ref = np.einsum('ij,sjk->sik', self.R0, T_ref[1:, :3, :3])
-        if reference_corners is None:
-            reference_corners = self.predict_corners(self.q_ref)
-        self.reference_corners = {int(s): np.asarray(c, dtype=float).reshape(4, 2)
-                                  for s, c in reference_corners.items()}
-        self.q_prev: Optional[np.ndarray] = None
-        self._local_origin = np.vstack([self.local, np.zeros((1, 3))])
-        self._origin_jacobian = None
-        self._ambiguity_cache = None
-        self._scale = np.ones(2 * n)
-        self._scale[1::2] = model.section_lengths
+                 **options) -> None:
+        K = np.asarray(K, dtype=float).reshape(3, 3)
+        # the image size only bounds checks here: a size that holds the principal point
+        width = max(1, int(np.ceil(2 * K[0, 2] + 1)))
+        height = max(1, int(np.ceil(2 * K[1, 2] + 1)))
+        camera = CameraModel(LEGACY_CAMERA_NAME, K, np.zeros(5), width, height, R0, x0)
+        markers = MarkerSet(flag_rig(model.n_sections, marker_size, marker_offset),
+                            model.n_sections, 'DICT_4X4_1000')
+        refs = None if reference_corners is None else {LEGACY_CAMERA_NAME: reference_corners}
+        super().__init__(model, [camera], markers, q_ref, refs, method, **options)
+        self.K = camera.K
+        self.R0 = camera.R0
+        self.x0 = camera.x0
 
-    # ------------------------------------------------------------ projection
-    def project_camera(self, m: np.ndarray) -> np.ndarray:
-        """Return pixels of camera-frame points, (..., 3) -> (..., 2)."""
-        p = m @ self.K.T
-        return p[..., :2] / p[..., 2:3]
+    @property
+    def reference_corners(self) -> Dict[int, np.ndarray]:
+        """Return the reference image's corners: section -> (4, 2)."""
+        return self.references[LEGACY_CAMERA_NAME]
 
-    def predict_corners(self, q) -> Dict[int, np.ndarray]:
+    def predict_corners(self, q, undistorted: bool = True) -> Dict[int, np.ndarray]:
         """Return every plate's corners projected at q: section -> (4, 2)."""
-        q = self.model.check_q(q)
-        T = self.model.frames(q)
-        X = np.einsum('sij,pj->spi', T[1:, :3, :3], self.local) + T[1:, None, :3, 3]
-        px = self.project_camera(X @ self.R0.T + self.x0)
-        return {s + 1: px[s] for s in range(self.model.n_sections)}
+        return self.predict_all(q, undistorted)[LEGACY_CAMERA_NAME]
 
-    def plate_depths(self, q) -> np.ndarray:
-        """Return the camera depth of every plate corner at q, (N, 4) (m)."""
-        T = self.model.frames(self.model.check_q(q))
-        X = np.einsum('sij,pj->spi', T[1:, :3, :3], self.local) + T[1:, None, :3, 3]
-        return (X @ self.R0.T + self.x0)[..., 2]
+    @property
+    def local(self) -> np.ndarray:
+        """Return the plate corners in the end frame, (4, 3)."""
+        return self.markers.corners_local[0]
 
-    def facing(self, q) -> np.ndarray:
-        """Tell per plate (N,) whether its face is towards the camera at q."""
-        T = self.model.frames(self.model.check_q(q))
-        centre = np.einsum('sij,j->si', T[1:, :3, :3], self.local.mean(axis=0)) + T[1:, :3, 3]
-        m = centre @ self.R0.T + self.x0
-        axis = T[1:, :3, 2] @ self.R0.T
-        return np.einsum('si,si->s', axis, m) < 0.0
-
-    def reset(self) -> None:
-        """Forget the previous estimate (the next refinement starts from a grid search)."""
-        self.q_prev = None
-        self._ambiguity_cache = None
-
-    # ------------------------------------------------------------ public API
     def estimate(self, corners: Corners) -> Tuple[np.ndarray, np.ndarray]:
-        """
-        Return (q (2N,), valid (N,) bool) from the corners of the current image.
-
-        ``corners`` maps section (1..N) -> (4, 2) undistorted pixels.
-        """
+        """Return (q (2N,), valid (N,) bool); ``corners``: section -> (4, 2) px."""
         result = self.estimate_full(corners)
         return result.q, result.valid
 
     def estimate_full(self, corners: Corners, method=None,
-                      q_init: Optional[np.ndarray] = None) -> ShapeEstimate:
-        """Estimate with every detail (see ShapeEstimate); ``method`` overrides."""
-        method = self.method if method is None else Method(method)
-        n = self.model.n_sections
-        obs = {}
-        for s, c in corners.items():
-            s = int(s)
-            c = np.asarray(c, dtype=float)
-            if 1 <= s <= n and c.shape == (4, 2) and np.all(np.isfinite(c)):
-                obs[s] = c
-        if not obs:
-            q = self.q_prev.copy() if self.q_prev is not None else self.q_ref.copy()
-            return ShapeEstimate(q, np.zeros(n, bool), np.inf, method,
-                                 EstimateStatus.NO_PLATES, (), 0, np.full(n, np.inf),
-                                 np.full(n, np.inf), np.zeros(n, bool))
-        if method == Method.HOMOGRAPHY:
-            q_h, valid_h, _ = self._homography(obs)
-            rms = self._rms(q_h, obs)
-            status = EstimateStatus.OK if valid_h.all() else (
-                EstimateStatus.PARTIAL if valid_h.any() else EstimateStatus.FAILED)
-            if valid_h.any():
-                self.q_prev = q_h.copy()
-            return ShapeEstimate(q_h, valid_h, rms, method, status, tuple(sorted(obs)), 0,
-                                 np.full(n, np.inf), np.full(n, np.inf),
-                                 np.logical_and.accumulate(valid_h))
-        starts = []
-        if q_init is not None:
-            starts.append((lambda: self.model.check_q(q_init), True))
-        elif self.q_prev is not None:
-            starts.append((lambda: self.q_prev, True))
-        starts.append((lambda: self._grid_init(obs, self._homography(obs)[0]), False))
-        best = None
-        warm = False
-        for start, fast in starts:
-            result = self._refine(obs, start(), fast)
-            if best is None or result.reprojection_rms < best.reprojection_rms:
-                best = result
-                warm = fast
-            if result.reprojection_rms <= self.max_rms_px:
-                break
-        # while tracking (warm start, same plates seen) the ambiguity verdict of the
-        # previous frame stands; otherwise it is checked by restarts
-        key = tuple(sorted(obs))
-        if warm and self._ambiguity_cache is not None and self._ambiguity_cache[0] == key:
-            flagged = self._ambiguity_cache[1]
-        else:
-            flagged = self._ambiguous_sections(obs, best)
-        self._ambiguity_cache = (key, flagged)
-        for s in flagged:
-            best.valid[s - 1] = False
-        best.end_valid &= np.logical_and.accumulate(best.valid)
-        best.status = EstimateStatus.OK if best.valid.all() else (
-            EstimateStatus.PARTIAL if best.valid.any() else EstimateStatus.FAILED)
-        if best.reprojection_rms > self.max_rms_px:
-            best.valid[:] = False
-            best.end_valid[:] = False
-            best.status = EstimateStatus.FAILED
-        elif best.valid.any():
-            self.q_prev = best.q.copy()
-        return best
-
-    # ------------------------------------------------------------ homography
-    def _homography(self, obs: Dict[int, np.ndarray]):
-        """Return q from plane rotations and chaining, valid per section, rotations."""
-        n = self.model.n_sections
-        base = self.q_prev if self.q_prev is not None else self.q_ref
-        q = base.copy()
-        valid = np.zeros(n, bool)
-        R_cam = {0: self.R0}
-        for s, cur in obs.items():
-            ref = self.reference_corners.get(s)
-            if ref is None:
-                continue
-            res = plane_rotation_full(ref, cur, self.K, self.R_ref[s - 1])
-            if res.R is not None and res.status in (PlaneStatus.OK, PlaneStatus.PURE_ROTATION,
-                                                    PlaneStatus.PRIOR_FALLBACK):
-                R_cam[s] = res.R
-        lengths = self.model.section_lengths
-        for s in range(1, n + 1):
-            if s in R_cam and (s - 1) in R_cam:
-                R_rel = R_cam[s - 1].T @ R_cam[s]
-                phi, kappa = self.model.section_joints(R_rel, lengths[s - 1])
-                q[2 * s - 2], q[2 * s - 1] = phi, kappa
-                valid[s - 1] = True
-            elif s in R_cam and (s - 1) not in R_cam:
-                # plate s-1 hidden: let sections s-1 and s share the rotation between
-                # the last known plate and this one (a start for the refinement).
-                k = max(j for j in R_cam if j < s)
-                R_rel = R_cam[k].T @ R_cam[s]
-                phi, kappa = self.model.section_joints(R_rel, lengths[k:s].sum())
-                for j in range(k + 1, s + 1):
-                    q[2 * j - 2] = phi if j == k + 1 else 0.0
-                    q[2 * j - 1] = kappa
-        return q, valid, R_cam
-
-    # ------------------------------------------------------------ start values
-    def _candidates(self, s: int, n_phi: int, n_theta: int):
-        """Return (C, 4, 4) section transforms of section s on a (phi, kappa l) grid."""
-        length = self.model.section_lengths[s - 1]
-        bend = self.model.max_bend[s - 1]
-        phi, theta = np.meshgrid(np.linspace(-np.pi, np.pi, n_phi, endpoint=False),
-                                 np.linspace(-bend, bend, n_theta), indexing='ij')
-        phi = phi.reshape(-1)
-        theta = theta.reshape(-1)
-        cp, sp, c, sn = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta)
-        A = np.zeros((phi.size, 4, 4))
-        A[:, 0, 0], A[:, 0, 1], A[:, 0, 2] = cp * c, -sp, -cp * sn
-        A[:, 1, 0], A[:, 1, 1], A[:, 1, 2] = sp * c, cp, -sp * sn
-        A[:, 2, 0], A[:, 2, 2] = sn, c
-        x = length * _f(theta)
-        A[:, 0, 3], A[:, 1, 3], A[:, 2, 3] = cp * x, sp * x, length * _g(theta)
-        A[:, 3, 3] = 1.0
-        return A, np.stack([phi, theta / length], axis=1)
-
-    def _plate_cost(self, T: np.ndarray, meas: np.ndarray) -> np.ndarray:
-        """Return the squared corner error of plates at end frames T (..., 4, 4)."""
-        X = np.einsum('...ij,pj->...pi', T[..., :3, :3], self.local) + T[..., None, :3, 3]
-        m = X @ self.R0.T + self.x0
-        z = m[..., 2]
-        px = self.project_camera(m)
-        cost = np.sum((px - meas) ** 2, axis=(-1, -2))
-        return np.where(np.all(z > 1e-3, axis=-1), cost, np.inf)
-
-    def _grid_init(self, obs: Dict[int, np.ndarray], q_base: np.ndarray) -> np.ndarray:
-        """
-        Return a start for the refinement, robust to noisy plate rotations.
-
-        Section by section along the chain: a grid search of (phi, kappa) of the
-        section ending at each visible plate (of the two sections ending at it when
-        the plate before it is hidden), each followed by a few Gauss-Newton steps on
-        those joints; sections of longer hidden runs keep ``q_base``.
-        """
-        q = q_base.copy()
-        n_last = max(obs)
-        for s in range(1, n_last + 1):
-            if s not in obs:
-                continue
-            T_prev = self.model.frames(q)
-            pair = s >= 2 and (s - 1) not in obs and (s - 2 == 0 or (s - 2) in obs)
-            if pair:
-                A1, c1 = self._candidates(s - 1, 12, 9)
-                A2, c2 = self._candidates(s, 24, 13)
-                T = np.einsum('ij,ajk,bkl->abil', T_prev[s - 2], A1, A2)
-                cost = self._plate_cost(T, obs[s]).reshape(-1)
-                cand = [np.concatenate([c1[k // len(c2)], c2[k % len(c2)]])
-                        for k in np.argsort(cost)[:8]]
-                cols = [2 * s - 4, 2 * s - 3, 2 * s - 2, 2 * s - 1]
-            else:
-                A, c = self._candidates(s, 24, 13)
-                T = np.einsum('ij,ajk->aik', T_prev[s - 1], A)
-                cost = self._plate_cost(T, obs[s])
-                cand = [c[k] for k in np.argsort(cost)[:2]]
-                cols = [2 * s - 2, 2 * s - 1]
-            plates = np.array([s])
-            meas = obs[s][None]
-            best = None
-            for x in cand:
-                qc = q.copy()
-                qc[cols] = x
-                for _ in range(8):
-                    r, Jr = self._residuals_jacobian(qc, plates, meas, s, True)
-                    step = np.linalg.lstsq(Jr[:, cols], -r, rcond=None)[0]
-                    step *= min(1.0, 0.3 / max(np.max(np.abs(step * self._scale[cols])),
-                                               1e-12))
-                    qc[cols] += step
-                    qc = self.model.clip_to_limits(qc)
-                    if np.max(np.abs(step)) < 1e-6:
-                        break
-                r, _ = self._residuals_jacobian(qc, plates, meas, s, False)
-                c2sum = float(r @ r)
-                if best is None or c2sum < best[0]:
-                    best = (c2sum, qc)
-            q = best[1]
-        return q
-
-    def _chords(self, q: np.ndarray) -> np.ndarray:
-        """Return each section's chord in its start frame, (N, 3)."""
-        T = self.model.frames(q)
-        return np.einsum('sji,sj->si', T[:-1, :3, :3], T[1:, :3, 3] - T[:-1, :3, 3])
-
-    def _ambiguous_sections(self, obs: Dict[int, np.ndarray], best: ShapeEstimate,
-                            tolerance_px: float = 0.1, starts: int = 6) -> set:
-        """
-        Return the sections around hidden plates whose shape the image does not fix.
-
-        A small plate's rotation is nearly ambiguous (the two-fold planar pose
-        ambiguity), so two sections that share one plate's pose may have another
-        solution that fits the corners as well. The refinement is restarted from the
-        best grid candidates of the pair; when a solution within ``tolerance_px`` of
-        the best RMS gives a different shape (chord farther than max_chord_std),
-        both sections are reported not valid.
-        """
-        flagged = set()
-        q_sol = best.q
-        chords = self._chords(q_sol)
-        for s in range(1, max(obs)):
-            if s in obs or (s + 1) not in obs or not (s == 1 or (s - 1) in obs):
-                continue
-            if not (best.valid[s - 1] or best.valid[s]):
-                continue
-            T = self.model.frames(q_sol)
-            A1, c1 = self._candidates(s, 12, 9)
-            A2, c2 = self._candidates(s + 1, 24, 13)
-            Tc = np.einsum('ij,ajk,bkl->abil', T[s - 1], A1, A2)
-            cost = self._plate_cost(Tc, obs[s + 1]).reshape(-1)
-            for k in np.argsort(cost)[:starts]:
-                qa = q_sol.copy()
-                qa[2 * s - 2:2 * s] = c1[k // len(c2)]
-                qa[2 * s:2 * s + 2] = c2[k % len(c2)]
-                alt = self._refine(obs, qa, True)
-                if alt.reprojection_rms > best.reprojection_rms + tolerance_px:
-                    continue
-                diff = np.linalg.norm(self._chords(alt.q)[s - 1:s + 1] - chords[s - 1:s + 1],
-                                      axis=1)
-                if np.any(diff > self.max_chord_std):
-                    flagged |= {s, s + 1}
-                    break
-        return flagged
-
-    # ------------------------------------------------------------ refinement
-    def _rms(self, q: np.ndarray, obs: Dict[int, np.ndarray]) -> float:
-        pred = self.predict_corners(q)
-        err = np.concatenate([pred[s] - c for s, c in obs.items()])
-        return float(np.sqrt(np.mean(np.sum(err * err, axis=1))))
-
-    def _residuals_jacobian(self, q: np.ndarray, plates: np.ndarray, meas: np.ndarray,
-                            n_active: int, with_jacobian: bool = True):
-        """Return corner residuals (2 P,) and their Jacobian (2 P, 2 n_active)."""
-        _, X, J = plate_points_jacobian(self.model, q, self._local_origin, n_active,
-                                        with_jacobian)
-        X = X[plates - 1, :4]                               # (V, 4, 3)
-        m = X @ self.R0.T + self.x0
-        p = m @ self.K.T
-        w = p[..., 2:3]
-        uv = p[..., :2] / w
-        r = (uv - meas).reshape(-1)
-        if not with_jacobian:
-            return r, None
-        self._origin_jacobian = J[:, 4, :, :2 * n_active]   # (n_active, 3, n)
-        Jq = J[plates - 1, :4][..., :2 * n_active]          # (V, 4, 3, n)
-        KR = self.K @ self.R0
-        dp = np.einsum('ij,vpjn->vpin', KR, Jq)             # (V, 4, 3, n)
-        duv = (dp[:, :, :2, :] - uv[..., None] * dp[:, :, 2:3, :]) / w[..., None]
-        return r, duv.reshape(-1, 2 * n_active)
-
-    def _refine(self, obs: Dict[int, np.ndarray], q0: np.ndarray,
-                fast: bool = False) -> ShapeEstimate:
-        n = self.model.n_sections
-        plates = np.array(sorted(obs), dtype=int)
-        meas = np.stack([obs[s] for s in plates])
-        n_active = int(plates.max())
-        na = 2 * n_active
-        q_full = q0.copy()
-        lengths = self.model.section_lengths[:n_active]
-        # a weak prior keeps twist of straight unseen sections determined (px per rad).
-        prior_w = 1e-3
-        scale = np.ones(na)
-        scale[1::2] = lengths
-        x_prior = q0[:na].copy()
-
-        def fun(x):
-            q_full[:na] = x
-            r, _ = self._residuals_jacobian(q_full, plates, meas, n_active, False)
-            return np.concatenate([r, prior_w * scale * (x - x_prior)])
-
-        def jac(x):
-            q_full[:na] = x
-            _, Jr = self._residuals_jacobian(q_full, plates, meas, n_active, True)
-            return np.vstack([Jr, prior_w * np.diag(scale)])
-
-        kmax = 1.05 * self.model.kappa_limits[:n_active]
-        lo = np.full(na, -np.inf)
-        hi = np.full(na, np.inf)
-        lo[1::2], hi[1::2] = -kmax, kmax
-        x_start = np.clip(x_prior, lo + 1e-9, hi - 1e-9)
-        if fast:
-            x, nfev = self._levenberg_marquardt(x_start, plates, meas, n_active, lo, hi,
-                                                prior_w * scale, x_prior)
-        else:
-            sol = least_squares(fun, x_start, jac=jac, method='trf', loss=self.loss,
-                                f_scale=self.f_scale, max_nfev=self.max_nfev,
-                                x_scale='jac', bounds=(lo, hi))
-            x, nfev = sol.x, sol.nfev
-        q = q0.copy()
-        q[:na] = x
-        q[0:na:2] = np.arctan2(np.sin(q[0:na:2]), np.cos(q[0:na:2]))
-        r, Jr = self._residuals_jacobian(q, plates, meas, n_active, True)
-        rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2.0))
-        # posterior std of each section end position from the Gauss-Newton covariance.
-        pos_std = np.full(n, np.inf)
-        chord_std = np.full(n, np.inf)
-        valid = np.zeros(n, bool)
-        JtJ = Jr.T @ Jr + (prior_w * np.diag(scale)) ** 2
-        try:
-            cov = np.linalg.inv(JtJ) * self.corner_sigma ** 2
-        except np.linalg.LinAlgError:
-            cov = None
-        end_valid = np.zeros(n, bool)
-        if cov is not None:
-            Jo = self._origin_jacobian
-            T = self.model.frames(q)
-            for s in range(n_active):
-                Js = Jo[s]
-                pos_std[s] = float(np.sqrt(max(np.trace(Js @ cov @ Js.T), 0.0)))
-                # the section's own shape: its chord t_{s-1}^s in its start frame as a
-                # function of (phi_s, kappa_s) alone
-                R_prev = T[s, :3, :3]
-                chord = R_prev.T @ (T[s + 1, :3, 3] - T[s, :3, 3])
-                length = self.model.section_lengths[s]
-                theta = q[2 * s + 1] * length
-                phi = q[2 * s]
-                dx = length * length * _df(theta)
-                Jc = np.column_stack([
-                    [-chord[1], chord[0], 0.0],
-                    [np.cos(phi) * dx, np.sin(phi) * dx, length * length * _dg(theta)]])
-                C = cov[2 * s:2 * s + 2, 2 * s:2 * s + 2]
-                chord_std[s] = float(np.sqrt(max(np.trace(Jc @ C @ Jc.T), 0.0)))
-            # structurally observable: the section lies between two seen anchors (the
-            # base or plates) with at most one hidden plate between them
-            anchors = [0] + sorted(obs)
-            for s in range(1, n_active + 1):
-                a = max(k for k in anchors if k < s)
-                b = min((k for k in anchors if k >= s), default=None)
-                valid[s - 1] = b is not None and b - a <= 2 and \
-                    chord_std[s - 1] <= self.max_chord_std
-            end_valid[:] = np.logical_and.accumulate(valid) & (pos_std <= self.max_position_std)
-        status = EstimateStatus.OK if valid.all() else (
-            EstimateStatus.PARTIAL if valid.any() else EstimateStatus.FAILED)
-        return ShapeEstimate(q, valid, rms, Method.REFINED, status, tuple(int(s) for s in plates),
-                             int(nfev), pos_std, chord_std, end_valid)
-
-    def _levenberg_marquardt(self, x0, plates, meas, n_active, lo, hi, prior_scale, x_prior,
-                             max_iterations: int = 12):
-        """
-        Minimise the Huber-weighted corner error by Levenberg-Marquardt (warm starts).
-
-        The same problem as the scipy path (corners through model and camera, analytic
-        Jacobian, weak prior, curvature bounds, Huber loss of scale ``f_scale`` px per
-        corner by iteratively reweighted normal equations), written out in numpy
-        because a warm start needs a few iterations and scipy's overhead per call is
-        larger than the whole solve. Returns ``(x, evaluations)``.
-        """
-        na = 2 * n_active
-        q = np.array(self.q_ref if self.q_prev is None else self.q_prev, dtype=float)
-        q[:na] = x0
-        P2 = prior_scale * prior_scale
-
-        def cost_of(r, x):
-            e = np.sqrt((r.reshape(-1, 2) ** 2).sum(axis=1))
-            fs = self.f_scale
-            rho = np.where(e <= fs, e * e, 2.0 * fs * e - fs * fs)
-            return float(rho.sum() + (P2 * (x - x_prior) ** 2).sum())
-
-        x = x0.copy()
-        r, J = self._residuals_jacobian(q, plates, meas, n_active, True)
-        cost = cost_of(r, x)
-        lam = 1e-4
-        evals = 1
-        for _ in range(max_iterations):
-            e = np.sqrt((r.reshape(-1, 2) ** 2).sum(axis=1))
-            w = np.repeat(np.where(e <= self.f_scale, 1.0, self.f_scale / np.maximum(e, 1e-12)),
-                          2)
-            Jw = J * w[:, None]
-            A = Jw.T @ J + np.diag(P2)
-            g = Jw.T @ r + P2 * (x - x_prior)
-            improved = False
-            for _ in range(6):
-                step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
-                x_new = np.clip(x + step, lo, hi)
-                q[:na] = x_new
-                r_new, J_new = self._residuals_jacobian(q, plates, meas, n_active, True)
-                evals += 1
-                c_new = cost_of(r_new, x_new)
-                if c_new <= cost:
-                    improved = True
-                    break
-                lam *= 10.0
-            if not improved:
-                q[:na] = x
-                break
-            x = x_new
-            lam = max(lam * 0.1, 1e-9)
-            small = np.max(np.abs(step * prior_scale)) < 1e-9 or \
-                cost - c_new < 1e-6 * max(cost, 1e-30)
-            cost = c_new
-            r, J = r_new, J_new
-            if small:
-                break
-        return x, evals
+                      q_init: Optional[np.ndarray] = None, allow_cold: bool = True
+                      ) -> ShapeEstimate:
+        """Estimate from corners keyed by section (see MultiCameraEstimator)."""
+        return super().estimate_full({LEGACY_CAMERA_NAME: corners}, method, q_init,
+                                     allow_cold)
