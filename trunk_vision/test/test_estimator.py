@@ -1,16 +1,20 @@
-"""ShapeEstimator on exact projected corners (own pinhole), Jacobians, occlusion, YAML."""
+"""ShapeEstimator (one camera, flags) on exact projected corners, Jacobians, occlusion."""
 
 import numpy as np
 from numpy.testing import assert_allclose
 import pytest
-from trunk_kinematics import RobotConfig
-from trunk_vision import (EstimateStatus, Method, plate_points_jacobian, ShapeEstimator)
+from trunk_kinematics import default_config_path, RobotConfig
+from trunk_vision import (EstimateStatus, Method, plate_points_jacobian, points_jacobian,
+                          ShapeEstimator)
 from trunk_vision.reference import load_reference, save_reference
+
+
+ONE_CAMERA = default_config_path().replace('elephant_trunk.yaml', 'one_camera.yaml')
 
 
 @pytest.fixture(scope='module')
 def setup():
-    cfg = RobotConfig.from_yaml()
+    cfg = RobotConfig.from_yaml(ONE_CAMERA)
     model = cfg.model()
     est = ShapeEstimator(model, cfg.K, cfg.R0, cfg.x0, cfg.marker_size, cfg.marker_offset,
                          q_ref=cfg.q_ref)
@@ -47,19 +51,34 @@ def test_plate_jacobian_matches_finite_differences(setup):
             assert_allclose(J[..., j], (Xp - Xm) / (2 * eps), atol=1e-8)
 
 
+def test_points_jacobian_matches_finite_differences(setup):
+    _, model, _ = setup
+    rng = np.random.default_rng(5)
+    sections = np.array([1, 3, 4, 2, 4])
+    local = rng.normal(0.0, 0.1, (5, 3))
+    for q in [model.sample_q(rng, 1.0), np.zeros(8)]:
+        _, X, J = points_jacobian(model, q, sections, local)
+        for j in range(8):
+            dq = np.zeros(8)
+            dq[j] = 1e-6
+            Xp = points_jacobian(model, q + dq, sections, local, False)[1]
+            Xm = points_jacobian(model, q - dq, sections, local, False)[1]
+            assert_allclose(J[..., j], (Xp - Xm) / 2e-6, atol=1e-8)
+
+
 def test_residual_jacobian_matches_finite_differences(setup):
     cfg, model, est = setup
     rng = np.random.default_rng(1)
     q = model.sample_q(rng, 0.6)
-    plates = np.array([1, 2, 4])
-    meas = np.zeros((3, 4, 2))
-    r, Jr = est._residuals_jacobian(q, plates, meas, 4)
+    pack = est._pack({'camera': {1: np.zeros((4, 2)), 2: np.zeros((4, 2)),
+                                 4: np.zeros((4, 2))}})
+    r, Jr = est.residuals_jacobian(q, pack)
     eps = 1e-7
     for j in range(8):
         dq = np.zeros(8)
         dq[j] = eps
-        rp, _ = est._residuals_jacobian(q + dq, plates, meas, 4, False)
-        rm, _ = est._residuals_jacobian(q - dq, plates, meas, 4, False)
+        rp, _ = est.residuals_jacobian(q + dq, pack, False)
+        rm, _ = est.residuals_jacobian(q - dq, pack, False)
         assert_allclose(Jr[:, j], (rp - rm) / (2 * eps), atol=1e-4, rtol=1e-6)
 
 
