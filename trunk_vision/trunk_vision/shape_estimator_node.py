@@ -1,306 +1,624 @@
 """
-shape_estimator: the shape of the trunk (q) from the images of one fixed camera.
+shape_estimator: the shape of the trunk (q) from the images of every fixed camera.
+
+Structure (real time at the camera's rate, and lockstep): image callbacks only keep
+the newest frame of each camera (a drop-oldest queue of one) and wake the estimation
+worker. The worker groups the cameras' frames by stamp (exactly equal stamps, or
+within ``sync_window`` for unsynchronised cameras: the newest complete set, or what has
+come when ``set_timeout`` passes; a camera silent for ``silent_after`` is not waited
+for), tracks each camera's markers from corners predicted at the frame's stamp
+(``MarkerDetector.track``: windows around the prediction, no search; the cameras in
+parallel threads, OpenCV releases the GIL), undistorts them through each camera's
+model, and fits q to every camera's corners at once (``MultiCameraEstimator``, a warm
+start). The state filter (``JointStateFilter``) predicts q from the commanded q dot
+(``trunk/velocity_command``) and corrects it with each fit: a section unseen for some
+frames keeps its predicted value while its uncertainty grows, and the estimate is
+published while every section end's position std stays within ``max_position_std``.
+Cold starts (no prior yet, or a warm fit that does not reach the data) and the
+full-frame search for lost markers run in threads of their own, never in a callback
+and never in the tracking path; until a cold start succeeds the estimate is withheld.
 
 Subscriptions
 -------------
-camera/image_raw (sensor_msgs/Image, sensor-data QoS with a queue of one: the newest
-image, no backlog): mono8; rgb8/bgr8 converted;
-other encodings, empty images and size != step * height are dropped and counted.
-camera/camera_info (sensor_msgs/CameraInfo): K (a K of zeros is refused with an
-error) and plumb_bob distortion, removed from the corners (cv2.undistortPoints).
+<camera>/image_raw (sensor_msgs/Image, sensor-data QoS with a queue of one), one per
+camera of ``camera_names`` (``camera/`` for a one-camera file): mono8; rgb8/bgr8
+converted; other encodings, empty images and size != step * height are dropped and
+counted.
+<camera>/camera_info (sensor_msgs/CameraInfo, sensor-data QoS): K, plumb_bob D and the
+size, validated (a bad one never replaces a good one); the pose stays the parameters'.
+trunk/velocity_command (sensor_msgs/JointState, velocity = q dot): the filter's input.
 
 Publications
 ------------
-trunk/joint_states (sensor_msgs/JointState, position = q), stamped with the image's
-stamp; exactly one per image that gives an estimate of every section (with
-publish_partial false, the default: a JointState carries no validity, so a consumer
-such as the controller must never be handed a section that was not observed).
-trunk/tip_pose (geometry_msgs/PoseStamped), trunk/section_poses (PoseArray).
-vision/debug_image (sensor_msgs/Image, mono8, throttled): detections and the fitted
-model's corners drawn over the image.
-/diagnostics (diagnostic_msgs/DiagnosticArray): rate, time per frame, plates seen,
-reprojection RMS, which sections were valid in the last estimate (a section that
-cannot be observed keeps its previous value in q and is reported not valid here),
-frames without an estimate and why, frames dropped and why.
+trunk/joint_states (sensor_msgs/JointState, position = q), stamped with the images'
+stamp, one per frame set whose estimate is valid.
+trunk/tip_pose (geometry_msgs/PoseStamped), trunk/tip_pose_covariance
+(geometry_msgs/PoseWithCovarianceStamped: the filter's tip covariance),
+trunk/section_poses (geometry_msgs/PoseArray).
+vision/debug_image (sensor_msgs/Image, bgr8): every camera side by side, detected
+corners (green) and the fitted model's corners (red), at most every debug_period of
+the node clock.
+/diagnostics (diagnostic_msgs/DiagnosticArray): per camera frames received, dropped,
+markers tracked and lost; time per frame set; cold starts; frames without a valid
+estimate and why.
 
 Services
 --------
-capture_reference (std_srvs/Trigger): the next image becomes the reference image at
-q_ref (plates it does not show keep their model-predicted corners); the corners are
-saved to ``reference_file`` when set.
+capture_reference (std_srvs/Trigger): the next frame set becomes the reference image
+of each camera at q_ref (the homography method); saved to ``reference_file`` when set.
 
 Parameters
 ----------
-The shared robot description (read only), and
-method (str): 'refined' (default) or 'homography' (the paper's).
-reference_file (str): YAML of reference corners to load at start-up ('' : predict
-them from the model at q_ref).
-debug_period (s, >= 0): minimum time between debug images (0: none).
-diagnostics_period (s, > 0).
-publish_partial (bool): also publish estimates in which some section could not be
-observed (it keeps its previous value); default false.
+The shared robot, markers and cameras description (read only), and this node's:
+method, reference_file, debug_period, diagnostics_period, publish_partial, use_filter,
+sync_window, set_timeout, silent_after, search_period, corner_sigma, restart_px,
+process_noise, max_position_std, command_timeout (see their descriptions).
 
 """
 
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+import math
+import threading
 import time
+from typing import Dict, List, Optional
 
 import cv2
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PoseArray, PoseStamped
+from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
-from trunk_kinematics.ros_interface import (CAMERA_FRAME, declare_robot_parameters, describe,
-                                            diagnostic_array, DropCounter, make_joint_state,
-                                            non_negative, pose_array, pose_stamped, positive,
-                                            refuse_unless, RELIABLE_QOS, SENSOR_QOS,
-                                            spin_node)
+from trunk_kinematics.ros_camera import camera_from_info, image_to_mono
+from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters, describe,
+                                            diagnostic_array, DropCounter,
+                                            joint_state_vector, make_joint_state,
+                                            non_negative, pose_array, pose_from_matrix,
+                                            pose_stamped, positive, refuse_unless,
+                                            RELIABLE_QOS, SENSOR_QOS, spin_node)
 
 from .detection import MarkerDetector
-from .estimator import EstimateStatus, Method, ShapeEstimator
+from .estimator import EstimateStatus, Method, MultiCameraEstimator, ShapeEstimate
 from .reference import load_reference, save_reference
+from .state_filter import FilterStatus, JointStateFilter
+
+NEWEST_ONLY = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
+                         durability=DurabilityPolicy.VOLATILE,
+                         history=HistoryPolicy.KEEP_LAST)
+"""Images: best effort, a queue of one: a servo wants the newest image, not a backlog."""
+
+_FACING_COS = 0.2       # markers predicted to face a camera less than this are not tracked
+_BORDER_PX = 2.0        # nor those predicted nearer the image edge than this
 
 
-def image_to_mono(msg: Image):
-    """Return (mono8 array, None) or (None, reason) for an Image message."""
-    if msg.height == 0 or msg.width == 0 or len(msg.data) == 0:
-        return None, 'empty image'
-    channels = {'mono8': 1, 'rgb8': 3, 'bgr8': 3}.get(msg.encoding)
-    if channels is None:
-        return None, f'unsupported encoding {msg.encoding!r}'
-    if msg.step < msg.width * channels or len(msg.data) != msg.step * msg.height:
-        return None, 'size != step * height'
-    buf = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray))
-                        else msg.data, np.uint8).reshape(msg.height, msg.step)
-    img = buf[:, :msg.width * channels].reshape(msg.height, msg.width, channels)
-    if channels == 1:
-        return np.ascontiguousarray(img[:, :, 0]), None
-    code = cv2.COLOR_RGB2GRAY if msg.encoding == 'rgb8' else cv2.COLOR_BGR2GRAY
-    return cv2.cvtColor(np.ascontiguousarray(img), code), None
+@dataclass
+class _Frame:
+    stamp_ns: int
+    stamp: object          # builtin_interfaces/Time
+    image: np.ndarray
+    received: float        # time.monotonic() at arrival
+
+
+class _CameraSlot:
+    """One camera's state: its model, detector, newest frame and counters."""
+
+    def __init__(self, model, detector: MarkerDetector) -> None:
+        self.model = model
+        self.detector = detector
+        self.latest: Optional[_Frame] = None
+        self.last_rx = -math.inf
+        self.received = 0
+        self.replaced = 0
+        self.tracked = 0
+        self.lost = 0
+        self.reacquired: Dict[int, np.ndarray] = {}   # id -> raw corners found by search
+        self.lost_ids: set = set()
+        self.search_image: Optional[np.ndarray] = None
+        self.drops = None
 
 
 class ShapeEstimatorNode(Node):
-    """Detect the plates in each image and publish q, tip and section poses."""
+    """Track the markers in every camera's images and publish q, tip and section poses."""
 
     def __init__(self, **kwargs) -> None:
-        """Declare parameters, check the robot description, create the endpoints."""
+        """Declare parameters, check the description, create the endpoints and workers."""
         super().__init__('shape_estimator', **kwargs)
         self.config = declare_robot_parameters(self)
         self.model = self.config.model()
         self.names = self.model.joint_names()
-        self.declare_parameter('method', 'refined', describe(
-            "Estimator: 'refined' (joint least squares) or 'homography' (the paper's)."))
-        self.declare_parameter('reference_file', '', describe(
-            'YAML of reference corners (empty: predicted from the model at q_ref).'))
-        self.declare_parameter('debug_period', 0.1, describe(
-            'Minimum time between debug images (s); 0 for none.', range_min=0.0,
+        d = self.declare_parameter
+        d('method', 'refined', describe(
+            "Estimator: 'refined' (joint least squares over every camera) or 'homography' "
+            "(the paper's, per camera and marker)."))
+        d('reference_file', '', describe(
+            'YAML of reference corners (empty: predicted from the model at q_ref).',
+            read_only=True))
+        d('debug_period', 0.1, describe(
+            'Minimum time between debug images (s of the node clock); 0 for none.',
+            range_min=0.0, range_max=3600.0))
+        d('diagnostics_period', 1.0, describe(
+            'Period of /diagnostics (s).', read_only=True, range_min=0.01,
             range_max=3600.0))
-        self.declare_parameter('diagnostics_period', 1.0, describe(
-            'Period of /diagnostics (s).', range_min=0.01, range_max=3600.0))
-        self.declare_parameter('publish_partial', False, describe(
-            'Also publish estimates in which some section was not observed (it keeps '
-            'its previous value; a JointState cannot say so). Default false: safe for a '
-            'controller.'))
-        self.add_on_set_parameters_callback(refuse_unless({
+        d('publish_partial', False, describe(
+            'Without the filter: also publish fits in which some section was not '
+            'observed (it keeps its previous value; a JointState cannot say so).'))
+        d('use_filter', True, describe(
+            'Predict q from the commanded q dot between fits and publish while every '
+            'section end is within max_position_std (else: publish fits alone).',
+            read_only=True))
+        d('sync_window', 0.0, describe(
+            'Images whose stamps differ by at most this form one frame set (s); 0: equal '
+            'stamps (synchronised cameras, the simulator).', range_min=0.0, range_max=1.0))
+        d('set_timeout', 0.05, describe(
+            'Wall time to wait for the rest of a frame set before using what came (s).',
+            range_min=1e-4, range_max=10.0))
+        d('silent_after', 0.5, describe(
+            'A camera with no image for this long (wall s) is not waited for.',
+            range_min=1e-3, range_max=3600.0))
+        d('search_period', 0.05, describe(
+            'Full-frame search for lost markers, at most this often per camera (wall s).',
+            range_min=1e-3, range_max=3600.0))
+        d('corner_sigma', 0.1, describe(
+            'Corner noise (px) assumed for the fit covariance.', read_only=True,
+            range_min=1e-4, range_max=100.0))
+        d('restart_px', 0.3, describe(
+            "A warm fit any of whose markers' corners stay off by more than this RMS (px) "
+            'is retried from a cold start.', read_only=True, range_min=1e-3,
+            range_max=100.0))
+        d('process_noise', 0.05, describe(
+            'Filter process noise of every joint (rad or 1/m per sqrt(s)).', read_only=True,
+            range_min=0.0, range_max=100.0))
+        d('max_position_std', 0.005, describe(
+            'The estimate is valid while every section end position std is below this (m).',
+            read_only=True, range_min=1e-6, range_max=10.0))
+        d('command_timeout', 0.1, describe(
+            'The filter treats a velocity command older than this as zero (s).',
+            read_only=True, range_min=1e-4, range_max=60.0))
+        checks = {
             'method': lambda v: None if v in ('refined', 'homography')
             else "must be 'refined' or 'homography'",
-            'debug_period': non_negative,
-            'diagnostics_period': positive,
-        }))
-        method = self.get_parameter('method').value
-        if method not in ('refined', 'homography'):
-            raise ValueError(f"method must be 'refined' or 'homography', got {method!r}")
-        ref_path = self.get_parameter('reference_file').value
-        reference, q_ref = None, self.config.q_ref
+            'debug_period': non_negative, 'diagnostics_period': positive,
+            'sync_window': non_negative, 'set_timeout': positive, 'silent_after': positive,
+            'search_period': positive, 'corner_sigma': positive, 'restart_px': positive,
+            'process_noise': non_negative, 'max_position_std': positive,
+            'command_timeout': positive,
+        }
+        for name, check in checks.items():  # start values bypass the on-set callback
+            reason = check(self.get_parameter(name).value)
+            if reason:
+                raise ValueError(f'parameter {name}: {reason}')
+        self.add_on_set_parameters_callback(refuse_unless(checks))
+        p = self.get_parameter
+
+        ref_path = p('reference_file').value
+        references, q_ref = None, self.config.q_ref
         if ref_path:
             try:
-                reference, q_ref = load_reference(ref_path)
+                references, q_ref = load_reference(ref_path)
             except (OSError, ValueError) as err:
-                raise ValueError(f'reference_file: {err}') from None
-        self.q_ref = q_ref
-        self.K = self.config.K.copy()
-        self.distortion = self.config.distortion.copy()
-        self.reference = reference
-        self.estimator = self._make_estimator()
-        self.detector = MarkerDetector(self.model.n_sections)
+                raise ValueError(f'parameter reference_file: {err}') from None
+        self.q_ref = np.asarray(q_ref, dtype=float)
+        self.references = references
+        self.estimator = self._make_estimator([c for c in self.config.cameras])
+        ids = self.config.markers.ids
+        self.slots: Dict[str, _CameraSlot] = {}
+        for cam in self.config.cameras:
+            slot = _CameraSlot(cam, MarkerDetector(self.config.markers.dictionary, ids))
+            slot.drops = DropCounter(self, f'{cam.name} images')
+            slot.info_drops = DropCounter(self, f'{cam.name} camera_info')
+            self.slots[cam.name] = slot
+        self.use_filter = bool(p('use_filter').value)
+        self.filter = JointStateFilter(
+            self.model, process_noise=float(p('process_noise').value),
+            max_position_std=float(p('max_position_std').value),
+            command_timeout=float(p('command_timeout').value))
+        self.command_drops = DropCounter(self, 'velocity commands')
+
+        # state shared by the threads
+        self._cond = threading.Condition()
+        self._lock = threading.Lock()        # estimator, filter, counters
+        self._running = True
         self.capture_pending = False
-        self.received = 0
-        self.published = 0
-        self.no_estimate = {}
-        self.frame_times = []
-        self.last_plates = 0
-        self.last_rms = float('nan')
+        self.counts = {'frame sets': 0, 'published': 0, 'cold starts': 0,
+                       'cold starts ok': 0, 'sets incomplete': 0}
+        self.no_estimate: Dict[str, int] = {}
+        self.frame_times: List[float] = []
+        self.last_rms = math.nan
         self.last_valid = ''
-        self.last_debug = -np.inf
-        self.t_start = time.monotonic()
-        self.image_drops = DropCounter(self, 'images')
-        self.info_drops = DropCounter(self, 'camera_info')
+        self.last_debug_ns = None
+        self.last_status = 'waiting for images'
+        self._cold_busy = False
+        self._last_search = {}
+
         self.joint_pub = self.create_publisher(JointState, 'trunk/joint_states', RELIABLE_QOS)
         self.tip_pub = self.create_publisher(PoseStamped, 'trunk/tip_pose', RELIABLE_QOS)
+        self.tip_cov_pub = self.create_publisher(PoseWithCovarianceStamped,
+                                                 'trunk/tip_pose_covariance', RELIABLE_QOS)
         self.sections_pub = self.create_publisher(PoseArray, 'trunk/section_poses',
                                                   RELIABLE_QOS)
         self.debug_pub = self.create_publisher(Image, 'vision/debug_image', SENSOR_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
-        # Sensor-data QoS with a queue of one: a servo wants the newest image, not a
-        # backlog (with the default depth 5, a slow frame queued up to five images,
-        # ~30 ms of latency at 100 Hz in bench_loop).
-        newest_only = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
-                                 durability=DurabilityPolicy.VOLATILE,
-                                 history=HistoryPolicy.KEEP_LAST)
-        self.create_subscription(Image, 'camera/image_raw', self.on_image, newest_only)
-        self.create_subscription(CameraInfo, 'camera/camera_info', self.on_camera_info,
+        for name in self.slots:
+            self.create_subscription(Image, f'{name}/image_raw',
+                                     lambda msg, n=name: self.on_image(n, msg), NEWEST_ONLY)
+            self.create_subscription(CameraInfo, f'{name}/camera_info',
+                                     lambda msg, n=name: self.on_camera_info(n, msg),
+                                     SENSOR_QOS)
+        self.create_subscription(JointState, 'trunk/velocity_command', self.on_command,
                                  RELIABLE_QOS)
         self.create_service(Trigger, 'capture_reference', self.on_capture_reference)
-        self.create_timer(self.get_parameter('diagnostics_period').value,
-                          self.publish_diagnostics)
-        self.get_logger().info(f'shape_estimator: method {method}, reference '
-                               f"{ref_path or 'predicted from the model'}")
+        self.create_timer(float(p('diagnostics_period').value), self.publish_diagnostics)
 
-    def _make_estimator(self) -> ShapeEstimator:
-        c = self.config
-        return ShapeEstimator(self.model, self.K, c.R0, c.x0, c.marker_size, c.marker_offset,
-                              q_ref=self.q_ref, reference_corners=self.reference,
-                              method=self.get_parameter('method').value)
+        self._pool = ThreadPoolExecutor(max_workers=max(1, len(self.slots)),
+                                        thread_name_prefix='detect')
+        self._cold_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix='cold')
+        self._worker = threading.Thread(target=self._run, name='estimate', daemon=True)
+        self._searcher = threading.Thread(target=self._search, name='search', daemon=True)
+        self._worker.start()
+        self._searcher.start()
+        self.get_logger().info(
+            f'shape_estimator: {len(self.slots)} camera(s) {list(self.slots)}, '
+            f'{len(self.config.markers)} markers ({self.config.rig} rig), method '
+            f"{p('method').value}, filter {'on' if self.use_filter else 'off'}, reference "
+            f"{ref_path or 'predicted from the model'}")
+
+    def _make_estimator(self, cameras) -> MultiCameraEstimator:
+        p = self.get_parameter
+        return MultiCameraEstimator(
+            self.model, cameras, self.config.markers, q_ref=self.q_ref,
+            reference_corners=self.references, method=p('method').value,
+            corner_sigma=float(p('corner_sigma').value),
+            restart_px=float(p('restart_px').value))
+
+    def destroy_node(self) -> bool:
+        """Stop the worker threads, then destroy the node."""
+        with self._cond:
+            self._running = False
+            self._cond.notify_all()
+        self._worker.join(timeout=2.0)
+        self._searcher.join(timeout=2.0)
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        self._cold_pool.shutdown(wait=False, cancel_futures=True)
+        return super().destroy_node()
 
     # ------------------------------------------------------------ callbacks
-    def on_camera_info(self, msg: CameraInfo) -> None:
-        """Take K and the distortion from camera_info; refuse an uncalibrated K."""
-        K = np.asarray(msg.k, dtype=float).reshape(3, 3)
-        if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1.0:
-            self.info_drops.drop('uncalibrated or invalid K')
+    def on_image(self, name: str, msg: Image) -> None:
+        """Keep the newest frame of camera ``name`` and wake the worker; nothing else."""
+        slot = self.slots[name]
+        slot.received += 1
+        img, problem = image_to_mono(msg)
+        if problem is None and (img.shape[1], img.shape[0]) != (slot.model.width,
+                                                                slot.model.height):
+            problem = (f'size {img.shape[1]}x{img.shape[0]} is not the camera\'s '
+                       f'{slot.model.width}x{slot.model.height}')
+        stamp = msg.header.stamp
+        if problem is None and not (0 <= stamp.sec and 0 <= stamp.nanosec < 1_000_000_000):
+            problem = 'invalid stamp'
+        if problem is not None:
+            slot.drops.drop(problem)
             return
-        d = np.asarray(msg.d, dtype=float)
-        if d.size and not np.all(np.isfinite(d)):
-            self.info_drops.drop('non-finite distortion')
+        frame = _Frame(stamp.sec * 1_000_000_000 + stamp.nanosec, stamp, img,
+                       time.monotonic())
+        with self._cond:
+            if slot.latest is not None:
+                slot.replaced += 1
+            slot.latest = frame
+            slot.last_rx = frame.received
+            self._cond.notify_all()
+
+    def on_camera_info(self, name: str, msg: CameraInfo) -> None:
+        """Take K, D and the size from camera_info; a bad one never replaces a good one."""
+        slot = self.slots[name]
+        camera, reason = camera_from_info(msg, slot.model)
+        if camera is None:
+            slot.info_drops.drop(reason)
             return
-        if not np.array_equal(K, self.K):
-            self.K = K
-            self.estimator = self._make_estimator()
-        self.distortion = d if d.size else np.zeros(5)
+        if np.array_equal(camera.K, slot.model.K) and \
+                np.array_equal(camera.distortion, slot.model.distortion):
+            return
+        with self._lock:
+            slot.model = camera
+            self.estimator = self._make_estimator([s.model for s in self.slots.values()])
+
+    def on_command(self, msg: JointState) -> None:
+        """Give the filter the commanded q dot at its stamp."""
+        qdot, problem = joint_state_vector(msg, self.names, 'velocity')
+        stamp = msg.header.stamp
+        if problem is None and not (0 <= stamp.sec and 0 <= stamp.nanosec < 1_000_000_000):
+            problem = 'invalid stamp'
+        if problem is not None:
+            self.command_drops.drop(str(getattr(problem, 'value', problem)))
+            return
+        with self._lock:
+            self.filter.add_command(stamp.sec + 1e-9 * stamp.nanosec, qdot)
 
     def on_capture_reference(self, request, response):
-        """Make the next image the reference image (at q_ref)."""
+        """Make the next frame set the reference images (at q_ref)."""
         self.capture_pending = True
         response.success = True
-        response.message = 'the next image becomes the reference image at q_ref'
+        response.message = 'the next frame set becomes the reference images at q_ref'
         return response
 
-    def _undistort(self, corners):
-        if not np.any(self.distortion != 0) or not corners:
-            return corners
-        ids = list(corners)
-        pts = np.concatenate([corners[s] for s in ids]).reshape(-1, 1, 2)
-        und = cv2.undistortPoints(pts, self.K, self.distortion, P=self.K).reshape(-1, 4, 2)
-        return {s: und[k] for k, s in enumerate(ids)}
+    # ------------------------------------------------------------ frame sets
+    def _take_set(self) -> Optional[Dict[str, _Frame]]:
+        """Wait for the newest complete frame set (or what came by set_timeout)."""
+        window_ns = int(float(self.get_parameter('sync_window').value) * 1e9)
+        timeout = float(self.get_parameter('set_timeout').value)
+        silent = float(self.get_parameter('silent_after').value)
+        with self._cond:
+            while self._running:
+                now = time.monotonic()
+                pending = {n: s.latest for n, s in self.slots.items() if s.latest is not None}
+                if pending:
+                    newest = max(f.stamp_ns for f in pending.values())
+                    members = {n: f for n, f in pending.items()
+                               if abs(f.stamp_ns - newest) <= window_ns}
+                    active = [n for n, s in self.slots.items() if now - s.last_rx <= silent]
+                    first = min(f.received for f in members.values())
+                    complete = all(n in members for n in active)
+                    if complete or now - first >= timeout:
+                        for n in members:
+                            self.slots[n].latest = None
+                        if not complete:
+                            self.counts['sets incomplete'] += 1
+                        return members
+                    self._cond.wait(timeout=max(1e-4, first + timeout - now))
+                else:
+                    self._cond.wait(timeout=0.1)
+        return None
 
-    def on_image(self, msg: Image) -> None:
-        """Estimate q from one image and publish it with the image's stamp."""
-        self.received += 1
-        t0 = time.perf_counter()
-        img, problem = image_to_mono(msg)
-        if problem is not None:
-            self.image_drops.drop(problem)
-            return
-        det = self.detector.detect(img)
-        corners = self._undistort(det.corners)
-        self.last_plates = len(corners)
+    # ------------------------------------------------------------ the worker
+    def _run(self) -> None:
+        """Estimate each frame set: track, fit, filter, publish (never raises)."""
+        while True:
+            frames = self._take_set()
+            if frames is None:
+                return
+            try:
+                self._estimate_set(frames)
+            except Exception as err:  # noqa: B902 - the worker must survive anything
+                self._no_estimate(f'error: {type(err).__name__}')
+                self.get_logger().error(f'frame set failed: {err}', throttle_duration_sec=2.0)
+
+    def _predicted_q(self, t: float) -> Optional[np.ndarray]:
+        with self._lock:
+            return self.filter.predict_q(t)
+
+    def _track(self, name: str, frame: _Frame, q: Optional[np.ndarray]):
+        """Return (raw corners id -> (4, 2), detection) of one camera's frame."""
+        slot = self.slots[name]
+        if q is None:
+            det = slot.detector.detect(frame.image)
+            return det.corners, det
+        est = self.estimator
+        cam = slot.model
+        predicted = est.predict_all(q, undistorted=False)[name]
+        facing = est.facing(q, _FACING_COS)[name]
+        wanted = {m: c for m, c in predicted.items()
+                  if facing[m] and cam.in_image(c, _BORDER_PX).all()}
+        for m, c in list(slot.reacquired.items()):
+            wanted[m] = c            # found by the search where tracking lost it
+        slot.reacquired.clear()
+        det = slot.detector.track(frame.image, wanted)
+        slot.tracked += len(det.corners)
+        slot.lost += len(det.lost)
+        slot.lost_ids = set(det.lost)
+        if det.lost:
+            slot.search_image = frame.image
+        return det.corners, det
+
+    def _estimate_set(self, frames: Dict[str, _Frame]) -> None:
+        t_start = time.perf_counter()
+        stamp_ns = max(f.stamp_ns for f in frames.values())
+        stamp = next(f.stamp for f in frames.values() if f.stamp_ns == stamp_ns)
+        t = stamp_ns * 1e-9
+        self.counts['frame sets'] += 1
+        prior = self._predicted_q(t)
+        jobs = {n: self._pool.submit(self._track, n, f, prior) for n, f in frames.items()}
+        raw, dets = {}, {}
+        for n, job in jobs.items():
+            raw[n], dets[n] = job.result()
+        observations = {n: self._undistort(n, c) for n, c in raw.items()}
         if self.capture_pending:
-            self._capture(corners, img.shape)
-        if not corners:
-            self._no_estimate('no usable plates')
+            self._capture(observations)
+        method = Method(self.get_parameter('method').value)
+        if prior is None and method == Method.REFINED:
+            self._start_cold(t, observations)
+            self._no_estimate('cold start running')
             return
-        result = self.estimator.estimate_full(
-            corners, method=Method(self.get_parameter('method').value))
-        if result.status in (EstimateStatus.NO_PLATES, EstimateStatus.FAILED):
-            self._no_estimate(result.status.value)
-            return
-        self.last_rms = result.reprojection_rms
-        self.last_valid = ''.join('1' if v else '0' for v in result.valid)
-        if not all(result.valid) and not self.get_parameter('publish_partial').value:
-            self._no_estimate(EstimateStatus.PARTIAL.value)
-            return
-        stamp = msg.header.stamp
-        frames = self.model.frames(result.q)
-        self.joint_pub.publish(make_joint_state(self.names, stamp, position=result.q))
-        self.tip_pub.publish(pose_stamped(frames[-1], stamp))
-        self.sections_pub.publish(pose_array(frames[1:], stamp))
-        self.published += 1
-        self.frame_times.append(time.perf_counter() - t0)
-        self._debug(img, det.corners, result.q, msg)
+        with self._lock:
+            fit = self.estimator.estimate_full(observations, method=method, q_init=prior,
+                                               allow_cold=False)
+        self.last_rms = fit.reprojection_rms
+        self.last_valid = ''.join('1' if v else '0' for v in fit.valid)
+        if method == Method.REFINED and fit.status == EstimateStatus.NOT_CONVERGED:
+            self._start_cold(t, observations)
+        self._publish(t, stamp, fit, frames, raw, observations, t_start)
 
+    def _undistort(self, name: str, corners) -> Dict[int, np.ndarray]:
+        cam = self.slots[name].model
+        out = {}
+        for m, c in corners.items():
+            u = cam.undistort_pixels(c)
+            if np.all(np.isfinite(u)):
+                out[m] = u
+        return out
+
+    def _publish(self, t, stamp, fit: ShapeEstimate, frames, raw, observations,
+                 t_start) -> None:
+        with self._lock:
+            if self.use_filter:
+                if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and \
+                        fit.valid.any():
+                    self.filter.correct(t, fit)
+                out = self.filter.estimate(t)
+                ok = out.status == FilterStatus.VALID
+                q, why = out.q, out.status.value
+            else:
+                ok = fit.status == EstimateStatus.OK or (
+                    fit.status == EstimateStatus.PARTIAL
+                    and bool(self.get_parameter('publish_partial').value))
+                q, why, out = fit.q, fit.status.value, None
+        self.last_status = why
+        if not ok:
+            self._no_estimate(why)
+            return
+        frames_q = self.model.frames(q)
+        self.joint_pub.publish(make_joint_state(self.names, stamp, position=q))
+        self.tip_pub.publish(pose_stamped(frames_q[-1], stamp))
+        if out is not None:
+            msg = PoseWithCovarianceStamped()
+            msg.header.stamp = stamp
+            msg.header.frame_id = BASE_FRAME
+            msg.pose.pose = pose_from_matrix(frames_q[-1])
+            msg.pose.covariance = [float(v) for v in out.tip_covariance.reshape(-1)]
+            self.tip_cov_pub.publish(msg)
+        self.sections_pub.publish(pose_array(frames_q[1:], stamp))
+        self.counts['published'] += 1
+        self.frame_times.append(time.perf_counter() - t_start)
+        self._debug(stamp, frames, raw, q)
+
+    # ------------------------------------------------------------ cold starts, search
+    def _start_cold(self, t: float, observations) -> None:
+        """Run a cold start on these observations in the cold thread (one at a time)."""
+        with self._lock:
+            if self._cold_busy or not any(observations.values()):
+                return
+            self._cold_busy = True
+        self.counts['cold starts'] += 1
+        self._cold_pool.submit(self._cold, t, observations)
+
+    def _cold(self, t: float, observations) -> None:
+        try:
+            with self._lock:
+                estimator = self.estimator
+            fit = estimator.estimate_full(observations, q_init=None, allow_cold=True) \
+                if estimator.q_prev is None else \
+                estimator.estimate_full(observations, allow_cold=True)
+            if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any():
+                with self._lock:
+                    self.filter.reset()
+                    self.filter.correct(t, fit)
+                self.counts['cold starts ok'] += 1
+        except Exception as err:  # noqa: B902 - a worker must survive anything
+            self.get_logger().error(f'cold start failed: {err}', throttle_duration_sec=2.0)
+        finally:
+            with self._lock:
+                self._cold_busy = False
+
+    def _search(self) -> None:
+        """Search the newest image of each camera for its lost markers, off the tracking path."""
+        while True:
+            with self._cond:
+                if not self._running:
+                    return
+                self._cond.wait(timeout=float(self.get_parameter('search_period').value))
+                if not self._running:
+                    return
+            for slot in self.slots.values():
+                img, lost = slot.search_image, set(slot.lost_ids)
+                if img is None or not lost:
+                    continue
+                slot.search_image = None
+                try:
+                    det = slot.detector.detect(img)
+                except Exception:  # noqa: B902 - the search must survive anything
+                    continue
+                for m in lost & set(det.corners):
+                    slot.reacquired[m] = det.corners[m]
+
+    # ------------------------------------------------------------ outputs
     def _no_estimate(self, reason: str) -> None:
         self.no_estimate[reason] = self.no_estimate.get(reason, 0) + 1
 
-    def _capture(self, corners, shape) -> None:
+    def _capture(self, observations) -> None:
         self.capture_pending = False
-        if not corners:
-            self.get_logger().error('capture_reference: no plate seen; reference kept')
+        seen = {n: dict(c) for n, c in observations.items() if c}
+        if not seen:
+            self.get_logger().error('capture_reference: no marker seen; reference kept')
             return
-        # plates not seen in the reference image keep their model-predicted corners
-        reference = self.estimator.predict_corners(self.q_ref)
-        reference.update(corners)
-        missing = sorted(set(reference) - set(corners))
-        self.reference = reference
-        self.estimator = self._make_estimator()
+        with self._lock:
+            self.references = seen
+            self.estimator = self._make_estimator([s.model for s in self.slots.values()])
         path = self.get_parameter('reference_file').value
         if path:
-            save_reference(path, reference, self.q_ref, (shape[1], shape[0]))
+            save_reference(path, seen, self.q_ref)
         self.get_logger().info(
-            f"reference captured{' and saved to ' + path if path else ''}"
-            + (f'; plates {missing} not seen, predicted from the model' if missing else ''))
+            f"reference captured{' and saved to ' + path if path else ''}: "
+            + ', '.join(f'{n}: {len(c)} markers' for n, c in seen.items())
+            + '; markers not seen keep their model-predicted corners')
 
-    def _debug(self, img, corners, q, msg) -> None:
+    def _debug(self, stamp, frames, raw, q) -> None:
         period = float(self.get_parameter('debug_period').value)
-        now = time.monotonic()
-        if period <= 0 or now - self.last_debug < period or \
-                self.debug_pub.get_subscription_count() == 0:
+        now = self.get_clock().now().nanoseconds
+        if period <= 0 or self.debug_pub.get_subscription_count() == 0 or (
+                self.last_debug_ns is not None and now - self.last_debug_ns < period * 1e9):
             return
-        self.last_debug = now
-        out = img.copy()
-        for c in corners.values():
-            cv2.polylines(out, [np.rint(c).astype(np.int32)], True, 255, 1)
-        for c in self.estimator.predict_corners(q).values():
-            if np.all(np.isfinite(c)):
-                for u, v in c:
-                    cv2.circle(out, (int(round(u)), int(round(v))), 2, 0, 1)
-        dbg = Image()
-        dbg.header.stamp = msg.header.stamp
-        dbg.header.frame_id = msg.header.frame_id or CAMERA_FRAME
-        dbg.height, dbg.width = out.shape
-        dbg.encoding = 'mono8'
-        dbg.step = out.shape[1]
-        dbg.data = out.tobytes()
-        self.debug_pub.publish(dbg)
+        self.last_debug_ns = now
+        predicted = self.estimator.predict_all(q, undistorted=False)
+        tiles = []
+        for name, slot in self.slots.items():
+            frame = frames.get(name)
+            if frame is None:
+                tile = np.zeros((slot.model.height, slot.model.width, 3), np.uint8)
+            else:
+                tile = cv2.cvtColor(frame.image, cv2.COLOR_GRAY2BGR)
+                for c in raw.get(name, {}).values():
+                    cv2.polylines(tile, [np.rint(c).astype(np.int32)], True, (0, 255, 0), 1)
+                for c in predicted.get(name, {}).values():
+                    for u, v in c:
+                        if np.isfinite(u) and np.isfinite(v) and abs(u) < 1e4 and abs(v) < 1e4:
+                            cv2.circle(tile, (int(round(u)), int(round(v))), 1, (0, 0, 255), -1)
+            cv2.putText(tile, name, (3, 12), cv2.FONT_HERSHEY_PLAIN, 0.9, (255, 255, 0), 1)
+            tiles.append(tile)
+        height = max(t.shape[0] for t in tiles)
+        tiles = [np.pad(t, ((0, height - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
+        out = np.hstack(tiles)
+        msg = Image()
+        msg.header.stamp = stamp
+        msg.header.frame_id = BASE_FRAME
+        msg.height, msg.width = out.shape[:2]
+        msg.encoding = 'bgr8'
+        msg.step = out.shape[1] * 3
+        msg.data = out.tobytes()
+        self.debug_pub.publish(msg)
 
     def publish_diagnostics(self) -> None:
-        """Publish rate, time per frame, plates seen, reprojection RMS and drops."""
+        """Publish per-camera counts, time per frame set, cold starts and misses."""
         times = np.array(self.frame_times[-1000:]) * 1e3
         self.frame_times = self.frame_times[-1000:]
-        elapsed = max(time.monotonic() - self.t_start, 1e-9)
-        drops = self.image_drops.total + self.info_drops.total + sum(self.no_estimate.values())
-        level = DiagnosticStatus.OK if drops == 0 else DiagnosticStatus.WARN
+        drops = sum(s.drops.total + s.info_drops.total for s in self.slots.values())
+        missed = sum(self.no_estimate.values())
+        level = DiagnosticStatus.OK if drops + missed == 0 else DiagnosticStatus.WARN
         message = 'ok'
         if self.no_estimate:
-            message = 'frames without estimate: ' + ', '.join(
+            message = 'frame sets without a valid estimate: ' + ', '.join(
                 f'{k} ({v})' for k, v in sorted(self.no_estimate.items()))
         elif drops:
             message = 'malformed input dropped'
-        values = {
-            'received': self.received, 'published': self.published,
-            'rate (Hz)': self.published / elapsed,
-            'time per frame median (ms)': float(np.median(times)) if times.size else 0.0,
-            'time per frame p99 (ms)': float(np.percentile(times, 99)) if times.size else 0.0,
-            'plates seen': self.last_plates, 'reprojection RMS (px)': self.last_rms,
-            'sections valid (1..N)': self.last_valid,
+        values = dict(self.counts)
+        values.update({
+            'time per frame set median (ms)': float(np.median(times)) if times.size else 0.0,
+            'time per frame set p99 (ms)': float(np.percentile(times, 99))
+            if times.size else 0.0,
+            'reprojection RMS (px)': self.last_rms,
+            'sections valid (1..N)': self.last_valid, 'status': self.last_status,
             'method': self.get_parameter('method').value,
-        }
+        })
+        for name, slot in self.slots.items():
+            values[f'{name} received'] = slot.received
+            values[f'{name} replaced before use'] = slot.replaced
+            values[f'{name} markers tracked'] = slot.tracked
+            values[f'{name} markers lost'] = slot.lost
         for k, v in sorted(self.no_estimate.items()):
             values[f'no estimate ({k})'] = v
+        extra = self.command_drops.key_values()
+        for slot in self.slots.values():
+            extra += slot.drops.key_values() + slot.info_drops.key_values()
         self.diag_pub.publish(diagnostic_array(
-            self, 'trunk_vision: shape_estimator', level, message, values,
-            extra=self.image_drops.key_values() + self.info_drops.key_values()))
+            self, 'trunk_vision: shape_estimator', level, message, values, extra=extra))
 
 
 def main(args=None) -> int:
