@@ -3,10 +3,11 @@
 Time per frame of trunk_vision (detection + estimate) at 256 x 256.
 
 Renders a smooth trajectory with trunk_sim's default camera (noise 1 grey level) and
-then times, per frame, the detector (tracking mode: windows around the last plates,
-full-frame fallback) and the estimator (warm-started from the previous frame), as
-the node runs them. Prints median and p99 of each part and of the total, for both
-methods; and, for reference, the untracked full-frame detector and a cold start.
+then times, per frame, the detector (tracking mode: MarkerDetector.track from the last
+frame's corners, a full-frame detect when a plate was lost) and the estimator
+(warm-started from the previous frame). Prints median and p99 of each part and of the
+total, for both methods; and, for reference, the untracked full-frame detector and a
+cold start.
 
 Usage: python src/bench_vision.py [--frames 500]
 """
@@ -38,7 +39,7 @@ def main() -> None:
     # (the default camera sees few plates of strongly bent shapes), and a second run
     # through bent shapes where plates hide each other
     rng = np.random.default_rng(4)
-    probe = MarkerDetector(model.n_sections, tracking=False)
+    probe = MarkerDetector(ids=range(1, model.n_sections + 1))
     for _ in range(500):
         q_c = model.sample_q(rng, 0.25)
         if len(probe.detect(cam.render(q_c)).corners) == model.n_sections:
@@ -51,11 +52,13 @@ def main() -> None:
     for method in ('refined', 'homography'):
         est = ShapeEstimator(model, cfg.K, cfg.R0, cfg.x0, cfg.marker_size,
                              cfg.marker_offset, q_ref=cfg.q_ref, method=method)
-        det = MarkerDetector(model.n_sections, tracking=True)
+        det = MarkerDetector(ids=range(1, model.n_sections + 1))
         t_det, t_est, t_all, plates, iters = [], [], [], [], []
+        last = {}
         for img in images:
             t0 = time.perf_counter()
-            d = det.detect(img)
+            d = det.track(img, last) if len(last) == model.n_sections else det.detect(img)
+            last = d.corners
             t1 = time.perf_counter()
             r = est.estimate_full(d.corners)
             t2 = time.perf_counter()
@@ -71,8 +74,8 @@ def main() -> None:
         _stats('detection (ArUco + edge refinement)', t_det)
         _stats('estimate', t_est)
         _stats('total', t_all)
-    det = MarkerDetector(model.n_sections, tracking=False)
-    raw = MarkerDetector(model.n_sections, tracking=False, refine=False)
+    det = MarkerDetector(ids=range(1, model.n_sections + 1))
+    raw = MarkerDetector(ids=range(1, model.n_sections + 1), refine=False)
     est = ShapeEstimator(model, cfg.K, cfg.R0, cfg.x0, cfg.marker_size, cfg.marker_offset,
                          q_ref=cfg.q_ref)
     full, aruco, cold = [], [], []

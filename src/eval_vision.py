@@ -47,7 +47,7 @@ def main() -> None:
     qs = [model.sample_q(rng, bend) for _ in range(args.n)]
     est = ShapeEstimator(model, cfg.K, cfg.R0, cfg.x0, cfg.marker_size, cfg.marker_offset,
                          q_ref=cfg.q_ref)
-    detector = MarkerDetector(model.n_sections, tracking=False)
+    detector = MarkerDetector(ids=range(1, model.n_sections + 1))
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     rows = []
     corner_err = {'ours': [], 'aruco raw': [], 'cornerSubPix': []}

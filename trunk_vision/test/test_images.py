@@ -1,6 +1,5 @@
 """Detection and estimation on images rendered by trunk_sim (256 x 256, noise on)."""
 
-import cv2
 import numpy as np
 import pytest
 from trunk_kinematics import RobotConfig
@@ -14,7 +13,7 @@ def rendered():
     cfg = RobotConfig.from_yaml()
     model = cfg.model()
     cam = TrunkCamera.from_config(cfg, noise_sigma=1.0, seed=21)
-    detector = MarkerDetector(model.n_sections, tracking=False)
+    detector = MarkerDetector(ids=range(1, model.n_sections + 1))
     rng = np.random.default_rng(21)
     frames = []
     for _ in range(30):
@@ -45,7 +44,7 @@ def test_detector_rejects_and_refines():
     cam = TrunkCamera.from_config(cfg, seed=1)
     img = cam.render(np.zeros(8))
     # a detector for two sections rejects ids 3 and 4 as unknown
-    det = MarkerDetector(2, tracking=False).detect(img)
+    det = MarkerDetector(ids=[1, 2]).detect(img)
     assert set(det.corners) <= {1, 2}
     assert det.rejected.get('unknown id', 0) >= 1
     # a quad far from any edge: refinement refuses and returns the input
@@ -53,7 +52,7 @@ def test_detector_rejects_and_refines():
     quad = np.array([[20.0, 20.0], [40.0, 20.0], [40.0, 40.0], [20.0, 40.0]])
     out, ok = refine_corners(flat, quad)
     assert not ok and np.array_equal(out, quad)
-    assert MarkerDetector(4).detect(np.zeros((0, 0), np.uint8)).status.name == 'BAD_IMAGE'
+    assert MarkerDetector().detect(np.zeros((0, 0), np.uint8)).status.name == 'BAD_IMAGE'
 
 
 def test_refined_tip_error_on_rendered_images(rendered):
@@ -75,7 +74,7 @@ def test_refined_tip_error_on_rendered_images(rendered):
     # the default camera rarely sees all four plates of a random workspace shape (they
     # hide each other): add shapes drawn nearer straight until 12 tips are determined
     cam = rendered[2]
-    detector = MarkerDetector(model.n_sections, tracking=False)
+    detector = MarkerDetector(ids=range(1, model.n_sections + 1))
     rng = np.random.default_rng(8)
     for _ in range(400):
         if len(tip_err) >= 12:
@@ -100,7 +99,7 @@ def test_refined_tip_error_on_rendered_images(rendered):
 
 def test_hidden_middle_plate_on_rendered_images(rendered):
     cfg, model, cam, est, _ = rendered
-    detector = MarkerDetector(model.n_sections, tracking=False)
+    detector = MarkerDetector(ids=range(1, model.n_sections + 1))
     rng = np.random.default_rng(5)
     checked = 0
     for _ in range(300):
@@ -129,29 +128,3 @@ def test_hidden_middle_plate_on_rendered_images(rendered):
         assert not h.valid[1] and not h.valid[2]
         checked += 1
     assert checked == 5
-
-
-def test_tracking_finds_a_plate_again_after_losing_it():
-    cfg = RobotConfig.from_yaml()
-    cam = TrunkCamera.from_config(cfg, noise_sigma=1.0, seed=4)
-    model = cfg.model()
-    rng = np.random.default_rng(21)
-    plain = MarkerDetector(model.n_sections, tracking=False)
-    for _ in range(400):
-        q = model.sample_q(rng, 0.25)
-        img = cam.render(q)
-        if len(plain.detect(img).corners) == model.n_sections:
-            break
-    tracker = MarkerDetector(model.n_sections, tracking=True)
-    first = tracker.detect(img)
-    assert sorted(first.corners) == [1, 2, 3, 4] and first.full_frame
-    again = tracker.detect(img)
-    assert sorted(again.corners) == [1, 2, 3, 4] and not again.full_frame  # windowed
-    corners = cam.plate_corners(q)[2]
-    centre = corners.mean(axis=0)
-    hidden = img.copy()
-    cv2.fillConvexPoly(hidden, np.rint(centre + 1.6 * (corners - centre)).astype(np.int32),
-                       int(cam.background))
-    assert sorted(tracker.detect(hidden).corners) == [1, 3, 4]
-    back = tracker.detect(img)
-    assert sorted(back.corners) == [1, 2, 3, 4] and back.full_frame

@@ -18,7 +18,7 @@ from trunk_vision.shape_estimator_node import ShapeEstimatorNode
 
 def _fully_seen(cam, model, rng, bend=0.25):
     """Return (q, image) of a near-straight shape whose four plates are all detected."""
-    detector = MarkerDetector(model.n_sections, tracking=False)
+    detector = MarkerDetector(ids=range(1, model.n_sections + 1))
     for _ in range(400):
         q = model.sample_q(rng, bend)
         img = cam.render(q)
@@ -62,7 +62,7 @@ def test_images_in_joint_states_out_with_stamps(ros):
     assert ros.wait_for_subscribers(pub)
     assert ros.spin_until(lambda: node.joint_pub.get_subscription_count() >= 1)
     rng = np.random.default_rng(11)
-    detector = MarkerDetector(model.n_sections, tracking=False)
+    detector = MarkerDetector(ids=range(1, model.n_sections + 1))
     sent = {}
     k = 0
     for _ in range(400):

@@ -1,47 +1,122 @@
 """
-Fiducial detection with subpixel edge refinement; ROS-free (OpenCV, numpy).
+Fiducial detection, subpixel edge refinement and tracking; ROS-free (OpenCV, numpy).
 
-``cv2.aruco.ArucoDetector`` (DICT_4X4_50, one adaptive-threshold pass, no OpenCV
-corner refinement) finds the markers; ids 1..N map to sections, unknown ids,
-duplicates and malformed quads (not convex, too small, off the image) are rejected.
-In tracking mode the detector runs on a window around the last frame's plates and
-falls back to the full frame when a plate is missing.
+Markers are ArUco markers of one dictionary (a parameter, ``DICT_4X4_50`` by
+default), identified by their id; the ids that belong to the robot are a parameter
+too, other ids are rejected and counted. Which section a marker belongs to is the
+estimator's business.
 
-Corner refinement (as AprilTag's edge refinement): along each of the four sides of
-the quad, intensity profiles are sampled across the edge (bilinear, cv2.remap); each profile
-gives a subpixel edge point (the centroid of the intensity step's derivative); a
-line is fitted to each side's points (total least squares); the corners are the
-intersections of adjacent lines. Two passes.
+Full-frame detection (``MarkerDetector.detect``) runs ``cv2.aruco.ArucoDetector`` with
+OpenCV's default parameters (adaptive-threshold windows 3, 13 and 23 px), so it finds
+every marker that OpenCV's default detector finds, then a second pass with windows 7
+and 17 px for the markers the first one missed (small markers and noisy images, where
+the default windows lose some). Duplicated ids and malformed quads are rejected.
+
+Corner refinement (``refine_corners``, as AprilTag's edge refinement): along each of
+the four sides of a quad, intensity profiles are sampled across the edge (bilinear, from
+the image as it is: the cost grows with the number of markers, not with the image);
+each profile gives a subpixel edge point (the centroid of the intensity step's
+derivative); a line is fitted to each side's points (total least squares); the corners
+are the intersections of adjacent lines. The fit is then checked, with thresholds
+relative to the quad's own contrast: each side must show a dark-to-bright step of at
+least half the quad's contrast, complete within the profile (a step wider than the
+profile, as under motion blur, biases the centroid), and the profiles must agree with
+their side's mean profile (residual); the edge points must lie on their lines.
+A quad that fails keeps its input corners and is reported not ok.
+
+Tracking (``MarkerDetector.track``) does no ArUco search: each predicted marker is
+pulled in by one pass of wide profiles, refined as above, and confirmed only if its
+refinement passes the checks and its cells, sampled through the homography of the
+refined corners, still read as its id. A marker that is not confirmed is reported
+lost; ``detect`` finds it again.
 """
 
 from dataclasses import dataclass, field
 import enum
-from typing import Dict, Optional, Tuple
+from typing import Dict, Iterable, List, Mapping, Optional, Tuple
 
 import cv2
 import numpy as np
 
 
+DICTIONARY_NAMES = tuple(sorted(n for n in dir(cv2.aruco) if n.startswith('DICT_')))
+"""The dictionary names of cv2.aruco that MarkerDetector accepts."""
+
+
+def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
+    """Return cv2.aruco's predefined dictionary of this name (ValueError if unknown)."""
+    if name not in DICTIONARY_NAMES:
+        raise ValueError(f'unknown ArUco dictionary {name!r}; valid names: '
+                         f'{", ".join(DICTIONARY_NAMES)}')
+    return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
+
+
 class DetectionStatus(enum.Enum):
-    """Outcome of detecting one image."""
+    """Outcome of detecting (or tracking) the markers of one image."""
 
     OK = 'ok'
+    SOME_LOST = 'some predicted markers were not confirmed'
     NO_MARKERS = 'no markers found'
     BAD_IMAGE = 'image is not a 2-D uint8 array'
 
 
+class RefineStatus(enum.Enum):
+    """Outcome of refining one quad's corners."""
+
+    OK = 'ok'
+    TOO_SMALL = 'sides too short for the profiles'
+    LOW_CONTRAST = 'contrast below min_contrast'
+    WEAK_SIDE = 'a side shows no clear dark-to-bright step'
+    INCOMPLETE_EDGE = 'an edge is wider than the profile (blur)'
+    NOISY_PROFILES = 'profiles disagree with their side (residual)'
+    CROOKED_SIDE = 'edge points off their line (residual)'
+    MOVED_TOO_FAR = 'corners moved more than max_shift'
+    DEGENERATE = 'adjacent sides parallel'
+
+
 @dataclass
 class Detection:
-    """Markers of one image."""
+    """Markers of one image, by ArUco id."""
 
     corners: Dict[int, np.ndarray]
-    """Section -> (4, 2) refined corners (px), OpenCV's order."""
+    """Id -> (4, 2) best corners (px, OpenCV's order): refined, or raw where refinement
+    failed."""
     raw_corners: Dict[int, np.ndarray]
-    """Section -> (4, 2) corners as ArUco returned them."""
+    """Id -> (4, 2) corners before refinement: ArUco's (detect) or predicted (track)."""
+    refined: Dict[int, bool] = field(default_factory=dict)
+    """Id -> the refinement passed its checks."""
+    lost: Tuple[int, ...] = ()
+    """(track) Ids predicted but not confirmed."""
     rejected: Dict[str, int] = field(default_factory=dict)
-    """Reason -> count of refused candidates."""
+    """Reason -> count of refused candidates (and, in track, of lost markers)."""
     full_frame: bool = True
+    """A full-frame search (detect) rather than tracking."""
     status: DetectionStatus = DetectionStatus.OK
+
+
+@dataclass
+class CornerRefinement:
+    """Refined corners of M quads and the figures their checks used."""
+
+    corners: np.ndarray
+    """(M, 4, 2) refined corners, or the input corners where the refinement failed."""
+    status: List[RefineStatus]
+    """(M,) outcome per quad."""
+    contrast: np.ndarray
+    """(M,) median dark-to-bright step across the quad's edges (grey levels)."""
+    dark: np.ndarray
+    """(M,) grey level just inside the quad's edges."""
+    bright: np.ndarray
+    """(M,) grey level just outside the quad's edges."""
+    profile_residual: np.ndarray
+    """(M,) RMS of the profiles about their side's mean profile, over the contrast."""
+    line_residual: np.ndarray
+    """(M,) RMS distance of the edge points from their side's line (px)."""
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(M,) bool: the refinement passed its checks."""
+        return np.array([s is RefineStatus.OK for s in self.status], bool)
 
 
 def _quad_ok(c: np.ndarray, width: int, height: int, min_side: float) -> Optional[str]:
@@ -62,11 +137,196 @@ def _quad_ok(c: np.ndarray, width: int, height: int, min_side: float) -> Optiona
     return None
 
 
+def sample_bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """
+    Sample an image bilinearly at subpixel points, reading only the pixels needed.
+
+    Parameters
+    ----------
+    img : (H, W) array (uint8 or float), H, W >= 2
+        The image.
+    x, y : arrays of one shape
+        Pixel coordinates (pixel centres at integers); points outside the image take
+        the nearest border value.
+
+    Returns
+    -------
+    values : float32 array of the shape of ``x``
+
+    """
+    h, w = img.shape
+    flat = img.reshape(-1) if img.flags.c_contiguous else np.ascontiguousarray(img).reshape(-1)
+    xc = np.clip(x, 0.0, w - 1.0)
+    yc = np.clip(y, 0.0, h - 1.0)
+    # the top-left pixel of the 2 x 2 neighbourhood, kept one short of the last row and
+    # column so that its right and lower neighbours exist
+    x0 = np.minimum(xc.astype(np.intp), w - 2)
+    y0 = np.minimum(yc.astype(np.intp), h - 2)
+    fx = (xc - x0).astype(np.float32)
+    fy = (yc - y0).astype(np.float32)
+    i = y0 * w + x0
+    a = flat[i].astype(np.float32)
+    b = flat[i + 1].astype(np.float32)
+    c = flat[i + w].astype(np.float32)
+    d = flat[i + w + 1].astype(np.float32)
+    top = a + fx * (b - a)
+    return top + fy * (c + fx * (d - c) - top)
+
+
+_NEXT = np.array([1, 2, 3, 0])
+_PREV = np.array([3, 0, 1, 2])
+
+
+def _edge_pass(img: np.ndarray, c: np.ndarray, half_width: float, step: float,
+               end_margin: float, samples: int):
+    """
+    Sample edge profiles around quads and fit lines: one sample-fit-intersect pass.
+
+    Returns the new corners (M, 4, 2), the profiles (M, 4, k, m) (inside to outside),
+    the edge points' distances from their lines (M, 4, k) with their weights, the side
+    lengths (M, 4) and the line intersections' determinants (M, 4).
+    """
+    offsets = np.arange(-half_width, half_width + 1e-9, step)
+    mid = 0.5 * (offsets[1:] + offsets[:-1])
+    u = np.linspace(0.0, 1.0, samples)
+    a = c
+    d = c[:, _NEXT] - a                                             # (M, 4, 2)
+    length = np.sqrt((d * d).sum(axis=2))                           # (M, 4)
+    t = d / np.maximum(length, 1e-9)[..., None]
+    nrm = np.stack([-t[..., 1], t[..., 0]], axis=-1)
+    centre = c.mean(axis=1, keepdims=True)
+    # normals point outwards
+    nrm *= np.where(((centre - a) * nrm).sum(axis=2) > 0, -1.0, 1.0)[..., None]
+    sl = end_margin + u * (length[..., None] - 2 * end_margin)     # (M, 4, k)
+    base = a[:, :, None, :] + sl[..., None] * t[:, :, None, :]     # (M, 4, k, 2)
+    pts = base[:, :, :, None, :] + offsets[:, None] * nrm[:, :, None, None, :]
+    prof = sample_bilinear(img, pts[..., 0], pts[..., 1])           # (M, 4, k, m)
+    wgt = np.maximum(np.diff(prof, axis=-1), 0.0)
+    tot = wgt.sum(axis=-1)                                          # (M, 4, k)
+    # profiles with a step of at least a quarter of the quad's median step carry the fit
+    # (a threshold relative to the quad's contrast, not in absolute grey levels)
+    level = np.median(tot.reshape(tot.shape[0], -1), axis=1)[:, None, None]
+    w = np.where((tot > 0.25 * level) & (tot > 0), tot, 0.0)
+    off = (wgt @ mid) / np.maximum(tot, 1e-9)
+    edge = base + off[..., None] * nrm[:, :, None, :]               # (M, 4, k, 2)
+    wsum = np.maximum(w.sum(axis=2), 1e-9)
+    mu = (edge * w[..., None]).sum(axis=2) / wsum[..., None]        # (M, 4, 2)
+    e = edge - mu[:, :, None, :]
+    we = w[..., None] * e
+    sxx, syy = (we * e).sum(axis=2).transpose(2, 0, 1)
+    sxy = (we[..., 0] * e[..., 1]).sum(axis=2)
+    # direction of the fitted line: major axis of the 2x2 scatter
+    ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    n_line = np.stack([-np.sin(ang), np.cos(ang)], axis=-1)         # (M, 4, 2)
+    off_line = (e * n_line[:, :, None, :]).sum(axis=3)              # (M, 4, k)
+    dist = (n_line * mu).sum(axis=2)
+    n1, d1 = n_line[:, _PREV], dist[:, _PREV]                       # side ending at i
+    n2, d2 = n_line, dist                                           # side starting at i
+    det = n1[..., 0] * n2[..., 1] - n1[..., 1] * n2[..., 0]
+    safe = np.where(np.abs(det) > 1e-6, det, 1.0)
+    x = (d1 * n2[..., 1] - n1[..., 1] * d2) / safe
+    y = (n1[..., 0] * d2 - d1 * n2[..., 0]) / safe
+    return np.stack([x, y], axis=-1), prof, off_line, w, length, det
+
+
+def refine_quads(img: np.ndarray, corners: np.ndarray, passes: int = 2,
+                 half_width: float = 1.75, step: float = 0.25, end_margin: float = 1.5,
+                 samples: int = 12, *, pull_in: float = 0.0, max_shift: float = 3.0,
+                 min_contrast: float = 10.0, min_side_step: float = 0.5,
+                 max_end_slope: float = 0.6, max_profile_residual: float = 0.15,
+                 max_line_residual: float = 0.5) -> CornerRefinement:
+    """
+    Refine quads' corners by line fits to subpixel edge points, and check the fits.
+
+    Parameters
+    ----------
+    img : (H, W) uint8 or float
+        The grey image (sampled where the profiles lie, never converted as a whole).
+    corners : (M, 4, 2)
+        Initial corners (within about a pixel, or ``pull_in`` px), in order around each
+        quad.
+    passes : int
+        Sample-fit-intersect passes with profiles of +- ``half_width``.
+    half_width, step : float
+        Profiles span +- half_width across the edge, samples step apart (px).
+    end_margin : float
+        Samples keep this far from the corners (px).
+    samples : int
+        Profiles per side.
+    pull_in : float
+        If > 0, one first pass with profiles of +- pull_in px (step 0.5) brings corners
+        that are off by up to about pull_in px within reach of the fine passes.
+    max_shift : float
+        Corners moving farther than this from the input fail (px).
+    min_contrast : float
+        The quad's median dark-to-bright step across its edges (grey levels) below which
+        it fails.
+    min_side_step : float
+        Each side's mean profile must step by at least this fraction of the contrast.
+    max_end_slope : float
+        A side's mean profile must be flatter at its two ends than this fraction of its
+        steepest slope: the step lies within the profile.
+    max_profile_residual : float
+        RMS of the profiles about their side's mean profile at most this fraction of
+        the contrast.
+    max_line_residual : float
+        RMS distance of the edge points from their side's line at most this (px).
+
+    Returns
+    -------
+    CornerRefinement
+        Refined corners (input corners where a quad fails) and the figures of the checks.
+
+    """
+    c_in = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
+    m = c_in.shape[0]
+    c = c_in.copy()
+    fine = (half_width, step)
+    runs = ([(pull_in, 0.5)] if pull_in > 0 else []) + [fine] * max(int(passes), 1)
+    for hw, st in runs:
+        c, prof, off_line, w, length, det = _edge_pass(img, c, hw, st, end_margin, samples)
+    # the checks, on the last (fine) pass's profiles: side means (M, 4, m), their
+    # derivatives, and the profiles' deviations from them
+    side = prof.mean(axis=2)
+    dside = np.diff(side, axis=-1)
+    step_side = side[..., -1] - side[..., 0]                        # (M, 4)
+    step_prof = prof[..., -1] - prof[..., 0]                        # (M, 4, k)
+    contrast = np.median(step_prof.reshape(m, -1), axis=1)
+    dark = np.median(side[..., 0], axis=1)
+    bright = np.median(side[..., -1], axis=1)
+    scale = np.maximum(contrast, 1e-9)
+    prof_res = np.sqrt(np.mean((prof - side[:, :, None, :]) ** 2, axis=(1, 2, 3))) / scale
+    peak = np.maximum(dside.max(axis=-1), 1e-9)
+    end_slope = np.maximum(dside[..., 0], dside[..., -1]) / peak    # (M, 4)
+    wsum = np.maximum(w.sum(axis=2), 1e-9)
+    line_res = np.sqrt(((w * off_line ** 2).sum(axis=2) / wsum).max(axis=1))
+    shift = np.abs(c - c_in).max(axis=(1, 2))
+    # the first failed check names the outcome (np.select takes the first true one)
+    checks = [
+        (np.any(length <= 2 * end_margin + 2, axis=1), RefineStatus.TOO_SMALL),
+        (~(contrast >= min_contrast), RefineStatus.LOW_CONTRAST),
+        (np.any(step_side < min_side_step * contrast[:, None], axis=1),
+         RefineStatus.WEAK_SIDE),
+        (np.any(end_slope > max_end_slope, axis=1), RefineStatus.INCOMPLETE_EDGE),
+        (~(prof_res <= max_profile_residual), RefineStatus.NOISY_PROFILES),
+        (~(line_res <= max_line_residual), RefineStatus.CROOKED_SIDE),
+        (np.any(np.abs(det) <= 1e-6, axis=1) | ~np.all(np.isfinite(c), axis=(1, 2)),
+         RefineStatus.DEGENERATE),
+        (shift > max_shift, RefineStatus.MOVED_TOO_FAR),
+    ]
+    failed = np.select([f for f, _ in checks], np.arange(1, len(checks) + 1), 0)
+    outcomes = [RefineStatus.OK] + [s for _, s in checks]
+    status = [outcomes[f] for f in failed]
+    ok = failed == 0
+    out = np.where(ok[:, None, None], c, c_in)
+    return CornerRefinement(out, status, contrast, dark, bright, prof_res, line_res)
+
+
 def refine_corners(img: np.ndarray, corners: np.ndarray, passes: int = 2,
                    half_width: float = 1.75, step: float = 0.25,
-                   end_margin: float = 1.5, samples: int = 12) -> Tuple[np.ndarray, np.ndarray]:
+                   end_margin: float = 1.5, samples: int = 12, **checks):
     """
-    Refine markers' corners by line fits to subpixel edge points (all at once).
+    Refine markers' corners by line fits to subpixel edge points (see refine_quads).
 
     Parameters
     ----------
@@ -74,184 +334,256 @@ def refine_corners(img: np.ndarray, corners: np.ndarray, passes: int = 2,
         The grey image.
     corners : (4, 2) or (M, 4, 2)
         Initial corners (within about a pixel), in order around each quad.
-    passes : int
-        Sample-fit-intersect passes.
-    half_width : float
-        Profiles span +- this across the edge (px).
-    step : float
-        Profile sample spacing (px).
-    end_margin : float
-        Samples keep this far from the corners (px).
-    samples : int
-        Profiles per side.
+    passes, half_width, step, end_margin, samples, **checks
+        As refine_quads.
 
     Returns
     -------
     corners : like the input, refined (a quad whose refinement fails keeps its input)
-    ok : (M,) bool, or a bool for one quad
+    ok : (M,) bool, or a bool for one quad: the refinement passed its checks
 
     """
-    f = img if img.dtype == np.float32 else img.astype(np.float32)
     c_in = np.asarray(corners, dtype=float)
-    single = c_in.ndim == 2
-    c = c_in.reshape(-1, 4, 2).copy()
-    ok = np.ones(c.shape[0], bool)
-    offsets = np.arange(-half_width, half_width + 1e-9, step)
-    mid = 0.5 * (offsets[1:] + offsets[:-1])
-    u = np.linspace(0.0, 1.0, samples)
-    for _ in range(passes):
-        a = c
-        b = np.roll(c, -1, axis=1)
-        d = b - a                                                   # (M, 4, 2)
-        length = np.linalg.norm(d, axis=2)                          # (M, 4)
-        ok &= np.all(length > 2 * end_margin + 2, axis=1)
-        t = d / np.maximum(length, 1e-9)[..., None]
-        nrm = np.stack([-t[..., 1], t[..., 0]], axis=-1)
-        centre = c.mean(axis=1, keepdims=True)
-        flip = np.einsum('msk,msk->ms', centre - a, nrm) > 0       # point outwards
-        nrm[flip] *= -1.0
-        sl = end_margin + u[None, None, :] * (length[..., None] - 2 * end_margin)
-        base = a[:, :, None, :] + sl[..., None] * t[:, :, None, :]     # (M, 4, k, 2)
-        pts = base[:, :, :, None, :] + offsets[None, None, None, :, None] * \
-            nrm[:, :, None, None, :]                                    # (M, 4, k, m, 2)
-        shape = pts.shape[:-1]
-        mx = np.ascontiguousarray(pts[..., 0].reshape(-1, shape[-1]), dtype=np.float32)
-        my = np.ascontiguousarray(pts[..., 1].reshape(-1, shape[-1]), dtype=np.float32)
-        prof = cv2.remap(f, mx, my, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE).reshape(shape)
-        der = np.diff(prof, axis=-1)
-        wgt = np.clip(der, 0.0, None)
-        tot = wgt.sum(axis=-1)                                       # (M, 4, k)
-        good = tot > 5.0
-        off = (wgt * mid).sum(axis=-1) / np.maximum(tot, 1e-9)
-        edge = base + off[..., None] * nrm[:, :, None, :]               # (M, 4, k, 2)
-        w = np.where(good, tot, 0.0)
-        ok &= np.all(good.sum(axis=2) >= 3, axis=1)
-        wsum = np.maximum(w.sum(axis=2), 1e-9)
-        mu = (edge * w[..., None]).sum(axis=2) / wsum[..., None]       # (M, 4, 2)
-        e = edge - mu[:, :, None, :]
-        sxx = (w * e[..., 0] ** 2).sum(axis=2)
-        syy = (w * e[..., 1] ** 2).sum(axis=2)
-        sxy = (w * e[..., 0] * e[..., 1]).sum(axis=2)
-        # direction of the fitted line: major axis of the 2x2 scatter
-        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-        n_line = np.stack([-np.sin(ang), np.cos(ang)], axis=-1)         # (M, 4, 2)
-        dist = np.einsum('msk,msk->ms', n_line, mu)
-        n1, d1 = np.roll(n_line, 1, axis=1), np.roll(dist, 1, axis=1)   # side ending at i
-        n2, d2 = n_line, dist                                           # side starting at i
-        det = n1[..., 0] * n2[..., 1] - n1[..., 1] * n2[..., 0]
-        ok &= np.all(np.abs(det) > 1e-6, axis=1)
-        det = np.where(np.abs(det) > 1e-6, det, 1.0)
-        x = (d1 * n2[..., 1] - n1[..., 1] * d2) / det
-        y = (n1[..., 0] * d2 - d1 * n2[..., 0]) / det
-        new = np.stack([x, y], axis=-1)
-        ok &= np.all(np.abs(new - c) <= 3.0, axis=(1, 2))
-        c = np.where(ok[:, None, None], new, c)
-    c = np.where(ok[:, None, None], c, c_in.reshape(-1, 4, 2))
-    if single:
-        return c[0], bool(ok[0])
-    return c, ok
+    r = refine_quads(img, c_in.reshape(-1, 4, 2), passes, half_width, step, end_margin,
+                     samples, **checks)
+    if c_in.ndim == 2:
+        return r.corners[0], bool(r.ok[0])
+    return r.corners, r.ok
 
 
 class MarkerDetector:
     """
-    Detect the plates' ArUco markers in 8-bit grey images.
+    Detect and track ArUco markers in 8-bit grey images.
 
     Parameters
     ----------
-    n_sections : int
-        Marker ids 1..n_sections are plates; others are rejected.
+    dictionary : str
+        Name of a cv2.aruco predefined dictionary (``DICT_4X4_50``, ``DICT_6X6_250``,
+        ...); an unknown name raises ValueError listing the valid ones.
+    ids : iterable of int, optional
+        The ids that belong to the robot; others are rejected and counted. None: every
+        id of the dictionary.
     refine : bool
         Subpixel edge refinement (else ArUco's corners as they are).
-    tracking : bool
-        Search windows around the last frame's plates, full-frame fallback.
-    window_margin : int
-        Margin around the last plates' bounding box (px).
+    second_pass : bool
+        Search again, with adaptive-threshold windows of 7 and 17 px, for markers that
+        OpenCV's default windows missed.
     min_side : float
         Quads with a shorter side are rejected (px).
+    track_pull_in : float
+        Half-width of track()'s first, wide profiles (px): how far off a predicted
+        corner may be.
+    max_bit_errors : int
+        Cells (border included) that may read wrong in track()'s id check.
 
     """
 
-    def __init__(self, n_sections: int, refine: bool = True, tracking: bool = True,
-                 window_margin: int = 12, min_side: float = 6.0) -> None:
-        self.n_sections = int(n_sections)
-        self.refine = bool(refine)
-        self.tracking = bool(tracking)
-        self.window_margin = int(window_margin)
-        self.min_side = float(min_side)
-        params = cv2.aruco.DetectorParameters()
-        params.adaptiveThreshWinSizeMin = 7
-        params.adaptiveThreshWinSizeMax = 7
-        params.adaptiveThreshWinSizeStep = 10
-        params.minMarkerPerimeterRate = 0.05
-        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
-        dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
-        self.detector = cv2.aruco.ArucoDetector(dictionary, params)
-        self.last: Dict[int, np.ndarray] = {}
-
-    def reset(self) -> None:
-        """Forget the tracked plates."""
-        self.last = {}
-
-    def _detect_raw(self, img: np.ndarray, x0: int = 0, y0: int = 0):
-        corners, ids, _ = self.detector.detectMarkers(img)
-        out = []
+    def __init__(self, dictionary: str = 'DICT_4X4_50', ids: Optional[Iterable[int]] = None,
+                 refine: bool = True, second_pass: bool = True, min_side: float = 6.0,
+                 track_pull_in: float = 4.0, max_bit_errors: int = 1) -> None:
+        self.dictionary_name = str(dictionary)
+        self.dictionary = aruco_dictionary(self.dictionary_name)
+        n_ids = int(self.dictionary.bytesList.shape[0])
         if ids is None:
-            return out
-        for c, i in zip(corners, ids.reshape(-1)):
-            out.append((int(i), c.reshape(4, 2).astype(float) + [x0, y0]))
-        return out
+            self.ids = frozenset(range(n_ids))
+        else:
+            self.ids = frozenset(int(i) for i in ids)
+            bad = sorted(i for i in self.ids if not 0 <= i < n_ids)
+            if bad:
+                raise ValueError(f'ids {bad} are not in {self.dictionary_name} '
+                                 f'(ids 0..{n_ids - 1})')
+        self.refine = bool(refine)
+        self.min_side = float(min_side)
+        self.track_pull_in = float(track_pull_in)
+        self.max_bit_errors = int(max_bit_errors)
+        self.cells = int(self.dictionary.markerSize) + 2          # with the black border
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+        self._detectors = [cv2.aruco.ArucoDetector(self.dictionary, params)]
+        if second_pass:
+            extra = cv2.aruco.DetectorParameters()
+            extra.adaptiveThreshWinSizeMin = 7
+            extra.adaptiveThreshWinSizeMax = 17
+            extra.adaptiveThreshWinSizeStep = 10
+            extra.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+            self._detectors.append(cv2.aruco.ArucoDetector(self.dictionary, extra))
+        self._bits: Dict[int, np.ndarray] = {}
+        # cell centres of the marker in the unit square, row by row: (cells^2, 2)
+        g = (np.arange(self.cells) + 0.5) / self.cells
+        gx, gy = np.meshgrid(g, g)
+        self._cell_uv = np.stack([gx.ravel(), gy.ravel()], axis=1)
+
+    @staticmethod
+    def _image_ok(img) -> bool:
+        return isinstance(img, np.ndarray) and img.ndim == 2 and img.dtype == np.uint8 \
+            and img.shape[0] >= 2 and img.shape[1] >= 2
+
+    def _expected_bits(self, marker_id: int) -> np.ndarray:
+        """Return the id's cells (border included) as a flat bool array (white = True)."""
+        bits = self._bits.get(marker_id)
+        if bits is None:
+            img = cv2.aruco.generateImageMarker(self.dictionary, marker_id, self.cells,
+                                                borderBits=1)
+            bits = img.ravel() > 127
+            self._bits[marker_id] = bits
+        return bits
 
     def detect(self, img: np.ndarray) -> Detection:
-        """Return the plates' corners in one image (see Detection)."""
-        if not isinstance(img, np.ndarray) or img.ndim != 2 or img.dtype != np.uint8 or \
-                img.size == 0:
-            return Detection({}, {}, {}, True, DetectionStatus.BAD_IMAGE)
+        """
+        Search the whole image for the robot's markers.
+
+        Parameters
+        ----------
+        img : (H, W) uint8
+            The grey image.
+
+        Returns
+        -------
+        Detection
+            ``corners`` refined where the refinement passed its checks (``refined``),
+            ArUco's corners elsewhere.
+
+        """
+        if not self._image_ok(img):
+            return Detection({}, {}, status=DetectionStatus.BAD_IMAGE)
         h, w = img.shape
-        raw = None
-        full = True
-        # Windowed search only while every plate is tracked: a plate lost once (noise,
-        # a passing occlusion) would otherwise never be looked for again outside the
-        # window of the others.
-        if self.tracking and len(self.last) == self.n_sections:
-            pts = np.concatenate(list(self.last.values()))
-            xa = max(int(pts[:, 0].min()) - self.window_margin, 0)
-            ya = max(int(pts[:, 1].min()) - self.window_margin, 0)
-            xb = min(int(pts[:, 0].max()) + self.window_margin + 1, w)
-            yb = min(int(pts[:, 1].max()) + self.window_margin + 1, h)
-            if xb - xa > 16 and yb - ya > 16 and (xb - xa) * (yb - ya) < 0.8 * w * h:
-                raw = self._detect_raw(np.ascontiguousarray(img[ya:yb, xa:xb]), xa, ya)
-                ids = {i for i, _ in raw}
-                if not set(self.last).issubset(ids):
-                    raw = None
-                else:
-                    full = False
-        if raw is None:
-            raw = self._detect_raw(img)
         rejected: Dict[str, int] = {}
-        by_id: Dict[int, list] = {}
-        for i, c in raw:
-            if not 1 <= i <= self.n_sections:
+
+        def reject(why: str, n: int = 1) -> None:
+            rejected[why] = rejected.get(why, 0) + n
+
+        raw_corners: Dict[int, np.ndarray] = {}
+        seen = set()
+        for detector in self._detectors:
+            corners, ids, _ = detector.detectMarkers(img)
+            if ids is None:
+                continue
+            by_id: Dict[int, list] = {}
+            for c, i in zip(corners, ids.reshape(-1)):
+                i = int(i)
+                if i in seen:               # found by an earlier pass: that one counts
+                    continue
+                if i not in self.ids:
+                    reject('unknown id')
+                    continue
+                by_id.setdefault(i, []).append(c.reshape(4, 2).astype(float))
+            for i, cs in by_id.items():
+                seen.add(i)
+                if len(cs) > 1:
+                    reject('duplicate id', len(cs))
+                    continue
+                why = _quad_ok(cs[0], w, h, self.min_side)
+                if why is not None:
+                    reject(why)
+                    continue
+                raw_corners[i] = cs[0]
+        corners = dict(raw_corners)
+        refined = dict.fromkeys(raw_corners, False)
+        if self.refine and raw_corners:
+            ids = sorted(raw_corners)
+            r = refine_quads(img, np.stack([raw_corners[i] for i in ids]))
+            for k, i in enumerate(ids):
+                corners[i] = r.corners[k]
+                refined[i] = r.status[k] is RefineStatus.OK
+        status = DetectionStatus.OK if corners else DetectionStatus.NO_MARKERS
+        return Detection(corners, raw_corners, refined, (), rejected, True, status)
+
+    def read_errors(self, img: np.ndarray, marker_id: int, corners: np.ndarray,
+                    dark: float, bright: float) -> int:
+        """
+        Count the cells of a marker that do not read as its id.
+
+        Parameters
+        ----------
+        img : (H, W) uint8
+            The grey image.
+        marker_id : int
+            The id the cells should read as.
+        corners : (4, 2)
+            The marker's corners (OpenCV's order: its image's top-left first).
+        dark, bright : float
+            Grey levels of its black and white; cells are read against their midpoint.
+
+        Returns
+        -------
+        int
+            Cells, of the (n + 2)^2 with the border, that read the other colour.
+
+        """
+        square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], np.float32)
+        H = cv2.getPerspectiveTransform(square, np.asarray(corners, np.float32))
+        uv = self._cell_uv
+        p = uv @ H[:2, :2].T + H[:2, 2]
+        s = uv @ H[2, :2] + H[2, 2]
+        xy = p / s[:, None]
+        values = sample_bilinear(img, xy[:, 0], xy[:, 1])
+        white = values > 0.5 * (dark + bright)
+        return int(np.count_nonzero(white != self._expected_bits(marker_id)))
+
+    def track(self, img: np.ndarray, predicted: Mapping[int, np.ndarray]) -> Detection:
+        """
+        Confirm and refine predicted markers without an ArUco search.
+
+        Parameters
+        ----------
+        img : (H, W) uint8
+            The grey image.
+        predicted : mapping id -> (4, 2)
+            Predicted corners of each marker (OpenCV's order), within about
+            ``track_pull_in`` / 2 px.
+
+        Returns
+        -------
+        Detection
+            ``corners`` of the confirmed markers (refined, passed the refinement's checks
+            and read as their ids), ``raw_corners`` their predictions, ``lost`` the ids
+            not confirmed (the reasons counted in ``rejected``); ``full_frame`` False.
+
+        """
+        if not self._image_ok(img):
+            return Detection({}, {}, full_frame=False, status=DetectionStatus.BAD_IMAGE)
+        h, w = img.shape
+        rejected: Dict[str, int] = {}
+        lost: List[int] = []
+        ids, quads = [], []
+        for i, c in predicted.items():
+            i = int(i)
+            c = np.asarray(c, dtype=float)
+            if i not in self.ids:
                 rejected['unknown id'] = rejected.get('unknown id', 0) + 1
                 continue
-            by_id.setdefault(i, []).append(c)
-        corners, raw_corners = {}, {}
-        for i, cs in by_id.items():
-            if len(cs) > 1:
-                rejected['duplicate id'] = rejected.get('duplicate id', 0) + len(cs)
-                continue
-            c = cs[0]
-            why = _quad_ok(c, w, h, self.min_side)
+            why = _quad_ok(c.reshape(4, 2), w, h, self.min_side) if c.size == 8 \
+                else 'malformed quad'
             if why is not None:
-                rejected[why] = rejected.get(why, 0) + 1
+                rejected[f'lost: {why}'] = rejected.get(f'lost: {why}', 0) + 1
+                lost.append(i)
                 continue
-            raw_corners[i] = c
-        if self.refine and raw_corners:
-            ids = list(raw_corners)
-            refined, _ = refine_corners(img, np.stack([raw_corners[i] for i in ids]))
-            corners = {i: refined[k] for k, i in enumerate(ids)}
+            ids.append(i)
+            quads.append(c.reshape(4, 2))
+        corners: Dict[int, np.ndarray] = {}
+        raw: Dict[int, np.ndarray] = {}
+        refined: Dict[int, bool] = {}
+        if quads:
+            r = refine_quads(img, np.stack(quads), pull_in=self.track_pull_in,
+                             max_shift=self.track_pull_in)
+            for k, i in enumerate(ids):
+                why = None
+                if r.status[k] is not RefineStatus.OK:
+                    why = r.status[k].value
+                elif self.read_errors(img, i, r.corners[k], r.dark[k], r.bright[k]) > \
+                        self.max_bit_errors:
+                    why = 'cells do not read as the id'
+                if why is None:
+                    corners[i] = r.corners[k]
+                    raw[i] = quads[k]
+                    refined[i] = True
+                else:
+                    rejected[f'lost: {why}'] = rejected.get(f'lost: {why}', 0) + 1
+                    lost.append(i)
+        if not corners:
+            status = DetectionStatus.NO_MARKERS
+        elif lost:
+            status = DetectionStatus.SOME_LOST
         else:
-            corners = dict(raw_corners)
-        self.last = dict(corners)
-        status = DetectionStatus.OK if corners else DetectionStatus.NO_MARKERS
-        return Detection(corners, raw_corners, rejected, full, status)
+            status = DetectionStatus.OK
+        return Detection(corners, raw, refined, tuple(lost), rejected, False, status)

@@ -124,7 +124,7 @@ class ShapeEstimatorNode(Node):
         self.distortion = self.config.distortion.copy()
         self.reference = reference
         self.estimator = self._make_estimator()
-        self.detector = MarkerDetector(self.model.n_sections)
+        self.detector = MarkerDetector(ids=range(1, self.model.n_sections + 1))
         self.capture_pending = False
         self.received = 0
         self.published = 0
