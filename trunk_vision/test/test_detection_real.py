@@ -200,7 +200,10 @@ def test_motion_blur_falls_back_to_raw_corners():
                     best.append(np.linalg.norm(c - frame.corners[i], axis=1).mean())
                     raw.append(np.linalg.norm(det.raw_corners[i] - frame.corners[i],
                                               axis=1).mean())
-                    fallbacks += not det.refined[i]
+                    if not det.refined[i]:
+                        # a refused refinement leaves ArUco's corners as they were
+                        assert np.array_equal(c, det.raw_corners[i])
+                        fallbacks += 1
     assert len(best) >= 20
     assert fallbacks >= len(best) // 2                  # blurred edges are refused
     assert np.mean(best) <= np.mean(raw)
