@@ -119,20 +119,30 @@ class CornerRefinement:
         return np.array([s is RefineStatus.OK for s in self.status], bool)
 
 
+def _row_median(a: np.ndarray) -> np.ndarray:
+    """Return the median of each row of a (M, n) array (np.median's result, faster)."""
+    n = a.shape[1]
+    s = np.sort(a, axis=1)
+    return 0.5 * (s[:, (n - 1) // 2] + s[:, n // 2])
+
+
+_NEXT = np.array([1, 2, 3, 0])
+_PREV = np.array([3, 0, 1, 2])
+
+
 def _quad_ok(c: np.ndarray, width: int, height: int, min_side: float) -> Optional[str]:
     """Return why a quad is malformed, or None."""
     if c.shape != (4, 2) or not np.all(np.isfinite(c)):
         return 'malformed quad'
-    sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
-    if sides.min() < min_side:
+    e1 = c[_NEXT] - c
+    if (e1 * e1).sum(axis=1).min() < min_side * min_side:
         return 'quad too small'
-    e1 = np.roll(c, -1, axis=0) - c
-    e2 = np.roll(e1, -1, axis=0)
+    e2 = e1[_NEXT]
     cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    if not (np.all(cross > 0) or np.all(cross < 0)):
+    if not ((cross > 0).all() or (cross < 0).all()):
         return 'quad not convex'
-    if c[:, 0].min() < 0 or c[:, 1].min() < 0 or c[:, 0].max() > width - 1 or \
-            c[:, 1].max() > height - 1:
+    lo, hi = c.min(axis=0), c.max(axis=0)
+    if lo[0] < 0 or lo[1] < 0 or hi[0] > width - 1 or hi[1] > height - 1:
         return 'quad off the image'
     return None
 
@@ -173,10 +183,6 @@ def sample_bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray
     return top + fy * (c + fx * (d - c) - top)
 
 
-_NEXT = np.array([1, 2, 3, 0])
-_PREV = np.array([3, 0, 1, 2])
-
-
 def _edge_pass(img: np.ndarray, c: np.ndarray, half_width: float, step: float,
                end_margin: float, samples: int):
     """
@@ -205,7 +211,7 @@ def _edge_pass(img: np.ndarray, c: np.ndarray, half_width: float, step: float,
     tot = wgt.sum(axis=-1)                                          # (M, 4, k)
     # profiles with a step of at least a quarter of the quad's median step carry the fit
     # (a threshold relative to the quad's contrast, not in absolute grey levels)
-    level = np.median(tot.reshape(tot.shape[0], -1), axis=1)[:, None, None]
+    level = _row_median(tot.reshape(tot.shape[0], -1))[:, None, None]
     w = np.where((tot > 0.25 * level) & (tot > 0), tot, 0.0)
     off = (wgt @ mid) / np.maximum(tot, 1e-9)
     edge = base + off[..., None] * nrm[:, :, None, :]               # (M, 4, k, 2)
@@ -254,8 +260,9 @@ def refine_quads(img: np.ndarray, corners: np.ndarray, passes: int = 2,
     samples : int
         Profiles per side.
     pull_in : float
-        If > 0, one first pass with profiles of +- pull_in px (step 0.5) brings corners
-        that are off by up to about pull_in px within reach of the fine passes.
+        If > 0, one first pass with profiles of +- pull_in px (step 0.5, half as many
+        per side) brings corners that are off by up to about pull_in / 2 px within reach
+        of the fine passes.
     max_shift : float
         Corners moving farther than this from the input fail (px).
     min_contrast : float
@@ -282,18 +289,20 @@ def refine_quads(img: np.ndarray, corners: np.ndarray, passes: int = 2,
     m = c_in.shape[0]
     c = c_in.copy()
     fine = (half_width, step)
-    runs = ([(pull_in, 0.5)] if pull_in > 0 else []) + [fine] * max(int(passes), 1)
-    for hw, st in runs:
-        c, prof, off_line, w, length, det = _edge_pass(img, c, hw, st, end_margin, samples)
+    # the pull-in pass only has to bring the corners within reach: half the profiles
+    runs = ([(pull_in, 0.5, max(samples // 2, 3))] if pull_in > 0 else []) + \
+        [fine + (samples,)] * max(int(passes), 1)
+    for hw, st, k in runs:
+        c, prof, off_line, w, length, det = _edge_pass(img, c, hw, st, end_margin, k)
     # the checks, on the last (fine) pass's profiles: side means (M, 4, m), their
     # derivatives, and the profiles' deviations from them
     side = prof.mean(axis=2)
     dside = np.diff(side, axis=-1)
     step_side = side[..., -1] - side[..., 0]                        # (M, 4)
     step_prof = prof[..., -1] - prof[..., 0]                        # (M, 4, k)
-    contrast = np.median(step_prof.reshape(m, -1), axis=1)
-    dark = np.median(side[..., 0], axis=1)
-    bright = np.median(side[..., -1], axis=1)
+    contrast = _row_median(step_prof.reshape(m, -1))
+    dark = _row_median(side[..., 0])
+    bright = _row_median(side[..., -1])
     scale = np.maximum(contrast, 1e-9)
     prof_res = np.sqrt(np.mean((prof - side[:, :, None, :]) ** 2, axis=(1, 2, 3))) / scale
     peak = np.maximum(dside.max(axis=-1), 1e-9)
@@ -301,20 +310,22 @@ def refine_quads(img: np.ndarray, corners: np.ndarray, passes: int = 2,
     wsum = np.maximum(w.sum(axis=2), 1e-9)
     line_res = np.sqrt(((w * off_line ** 2).sum(axis=2) / wsum).max(axis=1))
     shift = np.abs(c - c_in).max(axis=(1, 2))
-    # the first failed check names the outcome (np.select takes the first true one)
+    # the first failed check names the outcome
     checks = [
-        (np.any(length <= 2 * end_margin + 2, axis=1), RefineStatus.TOO_SMALL),
+        ((length <= 2 * end_margin + 2).any(axis=1), RefineStatus.TOO_SMALL),
         (~(contrast >= min_contrast), RefineStatus.LOW_CONTRAST),
-        (np.any(step_side < min_side_step * contrast[:, None], axis=1),
+        ((step_side < min_side_step * contrast[:, None]).any(axis=1),
          RefineStatus.WEAK_SIDE),
-        (np.any(end_slope > max_end_slope, axis=1), RefineStatus.INCOMPLETE_EDGE),
+        ((end_slope > max_end_slope).any(axis=1), RefineStatus.INCOMPLETE_EDGE),
         (~(prof_res <= max_profile_residual), RefineStatus.NOISY_PROFILES),
         (~(line_res <= max_line_residual), RefineStatus.CROOKED_SIDE),
-        (np.any(np.abs(det) <= 1e-6, axis=1) | ~np.all(np.isfinite(c), axis=(1, 2)),
+        ((np.abs(det) <= 1e-6).any(axis=1) | ~np.isfinite(c).all(axis=(1, 2)),
          RefineStatus.DEGENERATE),
         (shift > max_shift, RefineStatus.MOVED_TOO_FAR),
     ]
-    failed = np.select([f for f, _ in checks], np.arange(1, len(checks) + 1), 0)
+    failed = np.zeros(m, np.intp)
+    for k in range(len(checks) - 1, -1, -1):       # backwards: the first failed one wins
+        failed[checks[k][0]] = k + 1
     outcomes = [RefineStatus.OK] + [s for _, s in checks]
     status = [outcomes[f] for f in failed]
     ok = failed == 0
@@ -488,37 +499,40 @@ class MarkerDetector:
         status = DetectionStatus.OK if corners else DetectionStatus.NO_MARKERS
         return Detection(corners, raw_corners, refined, (), rejected, True, status)
 
-    def read_errors(self, img: np.ndarray, marker_id: int, corners: np.ndarray,
-                    dark: float, bright: float) -> int:
+    def read_errors(self, img: np.ndarray, marker_ids: Iterable[int], corners: np.ndarray,
+                    dark: np.ndarray, bright: np.ndarray) -> np.ndarray:
         """
-        Count the cells of a marker that do not read as its id.
+        Count, for each of M markers, the cells that do not read as its id.
 
         Parameters
         ----------
         img : (H, W) uint8
             The grey image.
-        marker_id : int
-            The id the cells should read as.
-        corners : (4, 2)
-            The marker's corners (OpenCV's order: its image's top-left first).
-        dark, bright : float
-            Grey levels of its black and white; cells are read against their midpoint.
+        marker_ids : M ints
+            The ids the cells should read as.
+        corners : (M, 4, 2)
+            The markers' corners (OpenCV's order: each marker image's top-left first).
+        dark, bright : (M,)
+            Grey levels of each marker's black and white; cells are read against their
+            midpoint.
 
         Returns
         -------
-        int
+        (M,) int
             Cells, of the (n + 2)^2 with the border, that read the other colour.
 
         """
+        marker_ids = list(marker_ids)
+        corners = np.asarray(corners, np.float32).reshape(-1, 4, 2)
         square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], np.float32)
-        H = cv2.getPerspectiveTransform(square, np.asarray(corners, np.float32))
-        uv = self._cell_uv
-        p = uv @ H[:2, :2].T + H[:2, 2]
-        s = uv @ H[2, :2] + H[2, 2]
-        xy = p / s[:, None]
-        values = sample_bilinear(img, xy[:, 0], xy[:, 1])
-        white = values > 0.5 * (dark + bright)
-        return int(np.count_nonzero(white != self._expected_bits(marker_id)))
+        H = np.stack([cv2.getPerspectiveTransform(square, c) for c in corners])  # (M, 3, 3)
+        uv1 = np.c_[self._cell_uv, np.ones(len(self._cell_uv))]                 # (n, 3)
+        p = uv1 @ H.transpose(0, 2, 1)                                           # (M, n, 3)
+        values = sample_bilinear(img, p[..., 0] / p[..., 2], p[..., 1] / p[..., 2])
+        mid = 0.5 * (np.asarray(dark, float) + np.asarray(bright, float))
+        white = values > mid[:, None]
+        expected = np.stack([self._expected_bits(i) for i in marker_ids])
+        return np.count_nonzero(white != expected, axis=1)
 
     def track(self, img: np.ndarray, predicted: Mapping[int, np.ndarray]) -> Detection:
         """
@@ -566,12 +580,12 @@ class MarkerDetector:
         if quads:
             r = refine_quads(img, np.stack(quads), pull_in=self.track_pull_in,
                              max_shift=self.track_pull_in)
+            errors = self.read_errors(img, ids, r.corners, r.dark, r.bright)
             for k, i in enumerate(ids):
                 why = None
                 if r.status[k] is not RefineStatus.OK:
                     why = r.status[k].value
-                elif self.read_errors(img, i, r.corners[k], r.dark[k], r.bright[k]) > \
-                        self.max_bit_errors:
+                elif errors[k] > self.max_bit_errors:
                     why = 'cells do not read as the id'
                 if why is None:
                     corners[i] = r.corners[k]
