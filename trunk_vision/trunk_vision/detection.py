@@ -175,12 +175,11 @@ def sample_bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray
     fx = (xc - x0).astype(np.float32)
     fy = (yc - y0).astype(np.float32)
     i = y0 * w + x0
-    a = flat[i].astype(np.float32)
-    b = flat[i + 1].astype(np.float32)
-    c = flat[i + w].astype(np.float32)
-    d = flat[i + w + 1].astype(np.float32)
-    top = a + fx * (b - a)
-    return top + fy * (c + fx * (d - c) - top)
+    a = flat[i]
+    c = flat[i + w]
+    # float32 arithmetic: the gathered values are promoted by the float32 weights
+    top = a + fx * (flat[i + 1].astype(np.float32) - a)
+    return top + fy * (c + fx * (flat[i + w + 1].astype(np.float32) - c) - top)
 
 
 def _edge_pass(img: np.ndarray, c: np.ndarray, half_width: float, step: float,
@@ -205,8 +204,9 @@ def _edge_pass(img: np.ndarray, c: np.ndarray, half_width: float, step: float,
     nrm *= np.where(((centre - a) * nrm).sum(axis=2) > 0, -1.0, 1.0)[..., None]
     sl = end_margin + u * (length[..., None] - 2 * end_margin)     # (M, 4, k)
     base = a[:, :, None, :] + sl[..., None] * t[:, :, None, :]     # (M, 4, k, 2)
-    pts = base[:, :, :, None, :] + offsets[:, None] * nrm[:, :, None, None, :]
-    prof = sample_bilinear(img, pts[..., 0], pts[..., 1])           # (M, 4, k, m)
+    px = base[..., 0, None] + offsets * nrm[:, :, None, None, 0]   # (M, 4, k, m)
+    py = base[..., 1, None] + offsets * nrm[:, :, None, None, 1]
+    prof = sample_bilinear(img, px, py)                             # (M, 4, k, m)
     wgt = np.maximum(np.diff(prof, axis=-1), 0.0)
     tot = wgt.sum(axis=-1)                                          # (M, 4, k)
     # profiles with a step of at least a quarter of the quad's median step carry the fit
