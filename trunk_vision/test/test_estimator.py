@@ -174,12 +174,13 @@ def test_reference_yaml_round_trip(setup, tmp_path):
     cfg, model, est = setup
     path = str(tmp_path / 'ref.yaml')
     save_reference(path, est.reference_corners, cfg.q_ref, (256, 256))
-    corners, q_ref = load_reference(path)
+    refs, q_ref = load_reference(path)
+    corners = refs['camera']
     assert sorted(corners) == [1, 2, 3, 4]
     for s in corners:
         assert_allclose(corners[s], est.reference_corners[s], atol=1e-12)
     assert_allclose(q_ref, cfg.q_ref)
     bad = tmp_path / 'bad.yaml'
     bad.write_text('corners: {1: [[0, 0]]}\nq_ref: [0]\n')
-    with pytest.raises(ValueError, match='section 1'):
+    with pytest.raises(ValueError, match='marker 1 are not 4 finite'):
         load_reference(str(bad))
