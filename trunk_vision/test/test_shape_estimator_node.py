@@ -1,47 +1,38 @@
-"""The shape_estimator node in-process, fed rendered images with stamps."""
+"""The shape_estimator node in-process: several cameras' rendered images in, q out."""
+
+import threading
 
 from builtin_interfaces.msg import Time
-import cv2
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
 from trunk_kinematics import load_parameters, RobotConfig
+from trunk_kinematics.ros_camera import camera_info_msg, image_msg
 from trunk_kinematics.ros_interface import joint_state_vector, RELIABLE_QOS, SENSOR_QOS
 from trunk_kinematics.testing import RosHarness
-from trunk_sim.camera import TrunkCamera
-from trunk_vision.detection import MarkerDetector
+from trunk_sim.camera import CameraRig
 from trunk_vision.reference import load_reference
 from trunk_vision.shape_estimator_node import ShapeEstimatorNode
 
-
-def _fully_seen(cam, model, rng, bend=0.25):
-    """Return (q, image) of a near-straight shape whose four plates are all detected."""
-    detector = MarkerDetector(ids=range(1, model.n_sections + 1))
-    for _ in range(400):
-        q = model.sample_q(rng, bend)
-        img = cam.render(q)
-        if len(detector.detect(img).corners) == model.n_sections:
-            return q, img
-    raise AssertionError('no fully seen shape found')
+THREE = ['cam0', 'cam1', 'cam2']
+Q = np.array([0.4, 1.2, -0.8, -1.5, 1.9, 1.8, -0.3, 1.2])   # bent, well seen by cam0-cam2
 
 
 def _overrides(**extra):
     params = load_parameters()
+    params['camera_names'] = THREE
     params.update(extra)
-    return [Parameter(k, value=v) for k, v in params.items()]
+    return [Parameter(k, value=v) for k, v in params.items() if not k.startswith('cam3.')]
 
 
-def _image(img, stamp, encoding='mono8'):
-    msg = Image()
-    msg.header.stamp = stamp
-    msg.header.frame_id = 'trunk_camera_optical'
-    msg.height, msg.width = img.shape[:2]
-    msg.encoding = encoding
-    msg.step = img.shape[1] * (1 if img.ndim == 2 else img.shape[2])
-    msg.data = img.tobytes()
-    return msg
+def _config():
+    params = load_parameters()
+    params['camera_names'] = THREE
+    for k in [k for k in params if k.startswith('cam3.')]:
+        del params[k]
+    return RobotConfig.from_parameters(params)
 
 
 @pytest.fixture
@@ -50,145 +41,180 @@ def ros():
         yield harness
 
 
-def test_images_in_joint_states_out_with_stamps(ros):
-    cfg = RobotConfig.from_yaml()
+class _Feed:
+    """Publishes the three cameras' renders of q with one stamp, and records estimates."""
+
+    def __init__(self, ros, cfg, noise=1.0):
+        self.ros, self.cfg = ros, cfg
+        self.rig = CameraRig.from_config(cfg, noise_sigma=noise, seed=3)
+        self.probe = ros.node('probe')
+        self.pubs = {n: self.probe.create_publisher(Image, f'{n}/image_raw', SENSOR_QOS)
+                     for n in THREE}
+        self.info = {n: self.probe.create_publisher(CameraInfo, f'{n}/camera_info',
+                                                    SENSOR_QOS) for n in THREE}
+        self.got = []
+        self.probe.create_subscription(JointState, 'trunk/joint_states', self.got.append,
+                                       RELIABLE_QOS)
+
+    def frame(self, q, sec, nanosec=0, skip=()):
+        stamp = Time(sec=sec, nanosec=nanosec)
+        frames = self.rig.render_all(q)
+        for name in THREE:
+            if name in skip:
+                continue
+            self.pubs[name].publish(image_msg(frames[name].image, stamp, name + '_optical'))
+        return stamp
+
+    def wait_matched(self):
+        assert self.ros.spin_until(lambda: all(p.get_subscription_count() >= 1
+                                               for p in self.pubs.values()), 10.0)
+
+
+def _q_of(node, msg):
+    q, problem = joint_state_vector(msg, node.names)
+    assert problem is None
+    return q
+
+
+def test_three_cameras_in_joint_states_out_with_stamps(ros):
+    cfg = _config()
     model = cfg.model()
-    cam = TrunkCamera.from_config(cfg, noise_sigma=1.0, seed=5)
     node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides()))
-    probe = ros.node('probe')
-    got = []
-    probe.create_subscription(JointState, 'trunk/joint_states', got.append, RELIABLE_QOS)
-    pub = probe.create_publisher(Image, 'camera/image_raw', SENSOR_QOS)
-    assert ros.wait_for_subscribers(pub)
-    assert ros.spin_until(lambda: node.joint_pub.get_subscription_count() >= 1)
-    rng = np.random.default_rng(11)
-    detector = MarkerDetector(ids=range(1, model.n_sections + 1))
-    sent = {}
-    k = 0
-    for _ in range(400):
-        if len(sent) == 6:
-            break
-        # near-straight shapes, where the default camera sees every plate
-        q = model.sample_q(rng, 0.25)
-        frame = cam.render_frame(q)
-        if len(detector.detect(frame.image).corners) < model.n_sections:
-            continue
-        stamp = Time(sec=100 + k, nanosec=7)
-        sent[(stamp.sec, stamp.nanosec)] = q
-        rgb = np.repeat(frame.image[:, :, None], 3, axis=2)
-        pub.publish(_image(rgb if k % 2 else frame.image, stamp, 'rgb8' if k % 2 else 'mono8'))
-        k += 1
-        n = len(sent)
-        assert ros.spin_until(lambda: len(got) >= n, timeout=5.0)
-    assert len(sent) == 6 and len(got) == len(sent)
-    for msg in got:
-        key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
-        q_true = sent[key]
-        q, problem = joint_state_vector(msg, model.joint_names())
-        assert problem is None
-        tip_err = np.linalg.norm(model.frames(q)[-1, :3, 3] - model.frames(q_true)[-1, :3, 3])
-        assert tip_err < 0.005 * model.total_length
-        assert msg.header.frame_id == 'trunk_base'
+    assert list(node.slots) == THREE
+    feed = _Feed(ros, cfg)
+    feed.wait_matched()
+    stamps = []
+    for k in range(12):
+        n = len(feed.got)
+        stamps.append(feed.frame(Q, 10, 1000 * k))
+        # the first frame set goes to a cold start; later ones are tracked
+        ros.spin_until(lambda: len(feed.got) > n or (k == 0 and node.counts['cold starts ok']),
+                       10.0)
+        ros.spin_for(0.02)
+    assert node.counts['cold starts ok'] >= 1
+    assert len(feed.got) >= 8
+    got_stamps = [(m.header.stamp.sec, m.header.stamp.nanosec) for m in feed.got]
+    assert set(got_stamps) <= {(s.sec, s.nanosec) for s in stamps}
+    assert got_stamps == sorted(got_stamps)
+    tip = model.tip_frame(Q)[:3, 3]
+    for msg in feed.got:
+        # every camera's markers in one fit: the tip to a few tenths of a mm
+        assert np.linalg.norm(model.tip_frame(_q_of(node, msg))[:3, 3] - tip) < 1e-3
+    assert sum(s.tracked for s in node.slots.values()) > 0
+
+
+def test_a_silent_camera_does_not_stall_the_estimator(ros):
+    cfg = _config()
+    node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides(
+        silent_after=0.2, set_timeout=0.05)))
+    feed = _Feed(ros, cfg)
+    feed.wait_matched()
+    for k in range(5):
+        n = len(feed.got)
+        feed.frame(Q, 20, 1000 * k)
+        ros.spin_until(lambda: len(feed.got) > n, 10.0)
+    n = len(feed.got)
+    assert n >= 3
+    # cam2 goes silent: after silent_after the sets are complete without it
+    for k in range(5, 15):
+        m = len(feed.got)
+        feed.frame(Q, 20, 1000 * k, skip=('cam2',))
+        ros.spin_until(lambda: len(feed.got) > m, 5.0)
+    assert len(feed.got) >= n + 8
+    assert node.slots['cam2'].received == 5
+
+
+def test_a_cold_start_does_not_block_the_image_callback(ros):
+    cfg = _config()
+    node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides()))
+    release = threading.Event()
+    real_cold = node._cold
+
+    def slow_cold(t, observations):
+        release.wait(20.0)          # a deliberately slow fit
+        real_cold(t, observations)
+
+    node._cold = slow_cold
+    feed = _Feed(ros, cfg)
+    feed.wait_matched()
+    for k in range(10):
+        feed.frame(Q, 30, 1000 * k)
+        ros.spin_for(0.03)
+    # frames keep being received while the cold start runs, and nothing is published
+    assert all(node.slots[n].received >= 8 for n in THREE)
+    assert node.counts['frame sets'] >= 5
+    assert feed.got == []
+    release.set()
+    assert ros.spin_until(lambda: node.counts['cold starts ok'] >= 1, 20.0)
+    for k in range(10, 16):
+        feed.frame(Q, 30, 1000 * k)
+        ros.spin_for(0.05)
+    assert ros.spin_until(lambda: len(feed.got) >= 1, 10.0)
 
 
 def test_malformed_images_and_camera_info_survived(ros):
-    cfg = RobotConfig.from_yaml()
-    cam = TrunkCamera.from_config(cfg, seed=5)
+    cfg = _config()
     node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides()))
-    probe = ros.node('probe')
-    got = []
-    probe.create_subscription(JointState, 'trunk/joint_states', got.append, RELIABLE_QOS)
-    pub = probe.create_publisher(Image, 'camera/image_raw', SENSOR_QOS)
-    info_pub = probe.create_publisher(CameraInfo, 'camera/camera_info', RELIABLE_QOS)
-    assert ros.wait_for_subscribers(pub) and ros.wait_for_subscribers(info_pub)
-    q_good, good = _fully_seen(cam, cfg.model(), np.random.default_rng(2))
-    bad = [_image(good, Time(), 'mono16'), _image(good[:10], Time()), Image()]
-    short = _image(good, Time())
-    short.data = short.data[:-5]
-    bad.append(short)
-    for msg in bad:
-        pub.publish(msg)
-        ros.spin_until(lambda: False, timeout=0.05)
-    assert ros.spin_until(lambda: node.image_drops.total >= 3, timeout=5.0)
-    assert node.image_drops.total == 3
-    assert node.image_drops.counts['empty image'] == 1
-    assert node.image_drops.counts["unsupported encoding 'mono16'"] == 1
-    assert node.image_drops.counts['size != step * height'] == 1
-    # the 10-row image is well formed but shows no complete plate: no estimate, said why
-    assert ros.spin_until(lambda: node.no_estimate.get('no usable plates', 0) == 1, 5.0)
-    info = CameraInfo()
-    info_pub.publish(info)                                   # K of zeros
-    assert ros.spin_until(lambda: node.info_drops.total == 1, timeout=5.0)
-    assert np.allclose(node.K, cfg.K)
-    pub.publish(_image(np.full((256, 256), 60, np.uint8), Time(sec=3)))
-    assert ros.spin_until(lambda: node.no_estimate.get('no usable plates', 0) == 2, 5.0)
-    pub.publish(_image(good, Time(sec=4)))
-    assert ros.spin_until(lambda: len(got) == 1, timeout=5.0)
-    assert got[0].header.stamp.sec == 4
-    model = cfg.model()
-    q = np.asarray(got[0].position)
-    tip_err = np.linalg.norm(model.frames(q)[-1, :3, 3] - model.frames(q_good)[-1, :3, 3])
-    assert tip_err < 0.005 * model.total_length
+    feed = _Feed(ros, cfg)
+    feed.wait_matched()
+    bad = [Image(), image_msg(np.zeros((10, 10), np.uint8), Time(sec=1), 'x')]
+    wrong_step = image_msg(np.zeros((256, 256), np.uint8), Time(sec=1), 'x')
+    wrong_step.step = 100
+    neg = image_msg(np.zeros((256, 256), np.uint8), Time(sec=-5), 'x')
+    rgb = image_msg(np.zeros((256, 256), np.uint8), Time(sec=1), 'x')
+    rgb.encoding = '16UC1'
+    for msg in bad + [wrong_step, neg, rgb]:
+        feed.pubs['cam0'].publish(msg)
+    good_K = node.slots['cam1'].model.K.copy()
+    for k_bad, d_bad, model in [(1e300, [0.0] * 5, 'plumb_bob'), (1e10, [0.0] * 5, 'plumb_bob'),
+                                (240.0, [0.01, 0.0, 0.0], 'plumb_bob'),
+                                (240.0, [0.1, 0.0, 0.0, 0.0], 'equidistant'),
+                                (float('nan'), [0.0] * 5, 'plumb_bob')]:
+        info = camera_info_msg(node.slots['cam1'].model, Time(sec=1))
+        info.k[0] = k_bad
+        info.d = d_bad
+        info.distortion_model = model
+        feed.info['cam1'].publish(info)
+    assert ros.spin_until(lambda: node.slots['cam0'].drops.total >= 5
+                          and node.slots['cam1'].info_drops.total >= 4, 10.0)
+    np.testing.assert_array_equal(node.slots['cam1'].model.K, good_K)
+    # the node still estimates afterwards
+    for k in range(6):
+        feed.frame(Q, 40, 1000 * k)
+        ros.spin_for(0.05)
+    assert ros.spin_until(lambda: len(feed.got) >= 1, 15.0)
 
 
 def test_capture_reference_service(ros, tmp_path):
-    cfg = RobotConfig.from_yaml()
-    cam = TrunkCamera.from_config(cfg, seed=5)
+    cfg = _config()
     path = str(tmp_path / 'ref.yaml')
-    node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides(
-        reference_file='', method='homography')))
-    node.set_parameters([Parameter('reference_file', value=path)])
-    probe = ros.node('probe')
-    client = probe.create_client(Trigger, 'capture_reference')
+    node = ros.add(ShapeEstimatorNode(context=ros.context,
+                                      parameter_overrides=_overrides(reference_file=path)))
+    feed = _Feed(ros, cfg)
+    feed.wait_matched()
+    client = feed.probe.create_client(Trigger, 'capture_reference')
     assert client.wait_for_service(timeout_sec=5.0)
     future = client.call_async(Trigger.Request())
-    assert ros.spin_until(future.done, timeout=5.0) and future.result().success
-    pub = probe.create_publisher(Image, 'camera/image_raw', SENSOR_QOS)
-    assert ros.wait_for_subscribers(pub)
-    pub.publish(_image(cam.render(cfg.q_ref), Time(sec=1)))
-    assert ros.spin_until(lambda: not node.capture_pending, timeout=5.0)
-    corners, q_ref = load_reference(path)
-    frame = cam.render_frame(cfg.q_ref)
-    assert sorted(corners) == [1, 2, 3, 4]
-    assert np.allclose(q_ref, cfg.q_ref)
-    seen = [s for s, ok in frame.seen().items() if ok]
-    assert seen
-    for s in seen:
-        assert np.abs(corners[s] - frame.corners[s]).max() < 0.3
+    assert ros.spin_until(future.done, 5.0) and future.result().success
+    feed.frame(np.zeros(8), 50)
+    assert ros.spin_until(lambda: not node.capture_pending, 10.0)
+    assert set(node.references) == set(THREE)
+    # the straight trunk: each camera sees the collar faces turned towards it
+    assert all(len(v) >= 3 for v in node.references.values())
+    refs = node.estimator.references
+    for name, markers in node.references.items():
+        for m, c in markers.items():
+            np.testing.assert_allclose(refs[name][m], c)
+    saved, q_ref = load_reference(path)
+    assert set(saved) == set(THREE) and np.allclose(q_ref, cfg.q_ref)
+    for name, markers in node.references.items():
+        for m, c in markers.items():
+            np.testing.assert_allclose(saved[name][m], c)
 
 
-def test_bad_method_refuses_to_start(ros):
+def test_bad_configuration_refuses_to_start(ros):
     with pytest.raises(ValueError, match='method'):
-        ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides(method='x'))
-
-
-@pytest.mark.parametrize('publish_partial', [False, True])
-def test_partial_estimates_are_withheld_unless_asked(ros, publish_partial):
-    cfg = RobotConfig.from_yaml()
-    model = cfg.model()
-    cam = TrunkCamera.from_config(cfg, seed=3)
-    node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides(
-        publish_partial=publish_partial)))
-    probe = ros.node('probe')
-    got = []
-    probe.create_subscription(JointState, 'trunk/joint_states', got.append, RELIABLE_QOS)
-    pub = probe.create_publisher(Image, 'camera/image_raw', SENSOR_QOS)
-    assert ros.wait_for_subscribers(pub)
-    q, img = _fully_seen(cam, model, np.random.default_rng(2))
-    pub.publish(_image(img, Time(sec=1)))
-    assert ros.spin_until(lambda: len(got) == 1, timeout=10.0)
-    # paint the tip plate over: section 4 cannot be observed any more
-    corners = cam.plate_corners(q)[4]
-    centre = corners.mean(axis=0)
-    box = np.rint(centre + 1.6 * (corners - centre)).astype(np.int32)
-    hidden = img.copy()
-    cv2.fillConvexPoly(hidden, box, int(cam.background))
-    pub.publish(_image(hidden, Time(sec=2)))
-    assert ros.spin_until(lambda: node.received == 2, timeout=10.0)
-    ros.spin_for(0.2)
-    assert node.last_valid == '1110'
-    if publish_partial:
-        assert len(got) == 2 and got[1].header.stamp.sec == 2
-    else:
-        assert len(got) == 1
-        assert node.no_estimate.get('some sections not observable') == 1
+        ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides(method='best'))
+    with pytest.raises(ValueError, match='camera_names'):
+        ShapeEstimatorNode(context=ros.context,
+                           parameter_overrides=_overrides(camera_names=['cam0', 'cam0']))

@@ -59,6 +59,7 @@ process_noise, max_position_std, command_timeout (see their descriptions).
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 import math
+import os
 import threading
 import time
 from typing import Dict, List, Optional
@@ -133,7 +134,8 @@ class ShapeEstimatorNode(Node):
             "Estimator: 'refined' (joint least squares over every camera) or 'homography' "
             "(the paper's, per camera and marker)."))
         d('reference_file', '', describe(
-            'YAML of reference corners (empty: predicted from the model at q_ref).',
+            'YAML of reference corners, loaded at start when it exists, written by '
+            'capture_reference (empty, or no file yet: predicted from the model at q_ref).',
             read_only=True))
         d('debug_period', 0.1, describe(
             'Minimum time between debug images (s of the node clock); 0 for none.',
@@ -194,7 +196,7 @@ class ShapeEstimatorNode(Node):
 
         ref_path = p('reference_file').value
         references, q_ref = None, self.config.q_ref
-        if ref_path:
+        if ref_path and os.path.exists(ref_path):
             try:
                 references, q_ref = load_reference(ref_path)
             except (OSError, ValueError) as err:
