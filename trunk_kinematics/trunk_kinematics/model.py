@@ -400,9 +400,12 @@ class TrunkModel:
         arc = np.concatenate([[0.0], frac * np.repeat(self.section_lengths, k)])
         return section, arc
 
-    def backbone(self, q: ArrayLike, points_per_section: int = 10) -> np.ndarray:
+    def backbone(self, q: ArrayLike, points_per_section: int = 10,
+                 frames: Optional[np.ndarray] = None) -> np.ndarray:
         """
         Return points along the backbone in the base frame.
+
+        ``frames`` (N+1, 4, 4), when given, must be ``frames(q)`` (saves computing it).
 
         Returns
         -------
@@ -411,10 +414,11 @@ class TrunkModel:
             along each section (its end included); M = 1 + N * points_per_section.
 
         """
-        return self.backbone_jacobians(q, points_per_section, with_jacobians=False)[0]
+        return self.backbone_jacobians(q, points_per_section, with_jacobians=False,
+                                       frames=frames)[0]
 
     def backbone_jacobians(self, q: ArrayLike, points_per_section: int = 10,
-                           with_jacobians: bool = True
+                           with_jacobians: bool = True, frames: Optional[np.ndarray] = None
                            ) -> Tuple[np.ndarray, Optional[np.ndarray]]:
         """
         Return backbone points and their Jacobians.
@@ -429,7 +433,7 @@ class TrunkModel:
 
         """
         q = self.check_q(q)
-        T = self.frames(q)
+        T = self.frames(q) if frames is None else frames
         section, arc = self.backbone_arc(points_per_section)
         n = self.n_sections
         m = section.size

@@ -1,7 +1,8 @@
-"""The simulated Elephant Trunk and its fixed camera (ROS-free cores)."""
+"""The simulated Elephant Trunk and its fixed cameras (ROS-free cores)."""
 
-from .camera import marker_pattern, PlateView, RenderResult, TrunkCamera
+from .camera import (CameraRig, make_scene, marker_pattern, one_camera, PlateView,
+                     RenderResult, Scene, Spheres, TrunkCamera)
 from .robot import Clip, StepResult, TrunkRobot
 
-__all__ = ['Clip', 'marker_pattern', 'PlateView', 'RenderResult', 'StepResult', 'TrunkCamera',
-           'TrunkRobot']
+__all__ = ['CameraRig', 'Clip', 'make_scene', 'marker_pattern', 'one_camera', 'PlateView',
+           'RenderResult', 'Scene', 'Spheres', 'StepResult', 'TrunkCamera', 'TrunkRobot']

@@ -1,47 +1,61 @@
 """
-The simulated fixed camera: projects the trunk and renders 8-bit grayscale images.
+The simulated fixed cameras: they render the trunk and its markers as 8-bit grey images.
 
-ROS-free (numpy and OpenCV only). The camera is a pinhole with intrinsics ``K`` (skew
-allowed, paper [17]) and optional plumb_bob distortion ``(k1, k2, p1, p2, k3)``; it
-sits at ``R0, x0`` (``m = R0 X + x0``, X in ``trunk_base``). An image shows, on a plain
-background, the trunk's body as a shaded tube along the backbone, obstacle spheres, and
-at the end of each section s a white plate carrying the ArUco ``DICT_4X4_50`` marker
-id s, warped in perspective onto its projected quad. The marker square (its black
-border's outer corners) has side ``marker_size``, centred at ``marker_offset`` in the
-section's end frame (trunk_kinematics.marker_corners_local); a quiet white border of
-``quiet_zone`` marker cells surrounds it on the plate. Nearer things are painted over
-farther ones (painter's order by depth); plates facing away are not drawn.
+ROS-free (numpy and OpenCV only). A camera is a trunk_kinematics ``CameraModel``
+(intrinsics with skew, plumb_bob distortion, image size, pose ``m = R0 X + x0``); the
+markers are a trunk_kinematics ``MarkerSet`` (any rig: flags, collars, custom). Every
+projection goes through the CameraModel, every marker pose through
+``TrunkModel.frames`` and the MarkerSet: nothing here re-derives them.
+
+An image shows, on a plain background, the trunk's body as a shaded tube along the
+backbone (``TrunkModel.backbone``), obstacle spheres, and every marker that faces the
+camera: a white plate (the marker square and a quiet border of ``quiet_zone`` cells)
+carrying the marker's ArUco pattern from the MarkerSet's dictionary, warped in
+perspective from the marker's own pose. A collar is drawn as its plates only: the
+faces turned away from the camera are not drawn, and the front faces of a convex collar
+hide its back ones anyway. Nearer things are painted over farther ones (painter's order
+by depth, corrected by the drawn plates' planes, see ``_paint_order``).
 
 With distortion the scene is rendered in the ideal (undistorted) pinhole image and
-then remapped through precomputed maps, so the geometry of the distorted image is
-``project()``'s. Effects, applied in this order after the geometry: brightness (a
-gain), Gaussian blur (sigma in px), Gaussian pixel noise (sigma in grey levels, drawn
-from a bank precomputed from the seeded generator, offset at random each frame). The
-same seed gives the same images, bit for bit.
+then remapped through maps precomputed with ``CameraModel.undistort_pixels``, so the
+geometry of the distorted image is ``CameraModel.project``'s. Effects, applied in this
+order after the geometry: brightness (a gain), Gaussian blur (sigma in px), Gaussian
+pixel noise (sigma in grey levels, drawn from a bank precomputed from the seeded
+generator, offset at random each frame). The same seed gives the same images, bit for
+bit.
+
+Obstacles that cannot appear in the image are skipped before drawing: non-finite or
+non-positive ones, spheres not wholly in front of the camera, spheres whose image
+would lie outside the picture, and spheres whose image radius is below
+``MIN_SPHERE_PX`` or above ``MAX_SPHERE_IMAGES`` image sizes. Huge or non-finite values never raise.
 """
 
 from dataclasses import dataclass
 import enum
-from typing import Dict, Optional, Sequence, Tuple
+import functools
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import cv2
 import numpy as np
-from trunk_kinematics import marker_corners_local, TrunkModel
-
-ARUCO_DICTIONARY = cv2.aruco.DICT_4X4_50
-MARKER_CELLS = 6
-"""Cells along a 4x4 marker's side, its one-cell black border included."""
+from trunk_kinematics import CameraModel, flag_rig, MarkerSet, square_corners, TrunkModel
+from trunk_kinematics.markers import dictionary_cells
 
 _SHIFT = 4
 _SCALE = float(1 << _SHIFT)
 _NEAR = 1e-3  # m: points nearer the camera plane than this are not drawn
 _TUBE, _TUBE_LIGHT = 105, 150
 _SPHERE, _SPHERE_LIGHT = 80, 120
-_LABEL_TUBE, _LABEL_SPHERE = 255, 254
+_LABEL_TUBE, _LABEL_SPHERE = 65535, 65534   # marker i has label i + 1
+_LEVELS = (1, 2, 4, 8, 16, 32, 64)          # pattern mip levels (px per cell)
+_AHEAD = np.array([0.0, 0.0, 1.0])         # stands in for points behind the camera
+MAX_SPHERE_IMAGES = 64.0
+"""A sphere whose image radius exceeds this many image sizes is not drawn."""
+MIN_SPHERE_PX = 0.5
+"""A sphere whose image radius is below this (px) is not drawn."""
 
 
 class PlateView(enum.Enum):
-    """How the camera sees one plate."""
+    """How the camera sees one marker."""
 
     SEEN = 'facing the camera, inside the image, not covered'
     HIDDEN = 'facing the camera, inside the image, partly covered by nearer things'
@@ -52,28 +66,34 @@ class PlateView(enum.Enum):
     BEHIND = 'behind the camera'
 
 
+_VIEWS = tuple(PlateView)
+_SEEN, _HIDDEN, _OUTSIDE, _FACING_AWAY, _OBLIQUE, _TOO_SMALL, _BEHIND = range(len(_VIEWS))
+
+
 @dataclass
 class RenderResult:
     """
-    One rendered frame and its ground truth.
+    One rendered frame of one camera and its ground truth.
+
+    Every dict is keyed by marker id (for the flag rig the id is the section).
 
     Attributes
     ----------
     image : (height, width) uint8
-    corners : dict section (1..N) -> (4, 2) float
-        True pixel corners of each plate's marker square in the image (distortion
-        applied), OpenCV's order (top-left, top-right, bottom-right, bottom-left of
-        the marker), for every section whether seen or not.
-    visible : dict section -> bool
-        The marker faces the camera no more obliquely than the camera's
-        ``min_facing_cos`` (cosine between the plate's normal and the line of sight)
+    corners : dict id -> (4, 2) float
+        True pixel corners of each marker square in the image (distortion applied),
+        OpenCV's order (top-left, top-right, bottom-right, bottom-left of the marker),
+        for every marker whether seen or not.
+    visible : dict id -> bool
+        The marker faces the camera no more obliquely than ``min_facing_cos`` (cosine
+        between its normal and the line of sight), is at least ``min_marker_px`` wide,
         and its plate (quiet border included) lies wholly inside the image, at least
         ``border_margin`` px from its edges.
-    unhidden : dict section -> bool
+    unhidden : dict id -> bool
         No nearer tube, plate or obstacle covers the marker square or the inner
         ``occlusion_margin`` (default half) of its quiet border (False where not
         ``visible``).
-    view : dict section -> PlateView
+    view : dict id -> PlateView
 
     """
 
@@ -84,32 +104,83 @@ class RenderResult:
     view: Dict[int, PlateView]
 
     def seen(self) -> Dict[int, bool]:
-        """Return, per section, whether its marker is visible and unhidden."""
-        return {s: self.visible[s] and self.unhidden[s] for s in self.visible}
+        """Return, per marker id, whether it is visible and unhidden."""
+        return {i: self.visible[i] and self.unhidden[i] for i in self.visible}
+
+
+@dataclass(frozen=True)
+class Spheres:
+    """Obstacle spheres stacked: centres (K, 3) and radii (K,) in ``trunk_base`` (m)."""
+
+    centres: np.ndarray
+    radii: np.ndarray
+
+    @classmethod
+    def of(cls, obstacles: Union['Spheres', Sequence[Tuple[np.ndarray, float]]]
+           ) -> 'Spheres':
+        """Stack a sequence of (centre (3,), radius) pairs (a Spheres is returned as is)."""
+        if isinstance(obstacles, Spheres):
+            return obstacles
+        k = len(obstacles)
+        centres = np.empty((k, 3))
+        radii = np.empty(k)
+        for i, (c, r) in enumerate(obstacles):
+            centres[i] = c
+            radii[i] = r
+        return cls(centres, radii)
+
+    def __len__(self) -> int:
+        """Return the number of spheres."""
+        return int(self.radii.size)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What every camera of a frame shares: the shape of q in ``trunk_base``."""
+
+    q: np.ndarray
+    backbone: np.ndarray        # (1 + N pps, 3)
+    R_base_marker: np.ndarray   # (M, 3, 3)
+    t_base_marker: np.ndarray   # (M, 3)
+
+
+@functools.lru_cache(maxsize=None)
+def _aruco_dictionary(name: str):
+    return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
 
 
 def marker_pattern(marker_id: int, cell_px: int, quiet_zone: float = 1.0,
-                   black: int = 20, white: int = 235) -> Tuple[np.ndarray, float]:
+                   black: int = 20, white: int = 235, dictionary: str = 'DICT_4X4_50'
+                   ) -> Tuple[np.ndarray, float]:
     """
-    Return the plate image of one ArUco DICT_4X4_50 marker and its border width.
+    Return the plate image of one ArUco marker and its border width.
 
     Returns
     -------
     plate : (T, T) uint8
-        The marker (side ``6 * cell_px`` px) on a white border ``b`` px wide,
-        T = 6 * cell_px + 2 b.
+        The marker (side ``cells * cell_px`` px, ``cells`` from ``dictionary_cells``)
+        on a white border ``b`` px wide, T = cells * cell_px + 2 b.
     b : float
-        Border width (px); the marker square spans [b - 0.5, b + 6 cell_px - 0.5] in
-        pixel-centre coordinates.
+        Border width (px); the marker square spans [b - 0.5, b + cells cell_px - 0.5]
+        in pixel-centre coordinates.
 
     """
-    dictionary = cv2.aruco.getPredefinedDictionary(ARUCO_DICTIONARY)
-    side = MARKER_CELLS * int(cell_px)
-    marker = cv2.aruco.generateImageMarker(dictionary, int(marker_id), side, borderBits=1)
+    side = dictionary_cells(dictionary) * int(cell_px)
+    marker = cv2.aruco.generateImageMarker(_aruco_dictionary(dictionary), int(marker_id),
+                                           side, borderBits=1)
     b = int(round(quiet_zone * cell_px))
     plate = np.full((side + 2 * b, side + 2 * b), white, np.uint8)
     plate[b:b + side, b:b + side] = np.where(marker > 127, white, black).astype(np.uint8)
     return plate, float(b)
+
+
+def one_camera(K, width: int, height: int, R0, x0, marker_size: float,
+               marker_offset=(0.0, 0.0), distortion=None, n_sections: int = 4
+               ) -> Tuple[CameraModel, MarkerSet]:
+    """Return the first design's camera (named 'camera') and flag rig (DESIGN.md's form)."""
+    camera = CameraModel('camera', K, np.zeros(5) if distortion is None else distortion,
+                         width, height, R0, x0)
+    return camera, MarkerSet(flag_rig(n_sections, marker_size, marker_offset), n_sections)
 
 
 def _paint_order(depths, extents, pads, planes) -> list:
@@ -119,10 +190,10 @@ def _paint_order(depths, extents, pads, planes) -> list:
     Depth (descending) decides, except where a plate's plane separates two things:
     whatever lies wholly on the camera's side of a drawn plate is painted after it,
     whatever lies wholly behind it before it (exact for the tube sections that end
-    or start at the plate). The other items go in depth order; each plate, nearest
-    last, is inserted at its depth's place moved just enough to meet its plane's
-    constraints (and those of the plates already placed); where they contradict
-    each other, depth decides.
+    or start at the plate, and for the body inside a collar). The other items go in
+    depth order; each plate, nearest last, is inserted at its depth's place moved just
+    enough to meet its plane's constraints (and those of the plates already placed);
+    where they contradict each other, depth decides.
 
     Parameters
     ----------
@@ -144,10 +215,9 @@ def _paint_order(depths, extents, pads, planes) -> list:
     normals = np.array([p[1] for p in planes])
     offsets = np.einsum('pc,pc->p', normals, np.array([p[2] for p in planes]))
     d = (extents.reshape(-1, 3) @ normals.T - offsets).reshape(n, 4, -1)   # (n, 4, P)
-    a, b, c, e = d[:, 0], d[:, 1], d[:, 2], d[:, 3]
     pad = pads[:, None]
-    front_np = np.minimum(np.minimum(a, b), np.minimum(c, e)) - pad >= -1e-9
-    behind_np = (np.maximum(np.maximum(a, b), np.maximum(c, e)) + pad <= 1e-9) & ~front_np
+    front_np = d.min(axis=1) - pad >= -1e-9
+    behind_np = (d.max(axis=1) + pad <= 1e-9) & ~front_np
     front, behind = front_np.T.tolist(), behind_np.T.tolist()
     plates = set(idx)
     result = [k for k in order if k not in plates]
@@ -175,25 +245,39 @@ def _paint_order(depths, extents, pads, planes) -> list:
     return result
 
 
+def make_scene(model: TrunkModel, markers: MarkerSet, q, points_per_section: int) -> Scene:
+    """Return the shape of q that the cameras share (backbone, marker poses in base)."""
+    q = model.check_q(q)
+    frames = model.frames(q)
+    T = np.matmul(frames[markers.sections], _marker_poses(markers))
+    return Scene(q, model.backbone(q, points_per_section, frames=frames), T[:, :3, :3],
+                 T[:, :3, 3])
+
+
+@functools.lru_cache(maxsize=16)
+def _marker_poses(markers: MarkerSet) -> np.ndarray:
+    """Return every marker's T_end_marker stacked, (M, 4, 4) (cached per MarkerSet)."""
+    return np.stack([m.T_end_marker for m in markers.markers])
+
+
 class TrunkCamera:
     """
-    A fixed camera that renders the trunk and projects points of ``trunk_base``.
+    A fixed camera that renders the trunk and its markers.
+
+    Two forms::
+
+        TrunkCamera(model, camera, markers, **options)             # general
+        TrunkCamera(model, K, width, height, R0, x0, marker_size,  # DESIGN.md's
+                    marker_offset=(0, 0), distortion=None, **options)
+
+    The second builds a CameraModel named ``camera`` and the flag rig (``one_camera``).
 
     Parameters
     ----------
     model : TrunkModel
-    K : (3, 3)
-        Intrinsics (px), upper triangular, skew ``K[0, 1]`` allowed.
-    width, height : int
-        Image size (px).
-    R0 : (3, 3), x0 : (3,)
-        Base -> camera optical frame: m = R0 X + x0.
-    marker_size : float
-        Side of the marker square (m).
-    marker_offset : (2,)
-        Marker centre (o_x, o_y) in the section end frame (m).
-    distortion : (5,), optional
-        plumb_bob k1, k2, p1, p2, k3; None or zeros for none.
+    camera : CameraModel
+    markers : MarkerSet
+        Its ``n_sections`` must be the model's.
     body_radius : float
         Tube radius (m).
     noise_sigma : float
@@ -210,11 +294,11 @@ class TrunkCamera:
         White border around each marker on its plate, in marker cells.
     occlusion_margin : float
         Share of the quiet border that must be uncovered, besides the marker square,
-        for a plate to count as unhidden (0: the marker square only).
+        for a marker to count as unhidden (0: the marker square only).
     background : int
         Background grey level.
     min_facing_cos : float
-        A plate seen more obliquely (cosine of the angle between its normal and the
+        A marker seen more obliquely (cosine of the angle between its normal and the
         line of sight below this) is drawn but not reported visible.
     border_margin : float
         A plate nearer the image edge than this (px) is not reported visible.
@@ -225,37 +309,42 @@ class TrunkCamera:
 
     """
 
-    def __init__(self, model: TrunkModel, K, width: int, height: int, R0, x0,
-                 marker_size: float, marker_offset=(0.0, 0.0), *,
-                 distortion=None, body_radius: float = 0.03, noise_sigma: float = 0.0,
-                 blur: float = 0.0, brightness: float = 1.0, seed: Optional[int] = None,
-                 points_per_section: int = 5, quiet_zone: float = 1.0,
-                 occlusion_margin: float = 0.5,
+    def __init__(self, model: TrunkModel, camera, *args, markers: Optional[MarkerSet] = None,
+                 marker_offset=None, distortion=None, body_radius: float = 0.03,
+                 noise_sigma: float = 0.0, blur: float = 0.0, brightness: float = 1.0,
+                 seed: Optional[int] = None, points_per_section: int = 5,
+                 quiet_zone: float = 1.0, occlusion_margin: float = 0.5,
                  background: int = 60, min_facing_cos: float = 0.3,
                  border_margin: float = 3.0, min_marker_px: float = 14.0) -> None:
+        if isinstance(camera, CameraModel):
+            if len(args) > 1 or (args and markers is not None):
+                raise TypeError('TrunkCamera(model, camera, markers, **options)')
+            markers = args[0] if args else markers
+            if not isinstance(markers, MarkerSet):
+                raise TypeError('the general form takes a MarkerSet after the CameraModel')
+            if distortion is not None or marker_offset is not None:
+                raise TypeError('with a CameraModel, distortion and marker_offset belong to '
+                                'the camera and the markers')
+        else:
+            if not 5 <= len(args) <= 6 or (len(args) == 6 and marker_offset is not None):
+                raise TypeError('TrunkCamera(model, K, width, height, R0, x0, marker_size, '
+                                'marker_offset=(0, 0), distortion=None, **options)')
+            offset = args[5] if len(args) == 6 else \
+                (marker_offset if marker_offset is not None else (0.0, 0.0))
+            camera, markers = one_camera(camera, *args[:5], marker_offset=offset,
+                                         distortion=distortion, n_sections=model.n_sections)
+        if markers.n_sections != model.n_sections:
+            raise ValueError(f'the markers are for {markers.n_sections} sections, the model '
+                             f'has {model.n_sections}')
         self.model = model
-        self.K = np.array(K, dtype=float).reshape(3, 3)
-        if self.K[2, 2] != 1.0 or self.K[1, 0] != 0 or self.K[2, 0] != 0 or \
-                self.K[2, 1] != 0 or self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
-            raise ValueError('K must be upper triangular with fx, fy > 0 and K[2, 2] = 1')
-        self.width, self.height = int(width), int(height)
-        if self.width <= 0 or self.height <= 0:
-            raise ValueError('image size must be positive')
-        self.R0 = np.array(R0, dtype=float).reshape(3, 3)
-        self.x0 = np.array(x0, dtype=float).reshape(3)
-        self.marker_size = float(marker_size)
-        if not self.marker_size > 0:
-            raise ValueError('marker_size must be positive')
-        self.marker_offset = np.array(marker_offset, dtype=float).reshape(2)
-        d = np.zeros(5) if distortion is None else np.array(distortion, dtype=float)
-        if d.size != 5 or not np.all(np.isfinite(d)):
-            raise ValueError('distortion must be 5 finite plumb_bob coefficients')
-        self.distortion = d
+        self.camera = camera
+        self.markers = markers
         self.body_radius = float(body_radius)
         self.points_per_section = int(points_per_section)
         if self.points_per_section < 1:
             raise ValueError('points_per_section must be >= 1')
         self.quiet_zone = float(quiet_zone)
+        self.occlusion_margin = float(occlusion_margin)
         self.background = int(background)
         self.min_facing_cos = float(min_facing_cos)
         self.border_margin = float(border_margin)
@@ -267,42 +356,69 @@ class TrunkCamera:
         self.noise_sigma = 0.0
         self._noise_bank = None
         self.set_effects(noise_sigma=noise_sigma, blur=blur, brightness=brightness)
-        # plate geometry: marker corners and plate (border) corners in the end frame
-        self.corners_local = marker_corners_local(self.marker_size, self.marker_offset)
-        cell = self.marker_size / MARKER_CELLS
-        grow = self.quiet_zone * cell
-        c = self.marker_offset
-        h = 0.5 * self.marker_size
-        self._plate_local = self._square(c, h + grow)
-        self.occlusion_margin = float(occlusion_margin)
-        self._check_local = self._square(c, h + self.occlusion_margin * grow)
-        self._centre_local = np.array([c[0], c[1], 0.0])
-        self._plate_points = np.vstack([self.corners_local, self._plate_local,
-                                        self._check_local, self._centre_local])
-        # marker patterns, a mip level per cell size
-        self._levels = (1, 2, 4, 8, 16, 32, 64)
-        self._patterns = {}
-        # backbone arc fractions
-        self._frac = np.arange(1, self.points_per_section + 1) / self.points_per_section
-        self._maps = self._distortion_maps() if np.any(self.distortion != 0) else None
+        # Per marker, in its own frame: marker corners (0-3), plate corners (4-7), the
+        # corners of the region that must be uncovered (8-11) and the centre (12).
+        self._cells = dictionary_cells(markers.dictionary)
+        self._sizes = np.array([m.size for m in markers.markers])
+        grow = self.quiet_zone * self._sizes / self._cells
+        self._marker_points = np.stack([np.vstack([
+            square_corners(size), square_corners(size + 2.0 * g),
+            square_corners(size + 2.0 * self.occlusion_margin * g), np.zeros((1, 3))])
+            for size, g in zip(self._sizes, grow)])                        # (M, 13, 3)
+        self._patterns: Dict[Tuple[int, int], Tuple[np.ndarray, float]] = {}
+        self._maps = self._distortion_maps() if camera.has_distortion else None
 
     # -------------------------------------------------------------- construction
     @classmethod
-    def from_config(cls, config, **options) -> 'TrunkCamera':
+    def from_config(cls, config, camera_name: Optional[str] = None, **options
+                    ) -> 'TrunkCamera':
         """
-        Build the camera a RobotConfig describes; ``options`` as the constructor's.
+        Build a camera a RobotConfig describes (the first when ``camera_name`` is None).
 
-        ``scale`` (an option of this method only) multiplies the image size and the
-        first two rows of K (the same camera at a finer resolution).
+        ``options`` as the constructor's, plus ``scale`` (the same camera at ``scale``
+        times the resolution, CameraModel.scaled) and ``distortion`` (replaces the
+        camera's). ``body_radius`` defaults to the config's.
         """
-        scale = float(options.pop('scale', 1.0))
-        K = np.array(config.K, dtype=float)
-        K[:2] *= scale
-        options.setdefault('distortion', config.distortion)
+        camera = config.cameras[0] if camera_name is None else config.camera(camera_name)
+        camera = _adjusted(camera, options)
         options.setdefault('body_radius', config.body_radius)
-        return cls(config.model(), K, int(round(config.image_width * scale)),
-                   int(round(config.image_height * scale)), config.R0, config.x0,
-                   config.marker_size, config.marker_offset, **options)
+        return cls(config.model(), camera, config.markers, **options)
+
+    # the camera's description (DESIGN.md's one-camera names)
+    @property
+    def name(self) -> str:
+        """Return the camera's name (its topic namespace)."""
+        return self.camera.name
+
+    @property
+    def K(self) -> np.ndarray:  # noqa: N802 - the paper's and OpenCV's name
+        """Return the intrinsics (3, 3)."""
+        return self.camera.K
+
+    @property
+    def R0(self) -> np.ndarray:  # noqa: N802
+        """Return the base -> camera rotation (3, 3)."""
+        return self.camera.R0
+
+    @property
+    def x0(self) -> np.ndarray:
+        """Return the base origin in the camera frame (3,)."""
+        return self.camera.x0
+
+    @property
+    def distortion(self) -> np.ndarray:
+        """Return the plumb_bob coefficients (5,)."""
+        return self.camera.distortion
+
+    @property
+    def width(self) -> int:
+        """Return the image width (px)."""
+        return self.camera.width
+
+    @property
+    def height(self) -> int:
+        """Return the image height (px)."""
+        return self.camera.height
 
     def set_effects(self, noise_sigma: Optional[float] = None, blur: Optional[float] = None,
                     brightness: Optional[float] = None) -> None:
@@ -321,7 +437,7 @@ class TrunkCamera:
             self.noise_sigma = float(noise_sigma)
             self._noise_bank = self._draw_noise_bank() if self.noise_sigma > 0 else None
 
-    def _draw_noise_bank(self) -> np.ndarray:
+    def _draw_noise_bank(self) -> Tuple[np.ndarray, np.ndarray]:
         pad = 32
         frames = int(max(1, min(8, 4_000_000 // (self.width * self.height))))
         noise = self._rng.normal(0.0, self.noise_sigma,
@@ -331,20 +447,13 @@ class TrunkCamera:
         down = np.clip(-noise, 0, 255).astype(np.uint8)
         return up, down
 
-    @staticmethod
-    def _square(centre, half) -> np.ndarray:
-        ox, oy = centre
-        return np.array([[ox - half, oy + half, 0.0], [ox + half, oy + half, 0.0],
-                         [ox + half, oy - half, 0.0], [ox - half, oy - half, 0.0]])
-
-    def _pattern(self, section: int, side_px: float) -> Tuple[np.ndarray, float, int]:
-        """Return the mip level of a plate pattern for a marker ``side_px`` px wide."""
-        for cell in self._levels:
-            if MARKER_CELLS * cell >= side_px or cell == self._levels[-1]:
-                break
-        key = (section, cell)
+    def _pattern(self, index: int, cell: int) -> Tuple[np.ndarray, float, int]:
+        """Return marker ``index``'s plate at ``cell`` px per cell (cached), its border."""
+        key = (index, cell)
         if key not in self._patterns:
-            self._patterns[key] = marker_pattern(section, cell, self.quiet_zone)
+            self._patterns[key] = marker_pattern(self.markers.markers[index].id, cell,
+                                                 self.quiet_zone,
+                                                 dictionary=self.markers.dictionary)
         plate, b = self._patterns[key]
         return plate, b, cell
 
@@ -352,46 +461,12 @@ class TrunkCamera:
         """Return remap maps: for each distorted pixel, where it lies in the ideal image."""
         u, v = np.meshgrid(np.arange(self.width, dtype=float),
                            np.arange(self.height, dtype=float))
-        pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-        xd = np.linalg.solve(self.K, pix)[:2].T.reshape(-1, 1, 2)
-        criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-        xu = cv2.undistortPoints(xd, np.eye(3), self.distortion, criteria=criteria)
-        xu = xu.reshape(-1, 2)
-        ideal = self.K[:2, :2] @ xu.T + self.K[:2, 2:3]
-        mapx = ideal[0].reshape(self.height, self.width).astype(np.float32)
-        mapy = ideal[1].reshape(self.height, self.width).astype(np.float32)
-        return cv2.convertMaps(mapx, mapy, cv2.CV_16SC2)
+        ideal = self.camera.undistort_pixels(np.stack([u, v], axis=-1))
+        # pixels where the lens model has no inverse show the background
+        ideal = np.where(np.isfinite(ideal), ideal, -1e4).astype(np.float32)
+        return cv2.convertMaps(ideal[..., 0], ideal[..., 1], cv2.CV_16SC2)
 
     # -------------------------------------------------------------- geometry
-    def to_camera(self, points) -> np.ndarray:
-        """Return base-frame points (M, 3) in the camera frame, (M, 3)."""
-        p = np.asarray(points, dtype=float).reshape(-1, 3)
-        return p @ self.R0.T + self.x0
-
-    def _distort(self, xn: np.ndarray) -> np.ndarray:
-        """Apply plumb_bob to normalised coordinates (M, 2)."""
-        k1, k2, p1, p2, k3 = self.distortion
-        x, y = xn[:, 0], xn[:, 1]
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        return np.stack([xd, yd], axis=1)
-
-    def _pixels(self, xn: np.ndarray) -> np.ndarray:
-        K = self.K
-        u = K[0, 0] * xn[:, 0] + K[0, 1] * xn[:, 1] + K[0, 2]
-        v = K[1, 1] * xn[:, 1] + K[1, 2]
-        return np.stack([u, v], axis=1)
-
-    def project_camera(self, points_camera, distort: bool = True) -> np.ndarray:
-        """Return the pixels (M, 2) of camera-frame points (M, 3); z must be > 0."""
-        m = np.asarray(points_camera, dtype=float).reshape(-1, 3)
-        xn = m[:, :2] / m[:, 2:3]
-        if distort and self._maps is not None:
-            xn = self._distort(xn)
-        return self._pixels(xn)
-
     def project(self, points) -> np.ndarray:
         """
         Return the pixel coordinates of base-frame points, distortion applied.
@@ -404,35 +479,24 @@ class TrunkCamera:
         Returns
         -------
         (M, 2)
-            (u, v) pixels, OpenCV's convention (pixel centres at integers).
+            (u, v) pixels, OpenCV's convention (pixel centres at integers):
+            ``CameraModel.project``.
 
         """
-        return self.project_camera(self.to_camera(points))
+        return self.camera.project(np.asarray(points, dtype=float).reshape(-1, 3))
 
     def plate_corners(self, q) -> Dict[int, np.ndarray]:
-        """Return the true pixel corners of every marker, section -> (4, 2)."""
-        frames = self.model.frames(q)
-        return {s: self.project(self.corners_local @ frames[s, :3, :3].T + frames[s, :3, 3])
-                for s in range(1, self.model.n_sections + 1)}
-
-    def _backbone(self, frames: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """Return backbone points (1 + N pps, 3) from frames (as model.backbone)."""
-        lengths = self.model.section_lengths
-        phi, kappa = q[0::2], q[1::2]
-        arc = lengths[:, None] * self._frac[None, :]                   # (N, pps)
-        theta = kappa[:, None] * arc
-        half = 0.5 * theta
-        f = -np.sin(half) * np.sinc(half / np.pi)
-        g = np.sinc(theta / np.pi)
-        local = np.stack([np.cos(phi)[:, None] * arc * f,
-                          np.sin(phi)[:, None] * arc * f, arc * g], axis=2)
-        R = frames[:-1, :3, :3]
-        t = frames[:-1, :3, 3]
-        pts = np.einsum('sij,spj->spi', R, local) + t[:, None, :]
-        return np.vstack([frames[0, :3, 3][None], pts.reshape(-1, 3)])
+        """Return the true pixel corners of every marker, id -> (4, 2), distortion applied."""
+        corners = self.camera.project(self.markers.corners_base(self.model.frames(q)))
+        return {i: corners[k] for k, i in enumerate(self.markers.ids)}
 
     # -------------------------------------------------------------- rendering
-    def render(self, q, obstacles: Sequence[Tuple[np.ndarray, float]] = ()) -> np.ndarray:
+    def scene(self, q) -> Scene:
+        """Return the frame's shape (what every camera of a rig shares)."""
+        return make_scene(self.model, self.markers, q, self.points_per_section)
+
+    def render(self, q, obstacles: Union[Spheres, Sequence[Tuple[np.ndarray, float]]] = ()
+               ) -> np.ndarray:
         """
         Render the image of configuration q.
 
@@ -440,7 +504,7 @@ class TrunkCamera:
         ----------
         q : (2N,)
             Joint vector phi1, kappa1, ...
-        obstacles : sequence of (centre (3,), radius)
+        obstacles : sequence of (centre (3,), radius), or Spheres
             Spheres in ``trunk_base`` (m).
 
         Returns
@@ -448,104 +512,135 @@ class TrunkCamera:
         (height, width) uint8
 
         """
-        return self._render(q, obstacles, labels=False).image
+        return self._effects(self._draw(self.scene(q), Spheres.of(obstacles), False)[0])
 
-    def render_frame(self, q, obstacles: Sequence[Tuple[np.ndarray, float]] = ()
+    def render_frame(self, q,
+                     obstacles: Union[Spheres, Sequence[Tuple[np.ndarray, float]]] = ()
                      ) -> RenderResult:
-        """Render q and return the image with each plate's true corners and visibility."""
-        return self._render(q, obstacles, labels=True)
+        """Render q; return the image with each marker's true corners and visibility."""
+        return self.render_scene(self.scene(q), Spheres.of(obstacles), labels=True)
 
-    def _render(self, q, obstacles, labels: bool) -> RenderResult:
-        q = self.model.check_q(q)
-        n = self.model.n_sections
-        frames = self.model.frames(q)
-        R_cam = np.einsum('ij,sjk->sik', self.R0, frames[:, :3, :3])       # (N+1, 3, 3)
-        t_cam = frames[:, :3, 3] @ self.R0.T + self.x0                      # (N+1, 3)
-        img = np.full((self.height, self.width), self.background, np.uint8)
-        lab = np.zeros((self.height, self.width), np.uint8) if labels else None
-        items = []  # (depth, kind, payload)
-        planes = []  # per drawn plate: (item index, normal, point), normal towards camera
+    def render_scene(self, scene: Scene, spheres: Spheres, labels: bool = True
+                     ) -> RenderResult:
+        """
+        Render a scene (``make_scene``) with obstacles; return image and ground truth.
+
+        With ``labels`` False the occlusion bookkeeping (a label image) is skipped:
+        ``unhidden`` then says True for every visible marker, and no view is HIDDEN.
+        """
+        img, lab, codes, marker_px, check_px = self._draw(scene, spheres, labels)
+        corners, visible, unhidden, views = {}, {}, {}, {}
+        for k, i in enumerate(self.markers.ids):
+            corners[i] = marker_px[k]
+            v = _VIEWS[codes[k]]
+            if v is PlateView.SEEN and labels and not self._uncovered(lab, check_px[k], k + 1):
+                v = PlateView.HIDDEN
+            views[i] = v
+            visible[i] = v is PlateView.SEEN or v is PlateView.HIDDEN
+            unhidden[i] = v is PlateView.SEEN
+        return RenderResult(image=self._effects(img), corners=corners, visible=visible,
+                            unhidden=unhidden, view=views)
+
+    def _spheres_in_view(self, spheres: Spheres):
+        """Return camera-frame centres (K, 3), radii and image radii of drawable spheres."""
+        if len(spheres) == 0:
+            return np.empty((0, 3)), np.empty(0), np.empty(0)
+        cam = self.camera
+        with np.errstate(all='ignore'):
+            mc = cam.to_camera(spheres.centres)
+            r = spheres.radii
+            ok = np.all(np.isfinite(mc), axis=1) & np.isfinite(r) & (r > 0.0)
+            ok &= mc[:, 2] - r > _NEAR                  # wholly in front of the camera
+            z = np.where(ok, mc[:, 2], 1.0)
+            r_px = cam.K[0, 0] * r / np.sqrt(np.maximum(
+                np.einsum('ki,ki->k', mc, mc) - r * r, 1e-12))
+            uv = cam.pixels_of_normalised(mc[:, :2] / z[:, None])
+            ok &= np.isfinite(r_px) & (r_px >= MIN_SPHERE_PX) & \
+                (r_px <= MAX_SPHERE_IMAGES * max(cam.width, cam.height))
+            ok &= np.all(np.isfinite(uv), axis=1)
+            ok &= (uv[:, 0] + r_px >= 0.0) & (uv[:, 0] - r_px <= cam.width) & \
+                (uv[:, 1] + r_px >= 0.0) & (uv[:, 1] - r_px <= cam.height)
+        return mc[ok], r[ok], r_px[ok]
+
+    def _draw(self, scene: Scene, spheres: Spheres, labels: bool):
+        """
+        Paint the scene (before the effects).
+
+        Returns the image, the label image (or None), each marker's view code (index
+        into _VIEWS, before occlusion), its raw pixel corners (M, 4, 2) and its ideal
+        pixel occlusion-check quad (M, 4, 2).
+        """
+        cam = self.camera
+        K = cam.K
+        W, H = cam.width, cam.height
+        img = np.full((H, W), self.background, np.uint8)
+        lab = np.zeros((H, W), np.uint16) if labels else None
+        depths: List[float] = []
+        kinds: List[Tuple[int, object]] = []   # (kind, payload) per item
 
         # tube segments: endpoints in 1/16 px and thickness, as Python ints at once
-        back = self._backbone(frames, q) @ self.R0.T + self.x0
+        back = cam.to_camera(scene.backbone)
         z = back[:, 2]
         ok = z > _NEAR
         safe = np.where(ok, z, 1.0)
-        ends = np.rint(self._pixels(back[:, :2] / safe[:, None]) * _SCALE).astype(np.int64)
-        rad = self.K[0, 0] * self.body_radius / safe
-        r_seg = 0.5 * (rad[1:] + rad[:-1])
+        ends = np.rint(cam.pixels_of_normalised(back[:, :2] / safe[:, None]) * _SCALE)
+        ends = np.clip(ends, -2.0 ** 30, 2.0 ** 30).astype(np.int64)
+        r_seg = 0.5 * K[0, 0] * self.body_radius * (1.0 / safe[1:] + 1.0 / safe[:-1])
+        r_seg = np.minimum(r_seg, 1e5)
         outer = np.maximum(1, np.rint(2.0 * r_seg)).astype(np.int64).tolist()
         inner = np.maximum(1, np.rint(0.9 * r_seg)).astype(np.int64).tolist()
         depth = (0.5 * (z[1:] + z[:-1])).tolist()
-        ends = ends.tolist()
+        ends = [tuple(e) for e in ends.tolist()]
         seg = np.flatnonzero(ok[1:] & ok[:-1])
         for i in seg.tolist():
-            items.append((depth[i], 0, (tuple(ends[i]), tuple(ends[i + 1]), outer[i],
-                                        inner[i])))
+            depths.append(depth[i])
+            kinds.append((0, (ends[i], ends[i + 1], outer[i], inner[i])))
         extent = [back[np.stack([seg, seg + 1, seg + 1, seg + 1], axis=1)]]
         pads = [np.zeros(seg.size)]
 
-        # plates: marker, plate and check-region corners of all sections in one go
-        R = R_cam[1:]
-        t = t_cam[1:]
-        local = self._plate_points                                           # (13, 3)
-        pts = np.einsum('sij,pj->spi', R, local) + t[:, None, :]            # (N, 13, 3)
+        # markers: every marker's 13 points at once, camera frame
+        R = np.matmul(cam.R0, scene.R_base_marker)                                # (M, 3, 3)
+        t = scene.t_base_marker @ cam.R0.T + cam.x0                              # (M, 3)
+        pts = np.matmul(self._marker_points, R.transpose(0, 2, 1)) + t[:, None, :]
         pz = pts[..., 2]
         front = np.all(pz[:, 4:8] > _NEAR, axis=1)
-        pz_safe = np.where(pz > _NEAR, pz, 1.0)
-        xn = (pts[..., :2] / pz_safe[..., None]).reshape(-1, 2)
-        ideal = self._pixels(xn).reshape(n, -1, 2)
-        if self._maps is not None:
-            marker_px = self._pixels(self._distort(xn)).reshape(n, -1, 2)[:, :4]
-        else:
-            marker_px = ideal[:, :4]
-        centre = pts[:, 12]
-        cos_view = -np.einsum('si,si->s', R[:, :, 2], centre) / np.linalg.norm(centre, axis=1)
-        facing = cos_view > 0.0
-        readable = cos_view >= self.min_facing_cos
-        sides = np.linalg.norm(marker_px - np.roll(marker_px, 1, axis=1), axis=2).min(axis=1)
-        large = sides >= self.min_marker_px
-        if self._maps is not None:
-            plate_px = self._pixels(self._distort(xn)).reshape(n, -1, 2)[:, 4:8]
-        else:
-            plate_px = ideal[:, 4:8]
-        lo = np.array([self.border_margin, self.border_margin])
-        hi = np.array([self.width - 1.0, self.height - 1.0]) - self.border_margin
-        inside = np.all((plate_px >= lo) & (plate_px <= hi), axis=(1, 2))
-        corners, view, check = {}, {}, {}
-        for k in range(n):
-            s = k + 1
-            corners[s] = marker_px[k].copy()
-            if not front[k]:
-                view[s] = PlateView.BEHIND
-            elif not facing[k]:
-                view[s] = PlateView.FACING_AWAY
-            else:
-                if not readable[k]:
-                    view[s] = PlateView.OBLIQUE
-                elif not large[k]:
-                    view[s] = PlateView.TOO_SMALL
-                else:
-                    view[s] = PlateView.SEEN if inside[k] else PlateView.OUTSIDE
-                check[s] = ideal[k, 8:12]
-                planes.append((len(items), R[k][:, 2], t[k]))
-                items.append((float(centre[k, 2]), 1, (s, R[k], t[k], ideal[k, :4],
-                                                       ideal[k, 4:8])))
-                extent.append(pts[k, 4:8][None])
-                pads.append(np.zeros(1))
+        pts_safe = np.where((pz > _NEAR)[..., None], pts, _AHEAD)
+        ideal = cam.project_camera(pts_safe, distort=False)                      # (M, 13, 2)
+        raw = cam.project_camera(pts_safe[:, :8]) if cam.has_distortion else ideal[:, :8]
+        marker_px, plate_px = raw[:, :4], raw[:, 4:8]
+        normal = R[:, :, 2]
+        cos_view = -np.einsum('mi,mi->m', normal, t) / np.sqrt(np.einsum('mi,mi->m', t, t))
+        sides = np.sqrt(((marker_px - marker_px[:, [3, 0, 1, 2]]) ** 2).sum(axis=2)).min(axis=1)
+        lo = self.border_margin
+        inside = (plate_px.min(axis=(1, 2)) >= lo) & \
+            (plate_px[..., 0].max(axis=1) <= W - 1.0 - lo) & \
+            (plate_px[..., 1].max(axis=1) <= H - 1.0 - lo)
+        facing = front & (cos_view > 0.0)
+        codes = np.select(
+            [~front, ~facing, cos_view < self.min_facing_cos, sides < self.min_marker_px,
+             ~inside], [_BEHIND, _FACING_AWAY, _OBLIQUE, _TOO_SMALL, _OUTSIDE], _SEEN)
+        drawn = np.flatnonzero(facing)
+        planes = []  # per drawn plate: (item index, normal, point), normal towards camera
+        if drawn.size:
+            first = len(depths)
+            planes = [(first + j, normal[k], t[k]) for j, k in enumerate(drawn.tolist())]
+            depths += t[drawn, 2].tolist()
+            kinds += [(1, j) for j in range(drawn.size)]
+            extent.append(pts[drawn, 4:8])
+            pads.append(np.zeros(drawn.size))
+            plates = self._plate_warps(drawn, R, t, ideal, labels)
 
-        # obstacles
-        for c, r in obstacles:
-            mc = self.R0 @ np.asarray(c, dtype=float).reshape(3) + self.x0
-            if mc[2] - float(r) > _NEAR:
-                items.append((float(mc[2]), 2, (mc, float(r))))
-                extent.append(np.broadcast_to(mc, (1, 4, 3)))
-                pads.append(np.array([float(r)]))
+        # obstacles that can appear in the image
+        mc, radii, r_px = self._spheres_in_view(spheres)
+        if radii.size:
+            depths += mc[:, 2].tolist()
+            kinds += [(2, j) for j in range(radii.size)]
+            extent.append(np.broadcast_to(mc[:, None, :], (radii.size, 4, 3)))
+            pads.append(radii)
 
-        order = _paint_order([it[0] for it in items], np.concatenate(extent),
-                             np.concatenate(pads), planes)
+        order = _paint_order(depths, np.concatenate(extent), np.concatenate(pads), planes)
         for index in order:
-            _, kind, payload = items[index]
+            kind, payload = kinds[index]
             if kind == 0:
                 a, b, thick, thin = payload
                 cv2.line(img, a, b, _TUBE, thick, cv2.LINE_8, _SHIFT)
@@ -553,53 +648,62 @@ class TrunkCamera:
                 if labels:
                     cv2.line(lab, a, b, _LABEL_TUBE, thick, cv2.LINE_8, _SHIFT)
             elif kind == 1:
-                self._draw_plate(img, lab, *payload)
+                pattern, Hj, (x0, y0, x1, y1), quad, label = plates[payload]
+                cv2.warpPerspective(pattern, Hj, (x1 - x0, y1 - y0), dst=img[y0:y1, x0:x1],
+                                    flags=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_TRANSPARENT)
+                if labels:
+                    cv2.fillConvexPoly(lab, quad, label, cv2.LINE_8, _SHIFT)
             else:
-                self._draw_sphere(img, lab, *payload)
+                self._draw_sphere(img, lab, mc[payload], r_px[payload])
+        return img, lab, codes.tolist(), marker_px, ideal[:, 8:12]
 
-        unhidden = {}
-        for s in range(1, n + 1):
-            unhidden[s] = False
-            if view[s] is PlateView.SEEN:
-                unhidden[s] = self._uncovered(lab, check[s], s) if labels else True
-                if not unhidden[s]:
-                    view[s] = PlateView.HIDDEN
-        img = self._effects(img)
-        visible = {s: view[s] in (PlateView.SEEN, PlateView.HIDDEN) for s in range(1, n + 1)}
-        return RenderResult(image=img, corners=corners, visible=visible, unhidden=unhidden,
-                            view=view)
+    def _plate_warps(self, drawn: np.ndarray, R: np.ndarray, t: np.ndarray,
+                     ideal: np.ndarray, labels: bool) -> list:
+        """
+        Return, per drawn marker, what drawing its plate takes.
 
-    def _draw_plate(self, img, lab, s, R, t, marker_px, plate_px) -> None:
-        side = max(float(np.max(np.abs(marker_px[[1, 2, 3, 0]] - marker_px))), 1.0)
-        pattern, b, cell = self._pattern(s, side)
-        # texture px -> plate plane (x, y, 1) -> ideal image: H = K [r1 r2 t] A
-        step = self.marker_size / (MARKER_CELLS * cell)
-        x_tl = self.corners_local[0, 0] - (b - 0.5) * step
-        y_tl = self.corners_local[0, 1] + (b - 0.5) * step
-        A = np.array([[step, 0.0, x_tl], [0.0, -step, y_tl], [0.0, 0.0, 1.0]])
-        P = np.column_stack([R[:, 0], R[:, 1], t])
-        x0 = max(int(np.floor(plate_px[:, 0].min())) - 1, 0)
-        y0 = max(int(np.floor(plate_px[:, 1].min())) - 1, 0)
-        x1 = min(int(np.ceil(plate_px[:, 0].max())) + 2, self.width)
-        y1 = min(int(np.ceil(plate_px[:, 1].max())) + 2, self.height)
-        if x1 <= x0 or y1 <= y0:
-            return
-        K = self.K.copy()
-        K[0, 2] -= x0
-        K[1, 2] -= y0
-        H = K @ P @ A
-        roi = img[y0:y1, x0:x1]
-        cv2.warpPerspective(pattern, H, (x1 - x0, y1 - y0), dst=roi,
-                            flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
-        if lab is not None:
-            quad = np.rint(plate_px * _SCALE).astype(np.int32)
-            cv2.fillConvexPoly(lab, quad, s, cv2.LINE_8, _SHIFT)
+        Each entry: (pattern, homography texture -> image ROI (3, 3), ROI (x0, y0, x1,
+        y1), plate quad in 1/16 px for the label image (or None), label); empty ROIs
+        (plates wholly off the image) get a zero-size ROI that draws nothing.
+        """
+        mp = ideal[drawn, :4]
+        pp = ideal[drawn, 4:8]
+        side = np.maximum(np.abs(mp[:, [1, 2, 3, 0]] - mp).max(axis=(1, 2)), 1.0)
+        level = np.minimum(np.searchsorted(self._cells * np.array(_LEVELS), side),
+                           len(_LEVELS) - 1)
+        with np.errstate(invalid='ignore'):
+            box = np.stack([np.floor(pp[..., 0].min(axis=1)) - 1,
+                            np.floor(pp[..., 1].min(axis=1)) - 1,
+                            np.ceil(pp[..., 0].max(axis=1)) + 2,
+                            np.ceil(pp[..., 1].max(axis=1)) + 2], axis=1)
+        box = np.clip(np.nan_to_num(box), 0, [self.width, self.height] * 2).astype(int)
+        box[:, 2:] = np.maximum(box[:, 2:], box[:, :2])
+        patterns, border = [], []
+        for k, lv in zip(drawn.tolist(), level.tolist()):
+            pattern, b, _ = self._pattern(k, _LEVELS[lv])
+            patterns.append(pattern)
+            border.append(b)
+        # texture px -> marker plane (x, y, 1) -> ideal image: G = K [r1 r2 t] A
+        size = self._sizes[drawn]
+        step = size / (self._cells * np.array(_LEVELS)[level])
+        off = 0.5 * size + (np.array(border) - 0.5) * step
+        A = np.zeros((drawn.size, 3, 3))
+        A[:, 0, 0], A[:, 0, 2] = step, -off
+        A[:, 1, 1], A[:, 1, 2] = -step, off
+        A[:, 2, 2] = 1.0
+        P = np.concatenate([R[drawn][:, :, :2], t[drawn][:, :, None]], axis=2)
+        G = np.matmul(self.camera.K, np.matmul(P, A))
+        G[:, 0] -= box[:, 0:1] * G[:, 2]          # into the ROI's pixel coordinates
+        G[:, 1] -= box[:, 1:2] * G[:, 2]
+        quads = np.rint(np.clip(pp, -1e6, 1e6) * _SCALE).astype(np.int32) if labels else \
+            [None] * drawn.size
+        return [(patterns[j], G[j], tuple(box[j].tolist()), quads[j], k + 1)
+                for j, k in enumerate(drawn.tolist())]
 
-    def _draw_sphere(self, img, lab, centre_cam, radius) -> None:
-        uv = self._pixels(centre_cam[None, :2] / centre_cam[2])[0]
-        r_px = self.K[0, 0] * radius / np.sqrt(max(
-            centre_cam @ centre_cam - radius * radius, 1e-12))
-        c = tuple(int(round(v * _SCALE)) for v in uv)
+    def _draw_sphere(self, img, lab, centre_cam, r_px) -> None:
+        uv = self.camera.pixels_of_normalised(centre_cam[:2] / centre_cam[2])
+        c = (int(round(uv[0] * _SCALE)), int(round(uv[1] * _SCALE)))
         r = int(round(r_px * _SCALE))
         cv2.circle(img, c, r, _SPHERE, -1, cv2.LINE_8, _SHIFT)
         hc = (c[0] - r // 4, c[1] - r // 4)
@@ -607,7 +711,7 @@ class TrunkCamera:
         if lab is not None:
             cv2.circle(lab, c, r, _LABEL_SPHERE, -1, cv2.LINE_8, _SHIFT)
 
-    def _uncovered(self, lab, quad, s) -> bool:
+    def _uncovered(self, lab, quad, label) -> bool:
         x0 = max(int(np.floor(quad[:, 0].min())) - 1, 0)
         y0 = max(int(np.floor(quad[:, 1].min())) - 1, 0)
         x1 = min(int(np.ceil(quad[:, 0].max())) + 2, self.width)
@@ -616,7 +720,7 @@ class TrunkCamera:
         local = np.rint((quad - [x0, y0]) * _SCALE).astype(np.int32)
         cv2.fillConvexPoly(mask, local, 1, cv2.LINE_8, _SHIFT)
         region = lab[y0:y1, x0:x1]
-        return not np.any((mask > 0) & (region != s) & (region != 0))
+        return not np.any((mask > 0) & (region != label) & (region != 0))
 
     def _effects(self, img: np.ndarray) -> np.ndarray:
         if self._maps is not None:
@@ -633,3 +737,97 @@ class TrunkCamera:
             window = (k, slice(dy, dy + self.height), slice(dx, dx + self.width))
             img = cv2.subtract(cv2.add(img, up[window]), down[window])
         return img
+
+
+def _adjusted(camera: CameraModel, options: dict) -> CameraModel:
+    """Apply the ``scale`` and ``distortion`` options (popped) to a camera."""
+    distortion = options.pop('distortion', None)
+    if distortion is not None:
+        camera = camera.replace(distortion=distortion)
+    scale = float(options.pop('scale', 1.0))
+    return camera if scale == 1.0 else camera.scaled(scale)
+
+
+class CameraRig:
+    """
+    A set of fixed cameras watching one trunk: one scene per frame, every camera rendered.
+
+    Parameters
+    ----------
+    model : TrunkModel
+    cameras : sequence of CameraModel
+        Distinct names.
+    markers : MarkerSet
+    seed : int, optional
+        Camera i's noise is seeded with ``seed + i``.
+    options
+        TrunkCamera's (effects, body radius, visibility rules), the same for all.
+
+    """
+
+    def __init__(self, model: TrunkModel, cameras: Sequence[CameraModel], markers: MarkerSet,
+                 *, seed: Optional[int] = None, **options) -> None:
+        cameras = list(cameras)
+        if not cameras:
+            raise ValueError('a camera rig needs at least one camera')
+        names = [c.name for c in cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f'camera names must be distinct, got {names}')
+        self.model = model
+        self.markers = markers
+        self.cameras: Tuple[TrunkCamera, ...] = tuple(
+            TrunkCamera(model, c, markers, seed=None if seed is None else int(seed) + i,
+                        **options) for i, c in enumerate(cameras))
+        self.names: Tuple[str, ...] = tuple(names)
+        self._by_name = dict(zip(self.names, self.cameras))
+
+    @classmethod
+    def from_config(cls, config, camera_names: Optional[Sequence[str]] = None, **options
+                    ) -> 'CameraRig':
+        """
+        Build the rig of a RobotConfig (all its cameras, or those named).
+
+        ``options`` as the constructor's, plus ``scale`` and ``distortion`` as
+        ``TrunkCamera.from_config``'s (applied to every camera).
+        """
+        names = config.camera_names if camera_names is None else list(camera_names)
+        scale = options.pop('scale', 1.0)
+        distortion = options.pop('distortion', None)
+        cameras = [_adjusted(config.camera(n), {'scale': scale, 'distortion': distortion})
+                   for n in names]
+        options.setdefault('body_radius', config.body_radius)
+        return cls(config.model(), cameras, config.markers, **options)
+
+    def __len__(self) -> int:
+        """Return the number of cameras."""
+        return len(self.cameras)
+
+    def __iter__(self) -> Iterator[TrunkCamera]:
+        """Iterate over the cameras."""
+        return iter(self.cameras)
+
+    def __getitem__(self, name: str) -> TrunkCamera:
+        """Return the camera called ``name``."""
+        return self._by_name[name]
+
+    def set_effects(self, **effects) -> None:
+        """Change every camera's image effects (TrunkCamera.set_effects)."""
+        for camera in self.cameras:
+            camera.set_effects(**effects)
+
+    def scene(self, q) -> Scene:
+        """Return the frame's shape, shared by the cameras."""
+        return self.cameras[0].scene(q)
+
+    def render_all(self, q,
+                   obstacles: Union[Spheres, Sequence[Tuple[np.ndarray, float]]] = (),
+                   labels: bool = True) -> Dict[str, RenderResult]:
+        """
+        Render q in every camera.
+
+        Returns a dict camera name -> RenderResult, in the rig's order; with ``labels``
+        False the occlusion bookkeeping is skipped (see TrunkCamera.render_scene).
+        """
+        scene = self.scene(q)
+        spheres = Spheres.of(obstacles)
+        return {c.name: c.render_scene(scene, spheres, labels) for c in self.cameras}

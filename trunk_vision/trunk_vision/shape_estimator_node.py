@@ -52,6 +52,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
+from trunk_kinematics.ros_camera import image_to_mono
 from trunk_kinematics.ros_interface import (CAMERA_FRAME, declare_robot_parameters, describe,
                                             diagnostic_array, DropCounter, make_joint_state,
                                             non_negative, pose_array, pose_stamped, positive,
@@ -61,24 +62,6 @@ from trunk_kinematics.ros_interface import (CAMERA_FRAME, declare_robot_paramete
 from .detection import MarkerDetector
 from .estimator import EstimateStatus, Method, ShapeEstimator
 from .reference import load_reference, save_reference
-
-
-def image_to_mono(msg: Image):
-    """Return (mono8 array, None) or (None, reason) for an Image message."""
-    if msg.height == 0 or msg.width == 0 or len(msg.data) == 0:
-        return None, 'empty image'
-    channels = {'mono8': 1, 'rgb8': 3, 'bgr8': 3}.get(msg.encoding)
-    if channels is None:
-        return None, f'unsupported encoding {msg.encoding!r}'
-    if msg.step < msg.width * channels or len(msg.data) != msg.step * msg.height:
-        return None, 'size != step * height'
-    buf = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray))
-                        else msg.data, np.uint8).reshape(msg.height, msg.step)
-    img = buf[:, :msg.width * channels].reshape(msg.height, msg.width, channels)
-    if channels == 1:
-        return np.ascontiguousarray(img[:, :, 0]), None
-    code = cv2.COLOR_RGB2GRAY if msg.encoding == 'rgb8' else cv2.COLOR_BGR2GRAY
-    return cv2.cvtColor(np.ascontiguousarray(img), code), None
 
 
 class ShapeEstimatorNode(Node):

@@ -1,0 +1,120 @@
+"""
+ROS adapters of the cameras: Image and CameraInfo messages <-> numpy and CameraModel.
+
+Shared by the simulator (which publishes images and camera_info) and the estimator
+(which reads them). Nothing here raises on a bad message: readers get ``None`` and
+the reason, to count and warn about.
+"""
+
+from typing import Optional, Tuple
+
+from builtin_interfaces.msg import Time as TimeMsg
+import cv2
+import numpy as np
+from sensor_msgs.msg import CameraInfo, Image
+
+from .camera import CameraModel, check_distortion, check_intrinsics
+
+def image_msg(img: np.ndarray, stamp: TimeMsg, frame_id: str) -> Image:
+    """
+    Return a mono8 Image of an (H, W) uint8 array.
+
+    ``data`` is filled from bytes (``tobytes``): assigning the array would walk it
+    element by element.
+    """
+    msg = Image()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.height, msg.width = int(img.shape[0]), int(img.shape[1])
+    msg.encoding = 'mono8'
+    msg.is_bigendian = 0
+    msg.step = int(img.shape[1])
+    msg.data = np.ascontiguousarray(img, dtype=np.uint8).tobytes()
+    return msg
+
+
+def image_to_mono(msg: Image) -> Tuple[Optional[np.ndarray], Optional[str]]:
+    """Return (mono8 array, None) or (None, reason) for an Image message."""
+    if msg.height == 0 or msg.width == 0 or len(msg.data) == 0:
+        return None, 'empty image'
+    channels = {'mono8': 1, 'rgb8': 3, 'bgr8': 3}.get(msg.encoding)
+    if channels is None:
+        return None, f'unsupported encoding {msg.encoding!r}'
+    if msg.step < msg.width * channels or len(msg.data) != msg.step * msg.height:
+        return None, 'size != step * height'
+    buf = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray))
+                        else msg.data, np.uint8).reshape(msg.height, msg.step)
+    img = buf[:, :msg.width * channels].reshape(msg.height, msg.width, channels)
+    if channels == 1:
+        return np.ascontiguousarray(img[:, :, 0]), None
+    code = cv2.COLOR_RGB2GRAY if msg.encoding == 'rgb8' else cv2.COLOR_BGR2GRAY
+    return cv2.cvtColor(np.ascontiguousarray(img), code), None
+
+
+def camera_info_msg(camera: CameraModel, stamp: TimeMsg) -> CameraInfo:
+    """Return the CameraInfo of a camera: plumb_bob, K, D, R = I, P = [K | 0]."""
+    info = CameraInfo()
+    info.header.stamp = stamp
+    info.header.frame_id = camera.frame_id
+    info.width, info.height = camera.width, camera.height
+    info.distortion_model = 'plumb_bob'
+    info.d = [float(v) for v in camera.distortion]
+    info.k = [float(v) for v in camera.K.ravel()]
+    info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    P = np.zeros((3, 4))
+    P[:, :3] = camera.K
+    info.p = [float(v) for v in P.ravel()]
+    return info
+
+
+def camera_from_info(msg: CameraInfo, base: CameraModel,
+                     image_size: Optional[Tuple[int, int]] = None
+                     ) -> Tuple[Optional[CameraModel], Optional[str]]:
+    """
+    Return the camera a CameraInfo describes, its pose taken from ``base``.
+
+    K, D and the image size come from the message, name and pose ``R0, x0`` from
+    ``base``. A message that does not describe a usable camera is refused, never
+    raised on: non-finite or absurd K (see ``check_intrinsics``), distortion models
+    other than plumb_bob (5 coefficients; an empty d means none) and a
+    rational_polynomial (or unnamed) one whose coefficients are all zero, and a size
+    other than the images' (``image_size`` (width, height); ``base``'s when None).
+
+    Returns
+    -------
+    (CameraModel, None) or (None, reason)
+
+    """
+    try:
+        width, height = int(msg.width), int(msg.height)
+        expected = (base.width, base.height) if image_size is None else \
+            (int(image_size[0]), int(image_size[1]))
+        if (width, height) != expected:
+            return None, (f'size {width}x{height} is not the images\' '
+                          f'{expected[0]}x{expected[1]}')
+        K = np.asarray(msg.k, dtype=float)
+        if K.size != 9:
+            return None, f'k has {K.size} values, not 9'
+        K = K.reshape(3, 3)
+        reason = check_intrinsics(K, width, height)
+        if reason:
+            return None, f'K {reason}'
+        d = np.asarray(msg.d, dtype=float).reshape(-1)
+        model = str(msg.distortion_model)
+        if model == 'plumb_bob':
+            if d.size == 0:
+                d = np.zeros(5)
+        elif model in ('rational_polynomial', ''):
+            if not np.all(d == 0.0):
+                return None, (f'distortion model {model!r} is supported only with all '
+                              'coefficients zero')
+            d = np.zeros(5)
+        else:
+            return None, (f'distortion model {model!r} is not supported (plumb_bob, or '
+                          'rational_polynomial with zeros)')
+        reason = check_distortion(d)
+        if reason:
+            return None, f'd: {reason}'
+        return base.replace(K=K, distortion=d, width=width, height=height), None
+    except (TypeError, ValueError, OverflowError) as err:
+        return None, f'unusable camera_info: {err}'
