@@ -15,6 +15,7 @@ from sensor_msgs.msg import CameraInfo, Image
 
 from .camera import CameraModel, check_distortion, check_intrinsics
 
+
 def image_msg(img: np.ndarray, stamp: TimeMsg, frame_id: str) -> Image:
     """
     Return a mono8 Image of an (H, W) uint8 array.
@@ -90,7 +91,7 @@ def camera_from_info(msg: CameraInfo, base: CameraModel,
         expected = (base.width, base.height) if image_size is None else \
             (int(image_size[0]), int(image_size[1]))
         if (width, height) != expected:
-            return None, (f'size {width}x{height} is not the images\' '
+            return None, (f"size {width}x{height} is not the images' "
                           f'{expected[0]}x{expected[1]}')
         K = np.asarray(msg.k, dtype=float)
         if K.size != 9:

@@ -31,7 +31,7 @@ def test_every_seen_marker_of_every_camera_is_found(cfg):
     model = cfg.model()
     rng = np.random.default_rng(6)
     errors = []
-    seen = {name: 0 for name in rig.names}
+    seen = dict.fromkeys(rig.names, 0)
     away = hidden = 0
     for _ in range(15):
         q = model.sample_q(rng, bend=cfg.workspace_bend)

@@ -1,23 +1,38 @@
 """The simulator node in-process: lockstep integration, watchdog, bad input, parameters."""
 
+import os
+
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from numpy.testing import assert_allclose, assert_array_equal
 import pytest
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
-from trunk_kinematics import load_parameters, RobotConfig
+from trunk_kinematics import default_config_path, load_parameters, RobotConfig
 from trunk_kinematics.ros_interface import (joint_state_vector, LATCHED_QOS, make_joint_state,
                                             RELIABLE_QOS, SENSOR_QOS, shape_markers)
 from trunk_kinematics.testing import RosHarness
-from trunk_sim import TrunkCamera
+from trunk_sim import CameraRig, TrunkCamera
 from trunk_sim.simulator_node import TrunkSimulator
 from visualization_msgs.msg import MarkerArray
 
 
-def _overrides(**extra):
-    params = dict(load_parameters())
+ONE_CAMERA = os.path.join(os.path.dirname(default_config_path()), 'one_camera.yaml')
+
+
+def _overrides(path=ONE_CAMERA, **extra):
+    """Return the parameters of a file (the first design's one camera by default)."""
+    params = dict(load_parameters(path))
+    params.update(extra)
+    return [Parameter(k, value=v) for k, v in params.items()]
+
+
+def _three_cameras(**extra):
+    """Return the default file's parameters with three of its four cameras."""
+    params = {k: v for k, v in load_parameters().items() if not k.startswith('cam3.')}
+    params['camera_names'] = ['cam0', 'cam1', 'cam2']
     params.update(extra)
     return [Parameter(k, value=v) for k, v in params.items()]
 
@@ -91,7 +106,7 @@ def test_lockstep_constant_command_advances_exactly(ros):
     assert {_ns(c.clock) for c in probe.clocks[:k]} <= set(by_stamp)
     assert {_ns(i.header.stamp) for i in probe.infos[:k]} <= set(by_stamp)
     # an image is the renderer's image of the true q, bit for bit (no noise by default)
-    cfg = RobotConfig.from_yaml()
+    cfg = RobotConfig.from_yaml(ONE_CAMERA)
     camera = TrunkCamera.from_config(cfg)
     img = probe.images[first + k]
     q_img = joint_state_vector(by_stamp[_ns(img.header.stamp)], names)[0]
@@ -169,8 +184,8 @@ def test_obstacles_and_realtime_frames(ros):
     assert node.obstacles[0][1] == pytest.approx(0.05)
     assert node.marker_drops.total == len(markers.markers) - 1   # line and plates refused
     img, info = probe.images[-1], probe.infos[-1]
-    assert (img.height, img.width, img.step) == (node.camera.height, node.camera.width,
-                                                 node.camera.width)
+    camera = node.rig['camera']
+    assert (img.height, img.width, img.step) == (camera.height, camera.width, camera.width)
     assert ros.spin_until(lambda: any(i.header.stamp == img.header.stamp
                                       for i in probe.infos), timeout=2.0)
     assert info.distortion_model == 'plumb_bob' and info.header.frame_id == img.header.frame_id
@@ -189,6 +204,131 @@ def test_parameters_are_checked(ros):
     result = node.set_parameters([Parameter('frame_rate', value=100.0)])[0]
     assert not result.successful          # read only
     assert node.set_parameters([Parameter('pixel_noise', value=3.0)])[0].successful
-    assert node.camera.noise_sigma == 3.0
+    assert node.rig['camera'].noise_sigma == 3.0
     assert node.set_parameters([Parameter('max_joint_velocity', value=0.5)])[0].successful
     assert_array_equal(node.robot.max_joint_velocity, 0.5)
+
+
+class RigProbe:
+    """Records every camera's images and infos, the truth and markers_seen_true."""
+
+    def __init__(self, ros, names, cameras):
+        self.node = ros.node('rig_probe')
+        self.names = names
+        self.images = {c: [] for c in cameras}
+        self.infos = {c: [] for c in cameras}
+        self.truth, self.seen = [], []
+        self.answer = None
+        self.pub = self.node.create_publisher(JointState, 'trunk/velocity_command',
+                                              RELIABLE_QOS)
+        for c in cameras:
+            self.node.create_subscription(Image, f'{c}/image_raw', self.images[c].append,
+                                          SENSOR_QOS)
+            self.node.create_subscription(CameraInfo, f'{c}/camera_info',
+                                          self.infos[c].append, RELIABLE_QOS)
+        self.node.create_subscription(JointState, 'trunk/joint_states_true', self.on_truth,
+                                      RELIABLE_QOS)
+        self.node.create_subscription(DiagnosticArray, 'trunk/markers_seen_true',
+                                      self.seen.append, RELIABLE_QOS)
+
+    def on_truth(self, msg):
+        self.truth.append(msg)
+        if self.answer is not None:
+            self.pub.publish(make_joint_state(self.names, msg.header.stamp,
+                                              velocity=self.answer))
+
+
+def _pixels(img):
+    return np.frombuffer(bytes(img.data), np.uint8).reshape(img.height, img.width)
+
+
+def test_three_cameras_one_stamp_lockstep_blank_and_silent(ros):
+    cameras = ['cam0', 'cam1', 'cam2']
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_three_cameras(
+        clock_mode='lockstep', lockstep_timeout=0.5)))
+    assert node.rig.names == tuple(cameras)
+    names = node.model.joint_names()
+    probe = RigProbe(ros, names, cameras + ['cam3'])
+    qdot = np.linspace(-0.5, 0.7, node.model.n_joints)
+    probe.answer = qdot
+    assert ros.wait_for_subscribers(probe.pub)
+    k = 12
+    assert ros.spin_until(lambda: len(probe.truth) >= k + 2 and all(
+        len(probe.images[c]) >= k + 2 for c in cameras), timeout=30.0)
+    assert probe.images['cam3'] == []                      # not a camera of this robot
+    # one command per frame set: q advances by exactly dt * qdot per frame
+    dt = 1.0 / 955.0
+    q = [joint_state_vector(m, names)[0] for m in probe.truth[:k + 1]]
+    assert_allclose(q[k] - q[0], k * dt * qdot, rtol=0, atol=1e-12)
+    # every camera's image and camera_info of a frame carry the frame's one stamp
+    truth = {_ns(m.header.stamp): m for m in probe.truth}
+    stamps = sorted(truth)[:k]
+    cfg = RobotConfig.from_parameters({p.name: p.value for p in _three_cameras()})
+    rig = CameraRig.from_config(cfg)
+    for c in cameras:
+        by_stamp = {_ns(m.header.stamp): m for m in probe.images[c]}
+        assert set(stamps) <= set(by_stamp)
+        assert set(stamps) <= {_ns(m.header.stamp) for m in probe.infos[c]}
+        img = by_stamp[stamps[-1]]
+        assert img.header.frame_id == f'{c}_optical'
+        # the image is the renderer's image of the true q of that stamp, bit for bit
+        q_img = joint_state_vector(truth[stamps[-1]], names)[0]
+        assert_array_equal(_pixels(img), rig[c].render(q_img))
+        assert_allclose(np.reshape(probe.infos[c][0].k, (3, 3)), cfg.camera(c).K)
+    # markers_seen_true: one status per camera, a PlateView name per marker id
+    assert ros.spin_until(lambda: len(probe.seen) >= k, timeout=5.0)
+    seen = {_ns(m.header.stamp): m for m in probe.seen}
+    msg = seen[stamps[-1]]
+    expected = rig.render_all(joint_state_vector(truth[stamps[-1]], names)[0])
+    assert [s.name for s in msg.status] == cameras
+    for status in msg.status:
+        views = {int(kv.key): kv.value for kv in status.values}
+        assert views == {i: v.name for i, v in expected[status.name].view.items()}
+        n_seen = sum(v == 'SEEN' for v in views.values())
+        assert status.message == f'{n_seen} of 16 markers seen'
+    assert sum(v.name == 'SEEN' for r in expected.values() for v in r.view.values()) > 0
+
+    # cam1 fails at run time: blank images; cam2 goes silent
+    result = node.set_parameters([Parameter('blank_cameras', value=['cam1']),
+                                  Parameter('silent_cameras', value=['cam2'])])
+    assert all(r.successful for r in result)
+    mark = {c: len(probe.images[c]) for c in cameras}
+    frames_before = len(probe.truth)
+    assert ros.spin_until(lambda: len(probe.truth) >= frames_before + 10 and
+                          len(probe.images['cam1']) >= mark['cam1'] + 8, timeout=30.0)
+    ros.spin_for(0.2)
+    newest = probe.seen[-1]
+    assert {s.name: s.message for s in newest.status}['cam1'] == 'blank'
+    assert {s.name: s.message for s in newest.status}['cam2'] == 'silent'
+    later = probe.truth[-1].header.stamp
+    assert any(m.header.stamp == later for m in probe.images['cam0'])
+    blank = probe.images['cam1'][mark['cam1'] + 2:]
+    assert blank and all(not _pixels(m).any() for m in blank)
+    # cam2 published at most the frames in flight when it was silenced
+    assert len(probe.images['cam2']) <= mark['cam2'] + 2
+    assert not any(m.header.stamp == later for m in probe.images['cam2'])
+    # names that are not cameras are refused with the reason
+    bad = node.set_parameters([Parameter('silent_cameras', value=['cam3'])])[0]
+    assert not bad.successful and 'cam3' in bad.reason
+    assert node.silent_cameras == {'cam2'}
+    # and the camera comes back
+    assert node.set_parameters([Parameter('silent_cameras', value=[])])[0].successful
+    mark2 = len(probe.images['cam2'])
+    assert ros.spin_until(lambda: len(probe.images['cam2']) >= mark2 + 3, timeout=10.0)
+
+
+def test_hostile_obstacles_do_not_stop_frames(ros):
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_three_cameras(
+        clock_mode='lockstep', lockstep_timeout=0.01, max_obstacles=100)))
+    probe = RigProbe(ros, node.model.joint_names(), ['cam0'])
+    pub = probe.node.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
+    far = [(np.array([0.0, 1e6, 0.0]), 0.1), (np.array([1e300, 0.0, 1e300]), 1e300)]
+    far += [(np.array([x, 1e5, 0.0]), 0.1) for x in range(200)]
+    pub.publish(shape_markers(node.model.frames(np.zeros(8)), np.zeros((2, 3)), Time(),
+                              0.1, (0.0, 0.0), obstacles=far))
+    assert ros.spin_until(lambda: len(node.obstacles) == 100, timeout=10.0)
+    assert node.counts['obstacles ignored (over max_obstacles)'] == len(far) - 100
+    mark = len(probe.images['cam0'])
+    assert ros.spin_until(lambda: len(probe.images['cam0']) >= mark + 10, timeout=20.0)
+    assert_array_equal(_pixels(probe.images['cam0'][-1]),
+                       node.rig['cam0'].render(node.robot.q))

@@ -27,7 +27,8 @@ bit.
 Obstacles that cannot appear in the image are skipped before drawing: non-finite or
 non-positive ones, spheres not wholly in front of the camera, spheres whose image
 would lie outside the picture, and spheres whose image radius is below
-``MIN_SPHERE_PX`` or above ``MAX_SPHERE_IMAGES`` image sizes. Huge or non-finite values never raise.
+``MIN_SPHERE_PX`` or above ``MAX_SPHERE_IMAGES`` image sizes. Huge or non-finite
+values never raise.
 """
 
 from dataclasses import dataclass
@@ -118,7 +119,7 @@ class Spheres:
     @classmethod
     def of(cls, obstacles: Union['Spheres', Sequence[Tuple[np.ndarray, float]]]
            ) -> 'Spheres':
-        """Stack a sequence of (centre (3,), radius) pairs (a Spheres is returned as is)."""
+        """Stack a sequence of pairs: centre (3,) and radius; a Spheres is returned as is."""
         if isinstance(obstacles, Spheres):
             return obstacles
         k = len(obstacles)
@@ -387,7 +388,7 @@ class TrunkCamera:
     # the camera's description (DESIGN.md's one-camera names)
     @property
     def name(self) -> str:
-        """Return the camera's name (its topic namespace)."""
+        """Return the camera's name, its topic namespace."""
         return self.camera.name
 
     @property
@@ -412,12 +413,12 @@ class TrunkCamera:
 
     @property
     def width(self) -> int:
-        """Return the image width (px)."""
+        """Return the image width in px."""
         return self.camera.width
 
     @property
     def height(self) -> int:
-        """Return the image height (px)."""
+        """Return the image height in px."""
         return self.camera.height
 
     def set_effects(self, noise_sigma: Optional[float] = None, blur: Optional[float] = None,

@@ -11,10 +11,11 @@ carry the same stamp.
   stamped with the node's clock. The frame rate achieved is in /diagnostics.
 - ``lockstep``: sim time starts at 1 s and advances by exactly dt = 1 / frame_rate
   per frame. For frame k the node publishes /clock = t_k, then every camera's image
-  and camera_info, markers_seen_true and joint_states_true, all stamped t_k, and waits (up to ``lockstep_timeout`` wall
-  seconds) for a velocity command stamped t_k; it integrates that command over dt
-  and publishes frame k + 1. On a time-out it goes on with the latest command it
-  has. Runs are deterministic and go as fast as the loop answers. Other nodes run
+  and camera_info, markers_seen_true and joint_states_true, all stamped t_k, and
+  waits (up to ``lockstep_timeout`` wall seconds) for a velocity command stamped t_k;
+  it integrates that command over dt and publishes frame k + 1 (one command per frame
+  set, whatever the number of cameras). On a time-out it goes on with the latest
+  command it has. Runs are deterministic and go as fast as the loop answers. Other nodes run
   with use_sim_time.
 
 In both modes a command received more than ``command_timeout`` (sim time) ago counts

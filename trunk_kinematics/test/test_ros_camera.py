@@ -1,0 +1,90 @@
+"""ros_camera: Image and CameraInfo messages <-> arrays and CameraModel; bad ones refused."""
+
+from builtin_interfaces.msg import Time
+import numpy as np
+from numpy.testing import assert_allclose, assert_array_equal
+import pytest
+from sensor_msgs.msg import Image
+from trunk_kinematics import RobotConfig
+from trunk_kinematics.ros_camera import (camera_from_info, camera_info_msg, image_msg,
+                                         image_to_mono)
+
+
+@pytest.fixture(scope='module')
+def camera():
+    return RobotConfig.from_yaml().cameras[1].replace(distortion=[0.01, -0.002, 0, 0, 0])
+
+
+def test_image_round_trip():
+    img = np.random.default_rng(0).integers(0, 256, (48, 64), dtype=np.uint8)
+    msg = image_msg(img, Time(sec=3, nanosec=7), 'cam1_optical')
+    assert (msg.height, msg.width, msg.step, msg.encoding) == (48, 64, 64, 'mono8')
+    assert msg.header.frame_id == 'cam1_optical' and msg.header.stamp.nanosec == 7
+    back, reason = image_to_mono(msg)
+    assert reason is None
+    assert_array_equal(back, img)
+    bad = Image(height=48, width=64, step=64, encoding='mono8', data=bytes(100))
+    assert image_to_mono(bad) == (None, 'size != step * height')
+    assert image_to_mono(Image())[0] is None
+    rgb = Image(height=2, width=2, step=6, encoding='rgb8', data=bytes(range(12)))
+    assert image_to_mono(rgb)[0].shape == (2, 2)
+    assert image_to_mono(Image(height=1, width=1, step=1, encoding='yuv', data=b'1'))[0] \
+        is None
+
+
+def test_camera_info_round_trip(camera):
+    info = camera_info_msg(camera, Time(sec=1))
+    assert info.header.frame_id == camera.frame_id == 'cam1_optical'
+    assert info.distortion_model == 'plumb_bob'
+    assert_allclose(np.reshape(info.p, (3, 4))[:, :3], camera.K)
+    back, reason = camera_from_info(info, camera)
+    assert reason is None
+    assert_allclose(back.K, camera.K)
+    assert_allclose(back.distortion, camera.distortion)
+    assert_allclose(back.R0, camera.R0)
+    assert_allclose(back.x0, camera.x0)
+    assert back.name == camera.name
+    # K and D come from the message, the pose from the base
+    info.k[0] = info.k[4] = 300.0
+    info.d = []
+    other, reason = camera_from_info(info, camera)
+    assert reason is None and other.K[0, 0] == 300.0
+    assert_array_equal(other.distortion, np.zeros(5))
+    info.distortion_model = 'rational_polynomial'
+    info.d = [0.0] * 8
+    assert camera_from_info(info, camera)[0] is not None
+
+
+def _broken(camera, **change):
+    info = camera_info_msg(camera, Time())
+    for name, value in change.items():
+        if name.startswith('k'):
+            k = list(info.k)
+            k[int(name[1:])] = value
+            info.k = k
+        else:
+            setattr(info, name, value)
+    return info
+
+
+@pytest.mark.parametrize('change, words', [
+    ({'k0': 1e10}, 'fx'), ({'k2': 1e6}, 'principal point'), ({'k1': 1e300}, 'skew'),
+    ({'k0': 1e300}, 'fx'), ({'k4': np.nan}, 'finite'), ({'k0': np.inf}, 'finite'),
+    ({'k3': 0.5}, 'upper triangular'), ({'k8': 2.0}, 'upper triangular'),
+    ({'d': [0.01, 0.0, 0.0]}, '5 coefficients'), ({'d': [np.nan] * 5}, 'finite'),
+    ({'distortion_model': 'equidistant'}, "'equidistant' is not supported"),
+    ({'distortion_model': 'rational_polynomial', 'd': [0.1] + [0.0] * 7}, 'zero'),
+    ({'width': 640}, 'size'), ({'height': 0}, 'size'),
+])
+def test_bad_camera_info_is_refused(camera, change, words):
+    info = _broken(camera, **change)
+    model, reason = camera_from_info(info, camera)
+    assert model is None
+    assert words in reason, reason
+
+
+def test_size_is_checked_against_the_images(camera):
+    info = camera_info_msg(camera.scaled(2.0), Time())
+    assert camera_from_info(info, camera)[0] is None
+    model, reason = camera_from_info(info, camera, image_size=(512, 512))
+    assert reason is None and (model.width, model.height) == (512, 512)
