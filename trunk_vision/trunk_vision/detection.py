@@ -601,3 +601,16 @@ class MarkerDetector:
         else:
             status = DetectionStatus.OK
         return Detection(corners, raw, refined, tuple(lost), rejected, False, status)
+
+
+UNREFINED_SIGMA = 1.0
+"""Corner noise (px) of a marker whose refinement failed: ArUco's own corners (their
+error against the true corners is about 0.7 px median on the simulator's images, above
+1 px for markers under 14 px), for weighting them in a fit."""
+
+
+def corner_sigmas(detection: Detection, refined_sigma: float,
+                  unrefined_sigma: float = UNREFINED_SIGMA) -> Dict[int, float]:
+    """Return id -> corner noise (px) of a detection: refined or ArUco's own corners."""
+    return {m: refined_sigma if detection.refined.get(m, False) else unrefined_sigma
+            for m in detection.corners}

@@ -95,9 +95,13 @@ class ShapeEstimate:
     converged: bool = False
     """The least-squares fit met its convergence test (refined)."""
     marker_rms: Dict[Tuple[str, int], float] = field(default_factory=dict)
-    """(camera, marker id) -> RMS corner error of the fit (px)."""
+    """(camera, marker id) -> RMS corner error of the fit (px, weighted: in units of
+    corner_sigma times that marker's sigma over corner_sigma)."""
     cold_start: bool = False
     """The fit came from a cold start (the prior's fit did not reach the data)."""
+    outliers: Tuple[Tuple[str, int], ...] = ()
+    """(camera, marker id) left out of the fit: their corners disagree with the rest
+    (a marker partly covered, a misread); their marker_rms is at the final q."""
 
 
 # ---------------------------------------------------------------- kinematics of points
@@ -183,6 +187,14 @@ class _Pack:
     KR: np.ndarray                        # (V, 3, 3): K R0 of the marker's camera
     Kx: np.ndarray                        # (V, 3): K x0
     n_active: int                         # last observed section
+    weight: np.ndarray = None             # (V,): corner_sigma / the marker's sigma
+
+    def subset(self, rows) -> '_Pack':
+        """Return the pack of the observations ``rows`` (indices)."""
+        rows = np.asarray(rows, dtype=int)
+        return _Pack([self.keys[r] for r in rows], self.sections[rows], self.local[rows],
+                     self.meas[rows], self.KR[rows], self.Kx[rows],
+                     int(self.sections[rows].max()) if rows.size else 0, self.weight[rows])
 
     @property
     def anchors(self) -> List[int]:
@@ -316,9 +328,10 @@ class MultiCameraEstimator:
         self._ambiguity_cache = None
 
     # ------------------------------------------------------------ observations
-    def _pack(self, observations: Observations) -> Optional[_Pack]:
+    def _pack(self, observations: Observations,
+              sigmas: Optional[Mapping[str, Mapping[int, float]]] = None) -> Optional[_Pack]:
         """Return the usable observations as arrays (None when there is none)."""
-        keys, sections, local, meas, KR, Kx = [], [], [], [], [], []
+        keys, sections, local, meas, KR, Kx, weight = [], [], [], [], [], [], []
         for name, corners in observations.items():
             ci = self.camera_index.get(name)
             if ci is None or corners is None:
@@ -332,7 +345,13 @@ class MultiCameraEstimator:
                 k = self.markers.index.get(mid)
                 if k is None or c.shape != (4, 2) or not np.all(np.isfinite(c)):
                     continue
+                sigma = self.corner_sigma
+                if sigmas is not None:
+                    sigma = float((sigmas.get(name) or {}).get(mid, sigma))
+                    if not (np.isfinite(sigma) and sigma > 0.0):
+                        continue
                 keys.append((name, mid))
+                weight.append(self.corner_sigma / sigma)
                 sections.append(self.markers.sections[k])
                 local.append(self.markers.corners_local[k])
                 meas.append(c)
@@ -342,14 +361,15 @@ class MultiCameraEstimator:
             return None
         sections = np.array(sections, dtype=int)
         return _Pack(keys, sections, np.array(local), np.array(meas), np.array(KR),
-                     np.array(Kx), int(sections.max()))
+                     np.array(Kx), int(sections.max()), np.array(weight))
 
     def residuals_jacobian(self, q: np.ndarray, pack: _Pack, with_jacobian: bool = True):
         """
         Return the corner residuals (8 V,) and their Jacobian (8 V, 2N) at q.
 
         The residual of corner i of observation v is its projection minus its
-        measurement (px), in the order of the pack.
+        measurement (px), weighted by corner_sigma over that marker's sigma (so that
+        every residual has the noise of corner_sigma), in the order of the pack.
         """
         V = len(pack.keys)
         secs = np.repeat(pack.sections, 4)
@@ -359,11 +379,12 @@ class MultiCameraEstimator:
         p = np.einsum('pij,pj->pi', KR, X) + np.repeat(pack.Kx, 4, axis=0)
         w = p[:, 2:3]
         uv = p[:, :2] / w
-        r = (uv - pack.meas.reshape(-1, 2)).reshape(-1)
+        wt = np.repeat(pack.weight, 4)[:, None]                   # (4V, 1)
+        r = ((uv - pack.meas.reshape(-1, 2)) * wt).reshape(-1)
         if not with_jacobian:
             return r, None
         dp = np.einsum('pij,pjn->pin', KR, J)                     # (4V, 3, 2N)
-        duv = (dp[:, :2, :] - uv[:, :, None] * dp[:, 2:3, :]) / w[:, :, None]
+        duv = (dp[:, :2, :] - uv[:, :, None] * dp[:, 2:3, :]) * (wt / w)[:, :, None]
         del V
         return r, duv.reshape(-1, self.model.n_joints)
 
@@ -374,7 +395,8 @@ class MultiCameraEstimator:
         return result.q, result.valid
 
     def estimate_full(self, observations: Observations, method=None,
-                      q_init: Optional[np.ndarray] = None, allow_cold: bool = True
+                      q_init: Optional[np.ndarray] = None, allow_cold: bool = True,
+                      sigmas: Optional[Mapping[str, Mapping[int, float]]] = None
                       ) -> ShapeEstimate:
         """
         Estimate with every detail (see ShapeEstimate).
@@ -382,6 +404,7 @@ class MultiCameraEstimator:
         Parameters
         ----------
         observations : dict camera name -> (dict marker id -> (4, 2) undistorted px)
+            The corners every camera saw.
         method : str or Method, optional
             Overrides the estimator's method.
         q_init : (2N,), optional
@@ -390,11 +413,14 @@ class MultiCameraEstimator:
             False: no cold start; a warm fit that does not reach the data is reported
             NOT_CONVERGED (a real-time caller runs ``estimate_full`` with a cold start
             in a worker instead).
+        sigmas : dict camera -> (dict marker id -> px), optional
+            The corner noise of each marker where it is not ``corner_sigma``: e.g. a
+            marker whose subpixel refinement failed has ArUco's coarser corners.
 
         """
         method = self.method if method is None else Method(method)
         n = self.model.n_sections
-        pack = self._pack(observations)
+        pack = self._pack(observations, sigmas)
         if pack is None:
             q = self.q_prev.copy() if self.q_prev is not None else self.q_ref.copy()
             return ShapeEstimate(q, np.zeros(n, bool), np.inf, method,
@@ -409,19 +435,20 @@ class MultiCameraEstimator:
             prior = self.q_prev
         best = None
         if prior is not None:
-            best = self._refine(pack, prior, self.max_iterations)
+            best = self._refine_robust(pack, prior, self.max_iterations)
         if best is None or (allow_cold and not self._reaches_data(best)):
             if allow_cold:
-                cold = self._refine(pack, self._cold_start(pack, prior),
-                                    4 * self.max_iterations)
+                cold = self._refine_robust(pack, self._cold_start(pack, prior),
+                                           4 * self.max_iterations)
                 cold.cold_start = True
                 if best is None or cold.reprojection_rms < best.reprojection_rms or \
                         (cold.converged and not best.converged):
                     best = cold
-        key = tuple(pack.anchors)
+        inliers = pack.subset([v for v, k in enumerate(pack.keys) if k not in best.outliers])
+        key = tuple(inliers.anchors)
         if best.cold_start or self._ambiguity_cache is None or \
                 self._ambiguity_cache[0] != key:
-            flagged = self._ambiguous_sections(pack, best)
+            flagged = self._ambiguous_sections(inliers, best)
         else:
             flagged = self._ambiguity_cache[1]
         self._ambiguity_cache = (key, flagged)
@@ -444,8 +471,58 @@ class MultiCameraEstimator:
         return best
 
     def _reaches_data(self, est: ShapeEstimate) -> bool:
-        """Tell whether every marker's corners are fitted within restart_px (RMS)."""
-        return est.converged and all(v <= self.restart_px for v in est.marker_rms.values())
+        """Tell whether every inlier marker's corners are fitted within restart_px (RMS)."""
+        return est.converged and all(v <= self.restart_px for k, v in est.marker_rms.items()
+                                     if k not in est.outliers)
+
+    def _refine_robust(self, pack: _Pack, q0: np.ndarray, max_iterations: int,
+                       max_outlier_share: float = 0.2) -> ShapeEstimate:
+        """
+        Fit, then leave out the markers that disagree with the rest, one at a time.
+
+        While the fit does not reach the data, the marker with the largest RMS (above
+        restart_px) is left out and the fit repeated from the last solution, for at
+        most ``max_outlier_share`` of the markers and never the last of a section end:
+        a partly covered or misread marker then does not spoil the rest, while a wrong
+        solution (which leaves many markers off) still does not reach the data and
+        goes to a cold start.
+        """
+        est = self._refine(pack, q0, max_iterations)
+        keep = list(range(len(pack.keys)))
+        budget = int(max_outlier_share * len(keep))
+        dropped: List[Tuple[str, int]] = []
+        while not self._reaches_data(est) and len(dropped) < budget:
+            worst = max((v for v in keep), key=lambda v: est.marker_rms[pack.keys[v]])
+            if est.marker_rms[pack.keys[worst]] <= self.restart_px:
+                break
+            # a section end is never left without a marker: when all of its markers
+            # disagree, the solution is wrong, not the markers
+            if sum(pack.sections[v] == pack.sections[worst] for v in keep) <= 1:
+                break
+            keep.remove(worst)
+            dropped.append(pack.keys[worst])
+            est = self._refine(pack.subset(keep), est.q, max_iterations)
+            est.outliers = tuple(dropped)
+        if dropped:
+            # markers left out on the way that agree with the final solution (they
+            # were off only while the fit was) come back, and the fit is repeated
+            rms = self._marker_rms(est.q, pack)
+            back = [v for v, k in enumerate(pack.keys)
+                    if k in dropped and rms[k] <= self.restart_px]
+            if back:
+                keep = sorted(keep + back)
+                dropped = [k for k in dropped if k not in {pack.keys[v] for v in back}]
+                est = self._refine(pack.subset(keep), est.q, max_iterations)
+            est.outliers = tuple(dropped)
+            # every marker's RMS at the final q, the outliers' too
+            est.marker_rms = self._marker_rms(est.q, pack)
+        return est
+
+    def _marker_rms(self, q: np.ndarray, pack: _Pack) -> Dict[Tuple[str, int], float]:
+        """Return (camera, id) -> weighted RMS corner error at q."""
+        r, _ = self.residuals_jacobian(q, pack, False)
+        e2 = (r.reshape(-1, 4, 2) ** 2).sum(axis=2)
+        return {k: float(np.sqrt(e2[v].mean())) for v, k in enumerate(pack.keys)}
 
     # ------------------------------------------------------------ homography
     def _end_rotations(self, pack: _Pack) -> Dict[int, np.ndarray]:
@@ -501,13 +578,14 @@ class MultiCameraEstimator:
         n = self.model.n_sections
         q, valid = self._homography_q(pack)
         r, _ = self.residuals_jacobian(q, pack, False)
-        rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2.0))
+        e2 = (r.reshape(-1, 4, 2) ** 2).sum(axis=2) / pack.weight[:, None] ** 2
+        rms = float(np.sqrt(e2.mean()))
         status = EstimateStatus.OK if valid.all() else (
             EstimateStatus.PARTIAL if valid.any() else EstimateStatus.FAILED)
         if valid.any():
             self.q_prev = q.copy()
         return ShapeEstimate(q, valid, rms, Method.HOMOGRAPHY, status,
-                             tuple(sorted({k[1] for k in pack.keys})), 0,
+                             tuple(sorted(set(k[1] for k in pack.keys))), 0,
                              np.full(n, np.inf), np.full(n, np.inf),
                              np.logical_and.accumulate(valid), converged=bool(valid.any()))
 
@@ -567,8 +645,7 @@ class MultiCameraEstimator:
                 cost = self._section_cost(T, pack, rows)
                 cand = [c[k] for k in np.argsort(cost)[:3]]
                 cols = [2 * s - 2, 2 * s - 1]
-            sub = _Pack([pack.keys[r] for r in rows], pack.sections[rows], pack.local[rows],
-                        pack.meas[rows], pack.KR[rows], pack.Kx[rows], s)
+            sub = pack.subset(rows)
             best = None
             for x in cand:
                 qc = q.copy()
@@ -658,8 +735,8 @@ class MultiCameraEstimator:
         q[0:na:2] = np.arctan2(np.sin(q[0:na:2]), np.cos(q[0:na:2]))
         r, Jr = self.residuals_jacobian(q, pack, True)
         Jr = Jr[:, :na]
-        e2 = (r.reshape(-1, 4, 2) ** 2).sum(axis=2)                  # (V, 4)
-        rms = float(np.sqrt(e2.mean()))
+        e2 = (r.reshape(-1, 4, 2) ** 2).sum(axis=2)                  # (V, 4), weighted
+        rms = float(np.sqrt((e2 / pack.weight[:, None] ** 2).mean()))   # px
         marker_rms = {k: float(np.sqrt(e2[v].mean())) for v, k in enumerate(pack.keys)}
         pos_std = np.full(n, np.inf)
         chord_std = np.full(n, np.inf)
@@ -714,9 +791,10 @@ class MultiCameraEstimator:
         Minimise the Huber-weighted corner error by Levenberg-Marquardt.
 
         Iteratively reweighted normal equations (Huber of scale ``f_scale`` px per
-        corner), a weak prior, curvature bounds. Converged when a step no longer
-        lowers the cost by more than 1e-12 of it, or moves q by less than 1e-12 (in
-        rad and in kappa l). Returns ``(x, iterations, converged)``.
+        corner), a weak prior, curvature bounds. Converged when a step lowers the cost
+        by less than 1e-10 of it or moves q by less than 1e-10 (rad, and kappa l), or
+        when no step lowers it at all (a stationary point); not converged when the
+        iterations run out. Returns ``(x, iterations, converged)``.
         """
         na = x0.size
         P2 = prior_scale * prior_scale
@@ -758,14 +836,15 @@ class MultiCameraEstimator:
                 lam *= 10.0
             if not improved:
                 q_work[:na] = x
-                # no step lowers the cost: at a minimum (to machine precision) or stuck
-                converged = bool(np.max(np.abs(g)) <= 1e-9 * max(1.0, cost) or cost < 1e-18)
+                # no step lowers the cost, however damped: a stationary point (whether
+                # it is the right one is for the data to tell: marker_rms)
+                converged = True
                 break
             moved = float(np.max(np.abs((x_new - x) * prior_scale / prior_scale[0])))
             drop = cost - c_new
             x, cost, r, J = x_new, c_new, r_new, J_new[:, :na]
             lam = max(lam * 0.1, 1e-12)
-            if moved < 1e-12 or drop <= 1e-12 * max(cost, 1e-300) or cost < 1e-18:
+            if moved < 1e-10 or drop <= 1e-10 * max(cost, 1e-300) or cost < 1e-18:
                 converged = True
                 break
         q_work[:na] = x

@@ -1,139 +1,128 @@
-#!/usr/bin/env python3
 """
-Accuracy of trunk_vision on images rendered by trunk_sim (the issue 4 table).
+Coverage and accuracy of the shape estimate on rendered images, per camera set.
 
-For >= 200 random q in the default workspace (|kappa l| <= workspace_bend), rendered
-by the default 256 x 256 camera at pixel noise sigma 0, 0.5, 1 and 2 grey levels, and
-for the true corners with 0.5 px Gaussian corner noise, both methods
-(homography, refined): errors of q (phi in rad, kappa in 1/m, over valid sections),
-tip position (mm and % of the robot's length) and tip direction (deg), over the
-frames whose tip position is estimated valid (end_valid); plus the share of such
-frames and the valid sections per frame. Also the
-per-corner error of the detector (ours, ArUco's raw, cv2.cornerSubPix) against the
-true corners of the plates the simulator reports seen. Prints markdown tables.
+For N random shapes of the default workspace (|kappa l| <= workspace_bend, any
+twist), rendered at 256 x 256 with pixel noise (default 1 grey level), every camera
+set below detects its markers (full-frame ``MarkerDetector.detect``), undistorts them
+and estimates q from a cold start (``MultiCameraEstimator``, refined): the share of
+shapes whose every section end is determined (``end_valid``), and the tip error over
+ALL shapes, a shape that is not determined counting as a miss (an infinite error), so
+the median and the p95 are of every shape. Rows: the first design's single camera
+with its flags (one_camera.yaml), each camera of the default set alone (with the
+collars), and the default set. Also the per-corner error of the detector against the
+true corners of the markers the simulator reports seen, for the default set.
 
-Usage: python src/eval_vision.py [--n 200] [--seed 1] [--bend RAD]
+Usage: python src/eval_vision.py [--n 1000] [--seed 1] [--noise 1.0]
 """
 
 import argparse
 import sys
 import time
+from typing import Dict, List
 
-import cv2
 import numpy as np
-from trunk_kinematics import RobotConfig
-from trunk_sim.camera import TrunkCamera
-from trunk_vision import ShapeEstimator
-from trunk_vision.detection import MarkerDetector
+from trunk_kinematics import default_config_path, RobotConfig
+from trunk_sim.camera import CameraRig
+from trunk_vision import MultiCameraEstimator
+from trunk_vision.detection import corner_sigmas, MarkerDetector
 
 
-def _angle_deg(a, b):
-    return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
+def _row(name: str, tips: List[float], determined: int, n: int, markers: float,
+         length: float) -> str:
+    tip = np.array(tips) * 1e3
+    with np.errstate(invalid='ignore'):     # misses are inf: a percentile among them is inf
+        med, p95 = (float(np.percentile(tip, p)) for p in (50, 95))
+    med, p95 = (v if np.isfinite(v) else np.inf for v in (med, p95))
+    pct = 100.0 / (length * 1e3)
+
+    def fmt(v, scale=1.0, digits=3):
+        return 'miss' if not np.isfinite(v) else f'{v * scale:.{digits}f}'
+    return (f'| {name} | {100.0 * determined / n:.1f} % | {markers:.1f} | {fmt(med)} '
+            f'| {fmt(p95)} | {fmt(med, pct, 4)} | {fmt(p95, pct, 4)} |')
 
 
-def main() -> None:
-    """Render, detect, estimate and tabulate the errors."""
-    parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
-    parser.add_argument('--n', type=int, default=200)
-    parser.add_argument('--seed', type=int, default=1)
-    parser.add_argument('--bend', type=float, default=None,
-                        help='|kappa l| bound of the random shapes (rad); default workspace')
-    args = parser.parse_args()
-    cfg = RobotConfig.from_yaml()
+def _evaluate(cfg: RobotConfig, qs, noise: float, seed: int, sets: Dict[str, List[str]],
+              corner_errors=None, label: str = '') -> List[tuple]:
+    """Render every shape once with all cameras; estimate with each camera set."""
     model = cfg.model()
-    length = model.total_length
-    rng = np.random.default_rng(args.seed)
-    bend = cfg.workspace_bend if args.bend is None else args.bend
-    qs = [model.sample_q(rng, bend) for _ in range(args.n)]
-    est = ShapeEstimator(model, cfg.K, cfg.R0, cfg.x0, cfg.marker_size, cfg.marker_offset,
-                         q_ref=cfg.q_ref)
-    detector = MarkerDetector(model.n_sections, tracking=False)
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-    rows = []
-    corner_err = {'ours': [], 'aruco raw': [], 'cornerSubPix': []}
-    conditions = [('image', 0.0), ('image', 0.5), ('image', 1.0), ('image', 2.0),
-                  ('corners seen', 0.5), ('corners visible', 0.5)]
-    t_start = time.time()
-    for kind, sigma in conditions:
-        cam = TrunkCamera.from_config(cfg, noise_sigma=sigma if kind == 'image' else 0.0,
-                                      seed=args.seed)
-        stats = {m: {'phi': [], 'kappa': [], 'tip': [], 'dir': [], 'valid': 0, 'all': 0,
-                     'sections': 0}
-                 for m in ('homography', 'refined')}
-        plates_used = []
-        for i, q in enumerate(qs):
-            frame = cam.render_frame(q)
-            if kind == 'image':
-                det = detector.detect(frame.image)
-                corners = det.corners
-                if sigma == 1.0:
-                    for s, c in det.corners.items():
-                        if not frame.seen()[s]:
-                            continue
-                        t = frame.corners[s]
-                        corner_err['ours'] += list(np.linalg.norm(c - t, axis=1))
-                        corner_err['aruco raw'] += list(
-                            np.linalg.norm(det.raw_corners[s] - t, axis=1))
-                        sp = cv2.cornerSubPix(
-                            frame.image, det.raw_corners[s].astype(np.float32).reshape(
-                                -1, 1, 2), (3, 3), (-1, -1), crit).reshape(4, 2)
-                        corner_err['cornerSubPix'] += list(np.linalg.norm(sp - t, axis=1))
+    rig = CameraRig.from_config(cfg, noise_sigma=noise, seed=seed)
+    detector = MarkerDetector(cfg.markers.dictionary, cfg.markers.ids)
+    by_set = {name: MultiCameraEstimator(model, [cfg.camera(c) for c in cams], cfg.markers,
+                                         cfg.q_ref) for name, cams in sets.items()}
+    stats = {name: {'tips': [], 'determined': 0, 'markers': 0} for name in sets}
+    by_set_sigma = next(iter(by_set.values())).corner_sigma
+    t0 = time.time()
+    for i, q in enumerate(qs):
+        frames = rig.render_all(q)
+        obs, sigmas = {}, {}
+        for cam in cfg.cameras:
+            det = detector.detect(frames[cam.name].image)
+            obs[cam.name] = {m: cam.undistort_pixels(c) for m, c in det.corners.items()}
+            sigmas[cam.name] = corner_sigmas(det, by_set_sigma)
+            if corner_errors is not None:
+                seen = frames[cam.name].seen()
+                for m, c in det.corners.items():
+                    if seen.get(m):
+                        corner_errors.extend(np.linalg.norm(c - frames[cam.name].corners[m],
+                                                            axis=1))
+        tip_true = model.tip_frame(q)[:3, 3]
+        for name, cams in sets.items():
+            est = by_set[name]
+            est.reset()
+            sub = {c: obs[c] for c in cams}
+            r = est.estimate_full(sub, sigmas=sigmas)
+            st = stats[name]
+            st['markers'] += sum(len(v) for v in sub.values())
+            if r.end_valid.all():
+                st['determined'] += 1
+                st['tips'].append(float(np.linalg.norm(model.tip_frame(r.q)[:3, 3]
+                                                       - tip_true)))
             else:
-                which = frame.seen() if kind == 'corners seen' else frame.visible
-                corners = {s: c + rng.normal(0.0, sigma, c.shape)
-                           for s, c in frame.corners.items() if which[s]}
-            plates_used.append(len(corners))
-            T_true = model.frames(q)
-            for method in ('homography', 'refined'):
-                est.reset()
-                r = est.estimate_full(corners, method=method)
-                st = stats[method]
-                st['all'] += 1
-                if r.valid.any():
-                    ok = r.valid
-                    dphi = np.abs(np.angle(np.exp(1j * (r.q[0::2] - q[0::2]))))[ok]
-                    # twist of a straight section is not defined: only |kappa l| > 0.05
-                    bent = np.abs(q[1::2] * model.section_lengths)[ok] > 0.05
-                    st['phi'] += list(dphi[bent])
-                    st['kappa'] += list(np.abs(r.q[1::2] - q[1::2])[ok])
-                st['sections'] += int(r.valid.sum())
-                if not r.end_valid[-1]:
-                    continue
-                st['valid'] += 1
-                T = model.frames(r.q)
-                st['tip'].append(np.linalg.norm(T[-1, :3, 3] - T_true[-1, :3, 3]))
-                st['dir'].append(_angle_deg(T[-1, :3, 2], T_true[-1, :3, 2]))
-            if (i + 1) % 50 == 0:
-                print(f'  {kind} sigma {sigma}: {i + 1}/{len(qs)} '
-                      f'({time.time() - t_start:.0f} s)', file=sys.stderr, flush=True)
-        for method, st in stats.items():
-            rows.append((kind, sigma, method, st, float(np.mean(plates_used))))
+                st['tips'].append(np.inf)
+        if (i + 1) % 100 == 0:
+            print(f'  {label}{i + 1}/{len(qs)} shapes ({time.time() - t0:.0f} s)',
+                  file=sys.stderr, flush=True)
+    return [(name, st['tips'], st['determined'], len(qs), st['markers'] / len(qs))
+            for name, st in stats.items()]
 
-    print(f'\n## trunk_vision accuracy: {args.n} random q, |kappa l| <= '
-          f'{bend} rad, 256x256 default camera, length {length:.2f} m\n')
-    print('| input | noise | method | frames with tip valid | plates/frame | valid sections/frame '
-          '| phi err med (rad) | kappa err med (1/m) | tip err med (mm) | tip err p90 (mm) '
-          '| tip err med (% L) | tip dir med (deg) |')
-    print('|---|---|---|---|---|---|---|---|---|---|---|---|')
-    for kind, sigma, method, st, plates in rows:
-        unit = 'grey' if kind == 'image' else 'px'
-        tip = np.array(st['tip']) * 1e3
-        med = (lambda a: float(np.median(a)) if len(a) else float('nan'))
-        p90 = float(np.percentile(tip, 90)) if tip.size else float('nan')
-        print(f"| {kind} | {sigma} {unit} | {method} | {st['valid']}/{st['all']} "
-              f"| {plates:.2f} | {st['sections'] / st['all']:.2f} "
-              f"| {med(st['phi']):.4f} | {med(st['kappa']):.4f} "
-              f'| {med(tip):.2f} | {p90:.2f} | {med(tip) / (length * 1e3) * 100:.3f} '
-              f"| {med(st['dir']):.2f} |")
-    print('\n## per-corner error against the true corners (image noise 1 grey level, '
-          'plates the simulator reports seen)\n')
-    print('| corners | n | median (px) | p90 (px) |')
-    print('|---|---|---|---|')
-    for name, errs in corner_err.items():
-        e = np.array(errs)
-        if e.size:
-            print(f'| {name} | {e.size} | {np.median(e):.3f} | {np.percentile(e, 90):.3f} |')
+
+def main(argv=None) -> int:
+    """Render, detect, estimate and tabulate coverage and accuracy per camera set."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
+    parser.add_argument('--n', type=int, default=1000, help='random shapes')
+    parser.add_argument('--seed', type=int, default=1)
+    parser.add_argument('--noise', type=float, default=1.0, help='pixel noise (grey levels)')
+    args = parser.parse_args(argv)
+    cfg = RobotConfig.from_yaml()
+    one = RobotConfig.from_yaml(default_config_path().replace('elephant_trunk.yaml',
+                                                              'one_camera.yaml'))
+    model = cfg.model()
+    rng = np.random.default_rng(args.seed)
+    qs = [model.sample_q(rng, cfg.workspace_bend) for _ in range(args.n)]
+    rows = _evaluate(one, qs, args.noise, args.seed,
+                     {"first design's single camera, flags (one_camera.yaml)": ['camera']},
+                     label='single camera: ')
+    corner_errors: List[float] = []
+    sets = {f'{c} alone, collars': [c] for c in cfg.camera_names}
+    sets[f"default set ({', '.join(cfg.camera_names)}), collars"] = cfg.camera_names
+    rows += _evaluate(cfg, qs, args.noise, args.seed, sets, corner_errors,
+                      label='default cameras: ')
+    length = model.total_length
+    print(f'\n{args.n} random shapes, |kappa l| <= {cfg.workspace_bend} rad, any twist; '
+          f'256 x 256 images, noise {args.noise:g} grey level; cold-start refined fit; '
+          f'length {length:.2f} m; a shape not determined counts as a miss\n')
+    print('| cameras | every section end determined | markers seen per shape '
+          '| tip err median (mm) | tip err p95 (mm) | median (% length) | p95 (% length) |')
+    print('|---|---|---|---|---|---|---|')
+    for name, tips, determined, n, markers in rows:
+        print(_row(name, tips, determined, n, markers, length))
+    e = np.array(corner_errors)
+    if e.size:
+        print(f'\ncorner error of the detector against the true corners (default set, markers '
+              f'the simulator reports seen): median {np.median(e):.3f} px, p90 '
+              f'{np.percentile(e, 90):.3f} px over {e.size} corners')
+    return 0
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())
