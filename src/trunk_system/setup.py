@@ -20,6 +20,7 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
+            'calibrate_cameras = trunk_system.calibrate:main',
             'demo = trunk_system.demo:main',
             'run_nodes = trunk_system.nodesets:main',
             'param_docs = trunk_system.param_docs:main',
