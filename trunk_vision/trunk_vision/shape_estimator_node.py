@@ -10,7 +10,7 @@ for), tracks each camera's markers from corners predicted at the frame's stamp
 (``MarkerDetector.track``: windows around the prediction, no search; the cameras in
 parallel threads, OpenCV releases the GIL), undistorts them through each camera's
 model, and fits q to every camera's corners at once (``MultiCameraEstimator``, a warm
-start). The state filter (``JointStateFilter``) predicts q from the commanded q dot
+start). The state filter (``StateFilter``) predicts q from the commanded q dot
 (``trunk/velocity_command``) and corrects it with each fit: a section unseen for some
 frames keeps its predicted value while its uncertainty grows, and the estimate is
 published while every section end's position std stays within ``max_position_std``.
@@ -52,7 +52,7 @@ Parameters
 The shared robot, markers and cameras description (read only), and this node's:
 method, reference_file, debug_period, diagnostics_period, publish_partial, use_filter,
 sync_window, set_timeout, silent_after, search_period, corner_sigma, restart_px,
-process_noise, max_position_std, command_timeout (see their descriptions).
+process_std, max_position_std, command_timeout (see their descriptions).
 
 """
 
@@ -83,7 +83,8 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters
 from .detection import MarkerDetector
 from .estimator import EstimateStatus, Method, MultiCameraEstimator, ShapeEstimate
 from .reference import load_reference, save_reference
-from .state_filter import FilterStatus, JointStateFilter
+from .detection import corner_sigmas
+from .state_filter import StateFilter
 
 NEWEST_ONLY = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.VOLATILE,
@@ -92,6 +93,16 @@ NEWEST_ONLY = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
 
 _FACING_COS = 0.2       # markers predicted to face a camera less than this are not tracked
 _BORDER_PX = 2.0        # nor those predicted nearer the image edge than this
+
+
+def _two_non_negative(value) -> Optional[str]:
+    """Check for two finite numbers >= 0."""
+    try:
+        ok = len(value) == 2 and all(math.isfinite(float(v)) and float(v) >= 0.0
+                                     for v in value)
+    except (TypeError, ValueError):
+        ok = False
+    return None if ok else f'must be two finite numbers >= 0, got {value}'
 
 
 @dataclass
@@ -169,9 +180,9 @@ class ShapeEstimatorNode(Node):
             "A warm fit any of whose markers' corners stay off by more than this RMS (px) "
             'is retried from a cold start.', read_only=True, range_min=1e-3,
             range_max=100.0))
-        d('process_noise', 0.05, describe(
-            'Filter process noise of every joint (rad or 1/m per sqrt(s)).', read_only=True,
-            range_min=0.0, range_max=100.0))
+        d('process_std', [0.02, 0.05], describe(
+            'Filter process noise of the twists (rad/sqrt(s)) and curvatures '
+            '(1/(m sqrt(s))): what the commanded q dot does not explain.', read_only=True))
         d('max_position_std', 0.005, describe(
             'The estimate is valid while every section end position std is below this (m).',
             read_only=True, range_min=1e-6, range_max=10.0))
@@ -184,7 +195,7 @@ class ShapeEstimatorNode(Node):
             'debug_period': non_negative, 'diagnostics_period': positive,
             'sync_window': non_negative, 'set_timeout': positive, 'silent_after': positive,
             'search_period': positive, 'corner_sigma': positive, 'restart_px': positive,
-            'process_noise': non_negative, 'max_position_std': positive,
+            'process_std': _two_non_negative, 'max_position_std': positive,
             'command_timeout': positive,
         }
         for name, check in checks.items():  # start values bypass the on-set callback
@@ -212,8 +223,8 @@ class ShapeEstimatorNode(Node):
             slot.info_drops = DropCounter(self, f'{cam.name} camera_info')
             self.slots[cam.name] = slot
         self.use_filter = bool(p('use_filter').value)
-        self.filter = JointStateFilter(
-            self.model, process_noise=float(p('process_noise').value),
+        self.filter = StateFilter(
+            self.model, process_std=tuple(float(v) for v in p('process_std').value),
             max_position_std=float(p('max_position_std').value),
             command_timeout=float(p('command_timeout').value))
         self.command_drops = DropCounter(self, 'velocity commands')
@@ -385,8 +396,15 @@ class ShapeEstimatorNode(Node):
                 self.get_logger().error(f'frame set failed: {err}', throttle_duration_sec=2.0)
 
     def _predicted_q(self, t: float) -> Optional[np.ndarray]:
+        """Return q predicted at t for tracking: the filter's, or the last fit's."""
         with self._lock:
-            return self.filter.predict_q(t)
+            if not self.use_filter:
+                return None if self.estimator.q_prev is None else self.estimator.q_prev.copy()
+            if not self.filter.initialised:
+                return None
+            if self.filter.time is not None and t < self.filter.time:
+                return self.filter.current().q
+            return self.filter.predict(t).q
 
     def _track(self, name: str, frame: _Frame, q: Optional[np.ndarray]):
         """Return (raw corners id -> (4, 2), detection) of one camera's frame."""
@@ -423,20 +441,22 @@ class ShapeEstimatorNode(Node):
         for n, job in jobs.items():
             raw[n], dets[n] = job.result()
         observations = {n: self._undistort(n, c) for n, c in raw.items()}
+        sigma = float(self.get_parameter('corner_sigma').value)
+        sigmas = {n: corner_sigmas(d, sigma) for n, d in dets.items()}
         if self.capture_pending:
             self._capture(observations)
         method = Method(self.get_parameter('method').value)
         if prior is None and method == Method.REFINED:
-            self._start_cold(t, observations)
+            self._start_cold(t, observations, sigmas)
             self._no_estimate('cold start running')
             return
         with self._lock:
             fit = self.estimator.estimate_full(observations, method=method, q_init=prior,
-                                               allow_cold=False)
+                                               allow_cold=False, sigmas=sigmas)
         self.last_rms = fit.reprojection_rms
         self.last_valid = ''.join('1' if v else '0' for v in fit.valid)
         if method == Method.REFINED and fit.status == EstimateStatus.NOT_CONVERGED:
-            self._start_cold(t, observations)
+            self._start_cold(t, observations, sigmas)
         self._publish(t, stamp, fit, frames, raw, observations, t_start)
 
     def _undistort(self, name: str, corners) -> Dict[int, np.ndarray]:
@@ -455,9 +475,12 @@ class ShapeEstimatorNode(Node):
                 if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and \
                         fit.valid.any():
                     self.filter.correct(t, fit)
-                out = self.filter.estimate(t)
-                ok = out.status == FilterStatus.VALID
-                q, why = out.q, out.status.value
+                if not self.filter.initialised:
+                    out, ok, q, why = None, False, None, 'filter not initialised'
+                else:
+                    out = self.filter.predict(t) if self.filter.time is None or \
+                        t >= self.filter.time else self.filter.current()
+                    ok, q, why = out.valid, out.q, out.status.value
             else:
                 ok = fit.status == EstimateStatus.OK or (
                     fit.status == EstimateStatus.PARTIAL
@@ -483,26 +506,26 @@ class ShapeEstimatorNode(Node):
         self._debug(stamp, frames, raw, q)
 
     # ------------------------------------------------------------ cold starts, search
-    def _start_cold(self, t: float, observations) -> None:
+    def _start_cold(self, t: float, observations, sigmas) -> None:
         """Run a cold start on these observations in the cold thread (one at a time)."""
         with self._lock:
             if self._cold_busy or not any(observations.values()):
                 return
             self._cold_busy = True
         self.counts['cold starts'] += 1
-        self._cold_pool.submit(self._cold, t, observations)
+        self._cold_pool.submit(self._cold, t, observations, sigmas)
 
-    def _cold(self, t: float, observations) -> None:
+    def _cold(self, t: float, observations, sigmas) -> None:
         try:
             with self._lock:
-                estimator = self.estimator
-            fit = estimator.estimate_full(observations, q_init=None, allow_cold=True) \
-                if estimator.q_prev is None else \
-                estimator.estimate_full(observations, allow_cold=True)
+                # an estimator of its own: the tracking one keeps working meanwhile
+                estimator = self._make_estimator([s.model for s in self.slots.values()])
+            fit = estimator.estimate_full(observations, allow_cold=True, sigmas=sigmas)
             if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any():
                 with self._lock:
                     self.filter.reset()
                     self.filter.correct(t, fit)
+                    self.estimator.q_prev = fit.q.copy()
                 self.counts['cold starts ok'] += 1
         except Exception as err:  # noqa: B902 - a worker must survive anything
             self.get_logger().error(f'cold start failed: {err}', throttle_duration_sec=2.0)

@@ -36,7 +36,7 @@ def make_detector(markers: MarkerSet) -> MarkerDetector:
     the dictionary and the ids this line becomes
     ``MarkerDetector(dictionary=markers.dictionary, ids=markers.ids)``.
     """
-    return MarkerDetector(markers.n_sections)
+    return MarkerDetector(markers.dictionary, markers.ids)
 
 
 def image_topic(camera: str) -> str:
@@ -67,7 +67,7 @@ def frames_from_bag(bag: str, cameras: Sequence[str], markers: MarkerSet,
     from rclpy.serialization import deserialize_message
     from rosbags.rosbag2 import Reader
     from sensor_msgs.msg import Image
-    from trunk_vision.shape_estimator_node import image_to_mono
+    from trunk_kinematics.ros_camera import image_to_mono
 
     topics = {image_topic(c): c for c in cameras}
     detectors = {c: make_detector(markers) for c in cameras}
@@ -97,7 +97,7 @@ def frames_from_topics(cameras: Sequence[str], markers: MarkerSet, max_frames: i
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image
     from trunk_tools.dds import apply_dds_environment
-    from trunk_vision.shape_estimator_node import image_to_mono
+    from trunk_kinematics.ros_camera import image_to_mono
 
     apply_dds_environment()
     context = Context()
