@@ -45,12 +45,11 @@
     marker_size: 0.10
     marker_offset: [0.0, 0.14]
 
-# The controller on vision estimates: the estimate's noise near the straight pose
-# (kappa ~ 0.03 1/m, so the phi columns of J are ~1e-3, not 0) would otherwise be
-# inverted into saturating twist rates; singular values below 0.02 are filtered.
-trunk_controller:
-  ros__parameters:
-    beta: [2.0]
-    clearance_margin: 0.02
-    singular_threshold: 0.02
-    damping: 0.02
+# Each node's own parameters have their defaults in its parameter table (the controller's:
+# trunk_controller.controller.CONTROLLER_PARAMETERS and the node's CONTROLLER_NODE_PARAMETERS;
+# the README lists them). A node's section here holds only what differs from its table;
+# today nothing does. For example:
+#
+# trunk_controller:
+#   ros__parameters:
+#     beta: [2.0, 2.0, 2.0, 1.0, 1.0]

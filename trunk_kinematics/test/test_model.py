@@ -197,3 +197,19 @@ def test_limits_and_validation():
         TrunkModel([0.1], max_bend=4.0)
     with pytest.raises(ValueError):
         model.frames(np.zeros(3))
+
+
+def test_quaternions_near_the_float_range_do_not_overflow():
+    from trunk_kinematics import matrix_from_quaternion, unit_quaternion
+    # 1e200 squared overflows: the norm is taken after scaling by the largest component
+    assert_allclose(matrix_from_quaternion([1e200, 0.0, 0.0, 0.0]), np.diag([1.0, -1.0, -1.0]),
+                    atol=1e-15)
+    assert_allclose(unit_quaternion([3e300, 0.0, 0.0, 4e300]), [0.6, 0.0, 0.0, 0.8],
+                    atol=1e-15)
+    assert_allclose(unit_quaternion([1e-200, 0.0, 0.0, 1e-200], min_norm=0.0) @ [1, 0, 0, 1],
+                    np.sqrt(2.0), atol=1e-15)
+    with pytest.raises(ValueError, match='non-zero'):
+        unit_quaternion([1e-200, 0.0, 0.0, 1e-200])   # below the default min_norm
+    for bad in ([0.0, 0.0, 0.0, 0.0], [np.inf, 0.0, 0.0, 1.0], [np.nan, 0, 0, 1], [1, 0, 0]):
+        with pytest.raises(ValueError):
+            matrix_from_quaternion(bad) if len(bad) == 4 else unit_quaternion(bad)

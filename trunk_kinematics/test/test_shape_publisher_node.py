@@ -92,3 +92,51 @@ def test_bad_robot_description_refuses_to_start(ros):
     overrides = _overrides() + [Parameter('section_lengths', value=[0.2, 0.2])]
     with pytest.raises(ValueError, match='max_bend has 4 entries for 2 sections'):
         ShapePublisher(context=ros.context, parameter_overrides=overrides)
+
+
+def test_hostile_joint_states_are_dropped_and_counted(ros):
+    node = ros.add(ShapePublisher(context=ros.context, parameter_overrides=_overrides()))
+    probe = ros.node('probe')
+    tips = []
+    probe.create_subscription(PoseStamped, 'trunk/tip_pose', tips.append, RELIABLE_QOS)
+    pub = probe.create_publisher(JointState, 'trunk/joint_states', RELIABLE_QOS)
+    assert ros.wait_for_subscribers(pub)
+    names = node.model.joint_names()
+    bad = [
+        make_joint_state(names, Time(sec=-1), position=np.zeros(8)),
+        make_joint_state(names, Time(sec=1, nanosec=4294967295), position=np.zeros(8)),
+    ]
+    for msg in bad:
+        pub.publish(msg)
+    assert ros.spin_until(lambda: node.drops.total == len(bad), timeout=5.0)
+    assert node.drops.counts == {'malformed stamp': 2}
+    assert tips == [] and node.published == 0
+    # absurd but finite q: a finite shape (or a drop), never a raise or a NaN
+    huge = [1e308, 1e308, -1e308, 1e-308, 0.0, 1e300, 1e308, -1e308]
+    pub.publish(make_joint_state(names, Time(sec=2), position=huge))
+    pub.publish(make_joint_state(names, Time(sec=3), position=np.zeros(8)))
+    assert ros.spin_until(lambda: tips and tips[-1].header.stamp.sec == 3, timeout=5.0)
+    for tip in tips:
+        p, o = tip.pose.position, tip.pose.orientation
+        assert np.all(np.isfinite([p.x, p.y, p.z, o.x, o.y, o.z, o.w]))
+
+
+def test_points_per_section_is_checked_on_set_and_applied_after(ros):
+    node = ros.add(ShapePublisher(context=ros.context, parameter_overrides=_overrides()))
+    result = node.set_parameters([Parameter('points_per_section', value=0)])[0]
+    assert not result.successful and 'points_per_section' in result.reason
+    assert node.points_per_section == 10
+    assert node.set_parameters([Parameter('points_per_section', value=3)])[0].successful
+    assert node.points_per_section == 3
+    result = node.set_parameters([Parameter('diagnostics_period', value=2.0)])[0]
+    assert not result.successful   # read only
+
+
+def test_shape_publisher_section_of_the_yaml_agrees_with_its_table():
+    from trunk_kinematics import default_config_path
+    from trunk_kinematics.shape_publisher_node import SHAPE_PUBLISHER_PARAMETERS
+    import yaml
+    with open(default_config_path(), 'r', encoding='utf-8') as f:
+        doc = yaml.safe_load(f)
+    section = (doc.get('shape_publisher') or {}).get('ros__parameters') or {}
+    SHAPE_PUBLISHER_PARAMETERS.resolve(section)   # raises ParamError naming a bad one

@@ -9,23 +9,29 @@ shared robot description, check JointStates and count bad input the same way.
 from dataclasses import dataclass
 import enum
 import math
+import os
+import sys
 import time
-from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
 import rclpy
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
 from sensor_msgs.msg import JointState
+import yaml
 
 from .config import load_parameters, RobotConfig
+from .params import ParamError, ParamSpec, ParamTable, ParamType
 from .transforms import quaternion_from_matrix
 
 BASE_FRAME = 'trunk_base'
@@ -91,6 +97,159 @@ def declare_robot_parameters(node: Node) -> RobotConfig:
         node.declare_parameter(name, defaults[name], describe(description, read_only=True))
         values[name] = node.get_parameter(name).value
     return RobotConfig.from_parameters(values)
+
+
+def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
+    """
+    Return the ParameterDescriptor of a spec: description, read_only, range, dynamic.
+
+    Dynamic typing lets a value of another type (a YAML ``2`` for a float, a string
+    for a number) reach ``ParamTable.check``, which coerces or refuses it by name,
+    instead of an rclpy type exception.
+    """
+    d = ParameterDescriptor(description=spec.description, read_only=spec.read_only,
+                            dynamic_typing=True)
+    if spec.range is not None and not spec.type.is_list:
+        lo, hi = spec.range
+        if spec.type is ParamType.INT:
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=0)]
+        elif spec.type is ParamType.FLOAT:
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo),
+                                                         to_value=float(hi), step=0.0)]
+    if spec.choices is not None:
+        d.additional_constraints = 'one of ' + ', '.join(str(c) for c in spec.choices)
+    return d
+
+
+def _full_name(namespace: str, name: str) -> str:
+    return f'{namespace}.{name}' if namespace else name
+
+
+def declare_table(node: Node, table: ParamTable, namespace: str = '') -> Dict[str, Any]:
+    """
+    Declare every parameter of a table and return the start values, coerced and checked.
+
+    Parameters
+    ----------
+    node : Node
+        The node that declares.
+    table : ParamTable
+        Its parameters; every spec must have a default.
+    namespace : str
+        Prefix of the names (``cam0`` declares ``cam0.fx``); the returned dict is keyed
+        by the table's own names.
+
+    Raises
+    ------
+    ParamError
+        Naming the parameter, when a start value (from --params-file or -p) is refused.
+
+    """
+    values: Dict[str, Any] = {}
+    for spec in table:
+        full = _full_name(namespace, spec.name)
+        if spec.default is None:
+            raise ParamError(full, 'the table gives no default (the node must supply one)')
+        default = list(spec.default) if isinstance(spec.default, tuple) else spec.default
+        # the start value is checked before rclpy sees it, so that the reason is ours
+        # (rclpy's range check would otherwise answer first, e.g. for a NaN)
+        start = _overrides(node).get(full)
+        if start is not None:
+            _, reason = table.check(spec.name, start.value)
+            if reason:
+                raise ParamError(full, reason)
+        try:
+            node.declare_parameter(full, default, _descriptor(spec))
+        except InvalidParameterValueException as err:
+            # rclpy's own range check of a scalar start value
+            raise ParamError(full, ' '.join(str(err).split())) from None
+        value, reason = table.check(spec.name, node.get_parameter(full).value)
+        if reason:
+            raise ParamError(full, reason)
+        values[spec.name] = value
+    return values
+
+
+def watch_table(node: Node, table: ParamTable, apply: Callable[[Dict[str, Any]], None],
+                namespace: str = '',
+                validate: Optional[Callable[[Dict[str, Any]], Optional[str]]] = None
+                ) -> None:
+    """
+    Validate changes of a table's parameters on set, and apply them after set.
+
+    The on-set callback only validates: each changed value goes through
+    ``ParamTable.check`` and, when given, ``validate(changes)`` (rules across
+    parameters, or ones that need the node's robot) returns the reason a change
+    is refused or None; nothing is changed there. The post-set callback calls
+    ``apply(changed)`` with the coerced values of the accepted change, keyed by the
+    table's names, so that the node reconfigures its core without rebuilding it.
+    Call it after ``declare_table`` (declaring would call the callbacks).
+    """
+    prefix = f'{namespace}.' if namespace else ''
+
+    def own(params: List[Parameter]) -> Dict[str, Parameter]:
+        out = {}
+        for p in params:
+            name = p.name[len(prefix):] if p.name.startswith(prefix) else None
+            if name is not None and name in table:
+                out[name] = p
+        return out
+
+    def on_set(params: List[Parameter]) -> SetParametersResult:
+        changes = {}
+        for name, p in own(params).items():
+            value, reason = table.check(name, p.value)
+            if reason:
+                return SetParametersResult(successful=False, reason=f'{p.name}: {reason}')
+            changes[name] = value
+        if changes and validate is not None:
+            reason = validate(changes)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def post_set(params: List[Parameter]) -> None:
+        changes = {name: table.check(name, p.value)[0] for name, p in own(params).items()}
+        if changes:
+            apply(changes)
+
+    node.add_on_set_parameters_callback(on_set)
+    node.add_post_set_parameters_callback(post_set)
+
+
+def _overrides(node: Node) -> Dict[str, Parameter]:
+    """Return the node's start values: files, -p and parameter_overrides, merged."""
+    # rclpy keeps them in this attribute and has no public accessor for them
+    return getattr(node, '_parameter_overrides', None) or {}
+
+
+# names rclpy itself reads from the overrides without declaring them all
+_ROS_PREFIXES = ('qos_overrides.',)
+
+
+def refuse_unknown_parameters(node: Node, allowed_prefixes: Sequence[str] = ()) -> None:
+    """
+    Refuse, by name, start values that the node has not declared (a misspelt name).
+
+    Call it at the end of the node's ``__init__``: every name given to the node (its
+    own section and the ``/**`` section of the parameters file, ``-p``, or
+    ``parameter_overrides``) must be one it declared, or start with one of
+    ``allowed_prefixes`` (names the node reads later or leaves to others).
+
+    Raises
+    ------
+    ParamError
+        Naming the first unknown parameter (sorted), and how many there are.
+
+    """
+    overrides = _overrides(node)
+    prefixes = tuple(allowed_prefixes) + _ROS_PREFIXES
+    unknown = sorted(name for name in overrides
+                     if not node.has_parameter(name) and not name.startswith(prefixes))
+    if unknown:
+        more = f' (and {len(unknown) - 1} more: {", ".join(unknown[1:])})' \
+            if len(unknown) > 1 else ''
+        raise ParamError(unknown[0], f'unknown to node {node.get_name()}{more}')
 
 
 def refuse_unless(checks: Dict[str, Callable[[object], Optional[str]]]
@@ -271,21 +430,56 @@ def _fmt(v: object) -> str:
 
 
 # ------------------------------------------------------------------ main()
+def _one_line(err: BaseException) -> str:
+    """Return an exception as one line (rclpy's messages span several)."""
+    text = ' '.join(str(err).split())
+    return text if isinstance(err, ParamError) else f'{type(err).__name__}: {text}'
+
+
+def _params_file_problem(args: Sequence[str]) -> Optional[str]:
+    """Return why a --params-file of the command line cannot be read, or None."""
+    args = list(args)
+    for i, arg in enumerate(args[:-1]):
+        if arg != '--params-file':
+            continue
+        path = args[i + 1]
+        if not os.path.isfile(path):
+            return f'--params-file {path}: no such file'
+        try:
+            with open(path, 'r', encoding='utf-8') as stream:
+                yaml.safe_load(stream)
+        except (OSError, yaml.YAMLError) as err:
+            return f'--params-file {path}: {" ".join(str(err).split())}'
+    return None
+
+
 def spin_node(node_factory: Callable[[], Node], args=None, executor_factory=None) -> int:
     """
     Run a node in Jazzy's main() shape: init, spin one executor, clean shutdown.
 
-    A node whose construction raises (a bad configuration) is reported once, clearly,
-    and the process exits with status 2.
+    A bad start is reported in one line and the process exits with status 2: a
+    node whose construction raises anything (a ParamError naming the parameter,
+    a ValueError of a core, rclpy's parameter exceptions), or an rclpy.init that
+    fails (a missing or unparsable --params-file).
     """
-    rclpy.init(args=args)
+    logger = rclpy.logging.get_logger('trunk')
+    problem = _params_file_problem(sys.argv if args is None else args)
+    if problem:
+        # rcl would log its own line before raising: checked here, the report is one line
+        logger.fatal(f'refusing to start: {problem}')
+        return 2
+    try:
+        rclpy.init(args=args)
+    except Exception as err:  # noqa: B902 - rcl raises RCLError and others: one line
+        logger.fatal(f'refusing to start: {_one_line(err)}')
+        return 2
     node = None
     code = 0
     try:
         try:
             node = node_factory()
-        except ValueError as err:
-            rclpy.logging.get_logger('trunk').fatal(f'refusing to start: {err}')
+        except Exception as err:  # noqa: B902 - any bad configuration: one line, rc 2
+            logger.fatal(f'refusing to start: {_one_line(err)}')
             return 2
         executor = executor_factory() if executor_factory else SingleThreadedExecutor()
         executor.add_node(node)

@@ -17,25 +17,38 @@ Every output carries the JointState's stamp.
 Parameters
 ----------
 The shared robot description (section_lengths, max_bend, marker_size, ...; read
-only, from the /** section of the params file), and
-points_per_section (int, >= 1): backbone samples per section in the markers.
-diagnostics_period (s, > 0): how often /diagnostics is published.
+only, from the /** section of the params file), and the table
+SHAPE_PUBLISHER_PARAMETERS:
+points_per_section (int, 1..200): backbone samples per section in the markers.
+diagnostics_period (s, read only): how often /diagnostics is published.
+Bad or unknown start values stop the node with one line naming the parameter.
 
-Malformed JointStates (wrong names or length, non-finite values) are dropped,
-counted and warned about (throttled); no callback raises.
+Malformed JointStates (wrong names or length, non-finite values, a malformed stamp:
+sec < 0 or nanosec >= 1e9, a q whose shape is not finite) are dropped, counted and
+warned about (throttled); no callback raises.
 
 """
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseArray, PoseStamped
-from rcl_interfaces.msg import IntegerRange
+import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import MarkerArray
 
-from .ros_interface import (declare_robot_parameters, describe, diagnostic_array, DropCounter,
-                            joint_state_vector, pose_array, pose_stamped, positive,
-                            refuse_unless, RELIABLE_QOS, shape_markers, spin_node)
+from .params import ParamSpec, ParamTable, ParamType
+from .ros_interface import (declare_robot_parameters, declare_table, diagnostic_array,
+                            DropCounter, joint_state_vector, pose_array, pose_stamped,
+                            refuse_unknown_parameters, RELIABLE_QOS, shape_markers, spin_node,
+                            watch_table)
+
+SHAPE_PUBLISHER_PARAMETERS = ParamTable([
+    ParamSpec('points_per_section', ParamType.INT, 10,
+              'Backbone samples per section in trunk/markers.', range=(1, 200)),
+    ParamSpec('diagnostics_period', ParamType.FLOAT, 1.0, 'Period of /diagnostics (s).',
+              read_only=True, range=(0.01, 3600.0)),
+])
+"""The shape_publisher's own parameters."""
 
 
 class ShapePublisher(Node):
@@ -47,16 +60,10 @@ class ShapePublisher(Node):
         self.config = declare_robot_parameters(self)
         self.model = self.config.model()
         self.names = self.model.joint_names()
-        pps = describe('Backbone samples per section in trunk/markers.')
-        pps.integer_range = [IntegerRange(from_value=1, to_value=200, step=1)]
-        self.declare_parameter('points_per_section', 10, pps)
-        self.declare_parameter('diagnostics_period', 1.0,
-                               describe('Period of /diagnostics (s).', range_min=0.01,
-                                        range_max=3600.0))
-        self.add_on_set_parameters_callback(refuse_unless({
-            'points_per_section': lambda v: None if int(v) >= 1 else 'must be >= 1',
-            'diagnostics_period': positive,
-        }))
+        values = declare_table(self, SHAPE_PUBLISHER_PARAMETERS)
+        self.points_per_section = values['points_per_section']
+        watch_table(self, SHAPE_PUBLISHER_PARAMETERS, self._apply)
+        refuse_unknown_parameters(self)
         self.received = 0
         self.published = 0
         self.drops = DropCounter(self, 'joint_states')
@@ -67,26 +74,41 @@ class ShapePublisher(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
         self.create_subscription(JointState, 'trunk/joint_states', self.on_joint_state,
                                  RELIABLE_QOS)
-        self.create_timer(self.get_parameter('diagnostics_period').value,
-                          self.publish_diagnostics)
+        self.create_timer(values['diagnostics_period'], self.publish_diagnostics)
         self.get_logger().info(
             f'shape_publisher: {self.model.n_sections} sections, '
             f'{self.model.total_length:.3f} m')
 
+    def _apply(self, changes: dict) -> None:
+        """After set: take the new sampling."""
+        self.points_per_section = changes.get('points_per_section', self.points_per_section)
+
     def on_joint_state(self, msg: JointState) -> None:
-        """Publish the shape of one q; drop malformed messages."""
+        """Publish the shape of one q; drop malformed messages (nothing raises)."""
         self.received += 1
+        try:
+            self._publish_shape(msg)
+        except Exception as err:  # noqa: B902 - nothing may raise out of a callback
+            self.drops.drop(f'error {type(err).__name__}: {err}')
+
+    def _publish_shape(self, msg: JointState) -> None:
+        stamp = msg.header.stamp
+        if stamp.sec < 0 or stamp.nanosec >= 10 ** 9:
+            self.drops.drop('malformed stamp')
+            return
         q, problem = joint_state_vector(msg, self.names)
         if problem is not None:
             self.drops.drop(problem.value)
             return
         frames = self.model.frames(q)
-        stamp = msg.header.stamp
+        backbone = self.model.backbone(q, self.points_per_section)
+        if not (np.all(np.isfinite(frames)) and np.all(np.isfinite(backbone))):
+            self.drops.drop('shape not finite')
+            return
         self.tip_pub.publish(pose_stamped(frames[-1], stamp))
         self.sections_pub.publish(pose_array(frames[1:], stamp))
-        pps = int(self.get_parameter('points_per_section').value)
         self.markers_pub.publish(shape_markers(
-            frames, self.model.backbone(q, pps), stamp, self.config.marker_size,
+            frames, backbone, stamp, self.config.marker_size,
             self.config.marker_offset, self.config.body_radius))
         self.published += 1
 

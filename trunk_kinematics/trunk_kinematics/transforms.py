@@ -26,13 +26,35 @@ def quaternion_from_matrix(R: np.ndarray) -> np.ndarray:
     return -q if q[3] < 0.0 else q
 
 
+def unit_quaternion(xyzw: Sequence[float], min_norm: float = 1e-12) -> np.ndarray:
+    """
+    Return a quaternion (x, y, z, w) scaled to unit norm, (4,).
+
+    Scaled by its largest component before the norm, so that components near the
+    float range (1e200) do not overflow the norm to inf.
+
+    Raises
+    ------
+    ValueError
+        When it is not 4 finite values, or its norm is below ``min_norm``.
+
+    """
+    quat = np.asarray(xyzw, dtype=float).reshape(-1)
+    if quat.size != 4 or not np.all(np.isfinite(quat)):
+        raise ValueError('quaternion must be 4 finite values')
+    biggest = float(np.max(np.abs(quat)))
+    if biggest == 0.0:
+        raise ValueError('quaternion must be non-zero')
+    scaled = quat / biggest
+    norm = biggest * float(np.sqrt(scaled @ scaled))
+    if norm < min_norm:
+        raise ValueError('quaternion must be non-zero')
+    return scaled / float(np.sqrt(scaled @ scaled))
+
+
 def matrix_from_quaternion(xyzw: Sequence[float]) -> np.ndarray:
     """Return the rotation matrix (3, 3) of a quaternion (x, y, z, w), normalised."""
-    x, y, z, w = np.asarray(xyzw, dtype=float)
-    norm = np.sqrt(x * x + y * y + z * z + w * w)
-    if not np.isfinite(norm) or norm < 1e-12:
-        raise ValueError('quaternion must be finite and non-zero')
-    x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    x, y, z, w = unit_quaternion(xyzw)
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
