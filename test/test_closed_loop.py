@@ -24,7 +24,8 @@ from conftest import (closed_loop_nodes, dds_domain, log_tails, LoopWatch, NotCo
                       wait_until)
 import numpy as np
 from rclpy.node import NodeNameNonExistentError
-from trunk_kinematics import default_config_path, load_parameters, RobotConfig
+from trunk_controller import ControllerConfig
+from trunk_kinematics import default_config_path, RobotConfig
 from trunk_system.demo import DEFAULT_GOAL_Q, DEFAULT_OBSTACLE
 from trunk_system.report import fit_log_slope, task_error
 
@@ -43,7 +44,7 @@ def _scenario():
     model = cfg.model()
     p_d = model.task_pose(np.array(DEFAULT_GOAL_Q, dtype=float))
     obstacles = [(DEFAULT_OBSTACLE[:3], DEFAULT_OBSTACLE[3])]
-    beta = load_parameters(params, node='trunk_controller').get('beta')
+    beta = ControllerConfig.from_yaml(params).beta   # the table's default under the file's
     lam = float(np.min(np.atleast_1d(np.asarray(beta, dtype=float))))
     return params, cfg, model, p_d, obstacles, lam
 

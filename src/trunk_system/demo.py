@@ -258,8 +258,10 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 def _controller_parameters(params: str) -> dict:
-    from trunk_kinematics import load_parameters
-    return load_parameters(params, 'trunk_controller')
+    """Return the controller's core parameters: its table's defaults under the file's."""
+    import dataclasses
+    from trunk_controller import ControllerConfig
+    return dataclasses.asdict(ControllerConfig.from_yaml(params))
 
 
 def _controller_lambda(params: str) -> float:

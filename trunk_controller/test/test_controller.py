@@ -16,8 +16,16 @@ MODEL = CFG.model()
 BEND = CFG.workspace_bend
 
 
+# The model-only tests run on exact q (no estimate noise), so they use a finer filter and
+# tolerance than the node's defaults (CONTROLLER_PARAMETERS, tuned for vision estimates),
+# and no velocity limits, so that the envelope [37] is the law's own.
+MODEL_ONLY = {'beta': 1.0, 'gamma': 0.0, 'subtask': 'both', 'velocity_limits': None,
+              'singular_threshold': 2e-4, 'damping': 2e-4, 'tolerance': 1e-5}
+
+
 def _controller(**kwargs):
-    kwargs.setdefault('beta', 1.0)
+    for name, value in MODEL_ONLY.items():
+        kwargs.setdefault(name, value)
     kwargs.setdefault('body_radius', CFG.body_radius)
     return SetpointController(MODEL, **kwargs)
 
@@ -321,3 +329,94 @@ def test_status_and_diagnostics():
 def test_bad_settings_are_refused(kwargs):
     with pytest.raises(ValueError):
         _controller(**kwargs)
+
+
+def test_subtasks_do_not_move_the_tip_at_the_curvature_limits():
+    # joints capped at a curvature limit, the free joints' Jacobian near-singular (some
+    # sections almost straight): the subtasks go through the exact projector there, so
+    # J qdot is the same with and without them; the filtered one would leak (> 1e-3)
+    node_filter = {'singular_threshold': 0.02, 'damping': 0.02, 'escape_gain': 0.0}
+    rng = np.random.default_rng(1)
+    checked = 0
+    for _ in range(200):
+        q = MODEL.sample_q(rng, bend=BEND)
+        q[1::2] *= rng.choice([1.0, 0.02], MODEL.n_sections)
+        s = int(rng.integers(0, MODEL.n_sections))
+        q[2 * s + 1] = np.sign(rng.normal()) * (MODEL.max_bend[s] - 0.105) / \
+            MODEL.section_lengths[s]
+        q_goal = q.copy()
+        q_goal[2 * s + 1] *= 1.3
+        p_d = MODEL.task_pose(q_goal + rng.normal(0.0, 0.2, q.size))
+        q_r = MODEL.sample_q(rng, bend=BEND)
+        near = [(MODEL.backbone(q, 5)[7] + np.array([0.0, 0.0, 0.06]), 0.03)]
+        bare = _controller(subtask='none', **node_filter).compute(q, p_d, near)
+        sub = _controller(subtask='both', gamma=2.0, q_r=q_r, obstacle_gain=2e4,
+                          **node_filter).compute(q, p_d, near)
+        if not bare.limited_joints or bare.limited_joints != sub.limited_joints:
+            continue
+        free = np.ones(MODEL.n_joints, dtype=bool)
+        free[list(bare.limited_joints)] = False
+        J = MODEL.jacobian(q)
+        Jf_filtered, _ = filtered_pseudoinverse(J[:, free], 0.02, 0.02)
+        g = (sub.qdot - bare.qdot)[free]   # what the subtasks added on the free joints
+        assert np.linalg.norm(g) > 1e-6
+        assert_allclose(J @ sub.qdot, J @ bare.qdot, rtol=0.0, atol=1e-9)
+        g_posture = 2.0 * (q_r - q)[free]
+        leak = J[:, free] @ (g_posture - Jf_filtered @ (J[:, free] @ g_posture))
+        checked += bool(np.abs(leak).max() > 1e-3)
+    assert checked >= 3
+
+
+def test_configure_changes_gains_and_keeps_the_stall_history():
+    controller = _controller()
+    q = MODEL.sample_q(np.random.default_rng(30), bend=BEND)
+    p_d = MODEL.task_pose(MODEL.sample_q(np.random.default_rng(31), bend=BEND))
+    for k in range(5):
+        controller.step(q, p_d, t=0.1 * k)
+    history = (controller._goal.copy(), controller._ref_time, controller._ref_norm)
+    controller.configure(controller.config.replaced(beta=(3.0,), gamma=1.0))
+    assert controller.lam == 3.0 and controller.gamma == 1.0
+    assert_array_equal(controller._goal, history[0])
+    assert (controller._ref_time, controller._ref_norm) == history[1:]
+    # a bad config is refused whole: nothing changes
+    before = controller.config
+    with pytest.raises(ValueError, match='bend_margin'):
+        controller.configure(before.replaced(beta=(5.0,), bend_margin=2.0))
+    assert controller.config == before and controller.lam == 3.0
+    assert 'q_r must have 8 values' in controller.check(before.replaced(q_r=(0.0,) * 3))
+
+
+def test_the_table_is_the_one_source_of_the_defaults(tmp_path):
+    from trunk_controller import CONTROLLER_PARAMETERS, ControllerConfig
+    assert SetpointController(MODEL).config == ControllerConfig.from_values({})
+    assert ControllerConfig().beta == tuple(CONTROLLER_PARAMETERS['beta'].default)
+    assert SetpointController(MODEL).lam == 2.0   # the vision loop's beta
+    # an empty parameters file gives the table's values, not other ones
+    empty = tmp_path / 'empty.yaml'
+    empty.write_text('')
+    assert ControllerConfig.from_yaml(str(empty)) == ControllerConfig()
+    # every name the default YAML gives the controller is in its table and passes
+    from trunk_controller.controller_node import CONTROLLER_NODE_PARAMETERS
+    from trunk_kinematics import default_config_path
+    import yaml
+    with open(default_config_path(), 'r', encoding='utf-8') as f:
+        doc = yaml.safe_load(f)
+    for section in ('trunk_controller', '/trunk_controller'):
+        given = ((doc.get(section) or {}).get('ros__parameters')) or {}
+        CONTROLLER_NODE_PARAMETERS.resolve(given)   # ParamError names a bad one
+    # and a file that misspells one fails by name
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('trunk_controller:\n  ros__parameters:\n    gamma: 0.3\n    betta: [1.0]\n')
+    from trunk_kinematics import load_parameters
+    from trunk_kinematics.params import ParamError
+    with pytest.raises(ParamError, match='betta'):
+        CONTROLLER_NODE_PARAMETERS.resolve(load_parameters(str(bad), 'trunk_controller'))
+
+
+def test_goal_from_pose_survives_huge_quaternions():
+    p_d, status = goal_from_pose([0.1, 0.2, 0.5], [1e200, 0.0, 0.0, 0.0])
+    ref, _ = goal_from_pose([0.1, 0.2, 0.5], [1.0, 0.0, 0.0, 0.0])
+    assert status is GoalStatus.OK
+    assert_allclose(p_d, ref, atol=1e-15)
+    p_d, status = goal_from_pose([0.1, 0.2, 0.5], [1e-300, 0.0, 0.0, 0.0])
+    assert p_d is None and status is GoalStatus.ZERO_QUATERNION

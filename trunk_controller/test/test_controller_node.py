@@ -101,7 +101,9 @@ def ros():
 
 
 def _core(node: ControllerNode) -> SetpointController:
-    return node._build(node._values({}))
+    """Return a fresh core of the node's configuration (the same law, no history)."""
+    return SetpointController.from_config(node.model, node.controller.config,
+                                          node.config.body_radius)
 
 
 def test_one_command_per_estimate_with_its_stamp(ros):
@@ -234,12 +236,12 @@ def test_parameters_are_validated_on_set(ros):
         ('q_r', [0.0, 0.0], 'q_r'),
         ('input_timeout', 0.0, 'input_timeout'),
     ]
-    before = node.controller
+    before = node.controller.config
     for name, value, reason in refused:
         result = node.set_parameters([Parameter(name, value=value)])[0]
         assert not result.successful, name
         assert reason in result.reason
-        assert node.controller is before
+        assert node.controller.config == before
     # a good change is taken, and the controller follows it
     result = node.set_parameters([Parameter('beta', value=[2.0, 3.0, 2.0, 4.0, 2.5]),
                                   Parameter('input_timeout', value=0.25)])
@@ -288,3 +290,187 @@ def test_obstacles_reach_the_controller(ros):
     pub.publish(sphere_markers(obstacles[:1], _stamp(T0_NS), frame_id='trunk_camera_optical'))
     assert ros.spin_until(lambda: loop.node.obstacle_drops.total == 1, timeout=5.0)
     assert len(loop.node.obstacles) == 2
+
+
+# ------------------------------------------------------------------ hostile input
+def _sane(loop) -> None:
+    """Check that every command so far is finite and within the velocity limits."""
+    limits = loop.node.controller.velocity_limits
+    for c in loop.commands:
+        v = np.asarray(c.velocity)
+        assert np.all(np.isfinite(v)) and np.all(np.abs(v) <= limits)
+
+
+def _stamp_after(loop, kind: str) -> TimeMsg:
+    if kind == 'negative':
+        return TimeMsg(sec=-1, nanosec=0)
+    if kind == '2038':
+        return TimeMsg(sec=2147483647, nanosec=0)
+    if kind == 'nanosec':
+        return TimeMsg(sec=loop.now_ns // 10 ** 9, nanosec=4294967295)
+    return _stamp(loop.now_ns + 60 * 10 ** 9)   # now + 60 s
+
+
+@pytest.mark.parametrize('kind', ['negative', '2038', 'now+60s', 'nanosec'])
+def test_one_bad_stamp_neither_kills_nor_silences_the_watchdog(ros, kind):
+    loop = Loop(ros)
+    model = loop.node.model
+    q = model.sample_q(np.random.default_rng(40), bend=0.6)
+    loop.start()
+    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(41), bend=0.6)))
+    step = 10 ** 7
+    for k in range(3):
+        loop.send_estimate(q, T0_NS + k * step)
+    received_ns = loop.now_ns   # the clock when the last good estimate came
+    before = len(loop.commands)
+    loop.estimate_pub.publish(make_joint_state(loop.names, _stamp_after(loop, kind),
+                                               position=q))
+    assert ros.spin_until(lambda: loop.node.received == 4, timeout=5.0)
+    assert ros.spin_until(lambda: len(loop.commands) > before, timeout=5.0)
+    answer = loop.commands[before]
+    assert_array_equal(answer.velocity, np.zeros(model.n_joints))
+    assert loop.node.estimate_drops.total == 1
+    assert _ns(answer.header.stamp) >= 0 and answer.header.stamp.nanosec < 10 ** 9
+    # input stops: the watchdog zeroes within input_timeout plus one period (by the clock)
+    watchdog = loop.node.watchdog_commands
+    t = loop.now_ns
+    while loop.node.watchdog_commands == watchdog and t < received_ns + 10 ** 9:
+        t += 5 * 10 ** 6
+        loop.set_clock(t)
+        ros.spin_for(0.02)
+    assert loop.node.watchdog_commands > watchdog
+    first = loop.commands[-(loop.node.watchdog_commands - watchdog)]
+    waited = (_ns(first.header.stamp) - received_ns) * 1e-9
+    assert 0.1 < waited <= 0.1 + 0.02 + 0.005 + 1e-9
+    _sane(loop)
+
+
+def test_estimates_going_back_in_time_are_refused(ros):
+    loop = Loop(ros)
+    model = loop.node.model
+    q = model.sample_q(np.random.default_rng(42), bend=0.6)
+    loop.start()
+    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(43), bend=0.6)))
+    loop.send_estimate(q, T0_NS + 3 * 10 ** 7)
+    cmd = loop.send_estimate(q, T0_NS + 2 * 10 ** 7)   # 10 ms earlier than the last
+    assert_array_equal(cmd.velocity, np.zeros(model.n_joints))
+    assert loop.node.estimate_drops.counts == {'stamp before the previous estimate': 1}
+    cmd = loop.send_estimate(q, T0_NS + 4 * 10 ** 7)
+    assert np.any(np.asarray(cmd.velocity) != 0.0)
+
+
+class _Lines:
+    """A logger stand-in that keeps the lines (and passes them on)."""
+
+    def __init__(self, logger) -> None:
+        self.logger, self.info_lines = logger, []
+
+    def info(self, text, **kwargs):
+        self.info_lines.append(text)
+        return self.logger.info(text, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.logger, name)
+
+
+def test_hostile_goals_are_refused_and_a_flood_is_throttled(ros):
+    loop = Loop(ros)
+    node = loop.node
+    lines = _Lines(node.get_logger())
+    node._logger = lines   # rclpy's Node.get_logger() returns this attribute
+    loop.start()
+    huge = pose_stamped(np.eye(4), _stamp(T0_NS))
+    huge.pose.position.z = 0.5
+    huge.pose.orientation.x, huge.pose.orientation.w = 1e200, 0.0
+    loop.goal_pub.publish(huge)
+    assert ros.spin_until(lambda: node.goal is not None, timeout=5.0)
+    assert np.all(np.isfinite(node.goal))
+    assert_allclose(node.goal[3:], [0.0, np.pi], atol=1e-12)   # z axis turned down
+    far = pose_stamped(np.eye(4), _stamp(T0_NS))
+    far.pose.position.x = 1e6
+    loop.goal_pub.publish(far)
+    assert ros.spin_until(lambda: node.goal_drops.total == 1, timeout=5.0)
+    assert node.goal_drops.counts == {'position beyond goal_max_distance': 1}
+    # a flood of 30 different goals: each taken and counted, far fewer lines
+    for k in range(30):
+        T = np.eye(4)
+        T[:3, 3] = [0.01 * k, 0.0, 0.6]
+        loop.goal_pub.publish(pose_stamped(T, _stamp(T0_NS)))
+        assert ros.spin_until(lambda: node.goals == 2 + k, timeout=5.0)
+    assert node.goals == 31
+    assert len(lines.info_lines) <= 3, lines.info_lines
+    q = node.model.sample_q(np.random.default_rng(44), bend=0.6)
+    loop.send_estimate(q, T0_NS + 10 ** 7)
+    _sane(loop)
+
+
+def test_hostile_obstacles_are_capped_refused_and_counted(ros):
+    loop = Loop(ros, max_obstacles=16)
+    node = loop.node
+    pub = loop.probe.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
+    assert ros.wait_for_subscribers(pub)
+    loop.start()
+    loop.send_goal(node.model.tip_frame(node.model.sample_q(np.random.default_rng(45),
+                                                            bend=0.6)))
+    many = [(np.array([0.5, 0.5, 0.001 * k]), 0.02) for k in range(1000)]
+    pub.publish(sphere_markers(many, _stamp(T0_NS), replace=True))
+    assert ros.spin_until(lambda: len(node.obstacles) == 16, timeout=10.0)
+    assert node.obstacle_drops.counts == {'beyond max_obstacles': 984}
+    hostile = [(np.array([0.0, 1e6, 0.0]), 0.1), (np.array([0.2, 0.0, 0.3]), 1e6),
+               (np.array([np.nan, 0.0, 0.3]), 0.1), (np.array([0.3, 0.3, 0.3]), 0.05)]
+    pub.publish(sphere_markers(hostile, _stamp(T0_NS), replace=True))
+    assert ros.spin_until(lambda: len(node.obstacles) == 1, timeout=5.0)
+    assert_allclose(node.obstacles[0][0], [0.3, 0.3, 0.3])
+    assert node.obstacle_drops.counts['beyond obstacle_max_distance'] == 2
+    assert node.obstacle_drops.counts['not a finite ADD SPHERE'] == 1
+    q = node.model.sample_q(np.random.default_rng(46), bend=0.6)
+    cmd = loop.send_estimate(q, T0_NS + 10 ** 7)
+    assert np.any(np.asarray(cmd.velocity) != 0.0)
+    _sane(loop)
+    loop.diags.clear()
+    loop.set_clock(T0_NS + 2 * 10 ** 9)   # the diagnostics period passes on the node clock
+    assert ros.spin_until(lambda: loop.diags, timeout=5.0)
+    keys = {kv.key: kv.value for kv in loop.diags[-1].status[0].values}
+    assert keys['obstacle markers dropped'] == str(node.obstacle_drops.total)
+
+
+def test_a_change_is_applied_after_set_and_keeps_the_stall_history(ros):
+    loop = Loop(ros)
+    node = loop.node
+    model = node.model
+    q = model.sample_q(np.random.default_rng(47), bend=0.6)
+    loop.start()
+    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(48), bend=0.6)))
+    for k in range(3):
+        loop.send_estimate(q, T0_NS + k * 10 ** 7)
+    core = node.controller
+    history = (core._goal.copy(), core._ref_time, core._ref_norm)
+    assert node.set_parameters([Parameter('gamma', value=1), Parameter('beta', value=[3.0]),
+                                Parameter('future_tolerance', value=0.2)])[0].successful
+    assert node.controller is core and core.gamma == 1.0 and core.lam == 3.0
+    assert node.future_tolerance == 0.2
+    assert_array_equal(core._goal, history[0])
+    assert (core._ref_time, core._ref_norm) == history[1:]
+    for name, value in (('gamma', 'big'), ('gamma', float('nan')), ('beta', 2.0),
+                        ('max_obstacles', 1.5), ('bend_margin', 2.0)):
+        result = node.set_parameters([Parameter(name, value=value)])[0]
+        assert not result.successful and name in result.reason, (name, result.reason)
+    assert core.gamma == 1.0 and core.lam == 3.0 and node.controller is core
+
+
+def test_bad_or_unknown_start_values_stop_the_node_naming_them(ros):
+    from trunk_kinematics.params import ParamError
+    base = [Parameter(k, value=v) for k, v in load_parameters().items()]
+    for name, value, reason in (('betta', [1.0], 'unknown'), ('gamma', 'big', 'number'),
+                                ('beta', 2.0, 'scalar'), ('q_r', [0.0] * 3, '8 entries'),
+                                ('diagnostics_period', 0.0, 'diagnostics_period')):
+        with pytest.raises(ParamError) as err:
+            ControllerNode(context=ros.context,
+                           parameter_overrides=base + [Parameter(name, value=value)])
+        assert err.value.name == name and reason in str(err.value), str(err.value)
+    # no controller section at all (an empty file): the table's values
+    node = ros.add(ControllerNode(context=ros.context, parameter_overrides=base +
+                                  [Parameter('gamma', value=1)]))
+    assert node.controller.lam == 2.0 and node.controller.singular_threshold == 0.02
+    assert node.controller.gamma == 1.0
+    assert list(node.get_parameter('q_r').value) == [0.0] * 8

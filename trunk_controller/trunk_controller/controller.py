@@ -38,18 +38,23 @@ with what a real servo needs on top:
 * Non-finite input gives a zero output and ``HALTED_INVALID_INPUT``.
 """
 
+import dataclasses
 from dataclasses import dataclass, field
 import enum
 import math
-from typing import Optional, Sequence, Tuple, Union
+from typing import Any, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
-from trunk_kinematics import matrix_from_quaternion, tangent_angles, TrunkModel
+from trunk_kinematics import (load_parameters, matrix_from_quaternion, tangent_angles,
+                              TrunkModel, unit_quaternion)
+from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 
 ArrayLike = Union[Sequence[float], np.ndarray]
 Obstacles = Sequence[Tuple[ArrayLike, float]]
 
 SUBTASK_MODES = ('posture', 'obstacles', 'both', 'none')
+NODE_NAME = 'trunk_controller'
+"""The controller node's default name: its section of the parameters file."""
 
 
 class ControllerStatus(enum.Enum):
@@ -138,10 +143,12 @@ def goal_from_pose(position: ArrayLike, quaternion_xyzw: ArrayLike
     if x.size != 3 or quat.size != 4 or not (np.all(np.isfinite(x))
                                              and np.all(np.isfinite(quat))):
         return None, GoalStatus.NOT_FINITE
-    norm = float(np.linalg.norm(quat))
-    if norm < 1e-9:
+    try:
+        # scaled before the norm: a component of 1e200 does not overflow it
+        unit = unit_quaternion(quat, min_norm=1e-9)
+    except ValueError:
         return None, GoalStatus.ZERO_QUATERNION
-    R = matrix_from_quaternion(quat / norm)
+    R = matrix_from_quaternion(unit)
     theta_x, theta_y = tangent_angles(R[:, 2])
     return np.array([x[0], x[1], x[2], theta_x, theta_y]), GoalStatus.OK
 
@@ -268,6 +275,20 @@ def clearance_penalty(model: TrunkModel, q: ArrayLike, centres: np.ndarray,
     return penalty, gradient, float(d.min())
 
 
+def _exact_null_projection(J: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """
+    Return (I - J^+ J) g with the exact pseudoinverse, (n,).
+
+    The subtasks go through it: with the filtered J# in its place, J (I - J# J) g is
+    not 0 in the filtered directions, and a strong obstacle gradient then holds the
+    tip off the goal (2.6 mm at threshold 0.02 in the default scenario).
+    """
+    if not np.any(g):
+        return np.zeros_like(g)
+    J_exact = np.linalg.pinv(J, rcond=1e-10)
+    return g - J_exact @ (J @ g)
+
+
 def _as_limits(value, n_joints: int, what: str) -> Optional[np.ndarray]:
     """Return per-joint limits (2N,) from None, a scalar, (2,) phi/kappa or (2N,)."""
     if value is None:
@@ -283,10 +304,141 @@ def _as_limits(value, n_joints: int, what: str) -> Optional[np.ndarray]:
     return v
 
 
+# ------------------------------------------------------------------ parameters
+def _not_empty(value) -> Optional[str]:
+    return None if len(value) >= 1 else 'must have 1, 2 or 2N entries'
+
+
+CONTROLLER_PARAMETERS = ParamTable([
+    ParamSpec('beta', ParamType.FLOAT_LIST, (2.0,),
+              'Task gain beta (1/s): 1 value or the 5 diagonal entries; lambda = min(beta) '
+              'sets the envelope [37].', range=(1e-6, 1e3), length=(1, 5)),
+    ParamSpec('gamma', ParamType.FLOAT, 0.5,
+              'Posture subtask gain gamma of g = gamma (q_r - q) [35] (1/s).',
+              range=(0.0, 1e3)),
+    ParamSpec('q_r', ParamType.FLOAT_LIST, None,
+              "Posture of the posture subtask, q (rad, 1/m); the node's default is the "
+              "robot's q_ref."),
+    ParamSpec('subtask', ParamType.STR, 'obstacles',
+              'Null-space subtask: which terms make g.', choices=SUBTASK_MODES),
+    ParamSpec('clearance_margin', ParamType.FLOAT, 0.02,
+              'Clearance kept between body and obstacle surfaces (m).', range=(0.0, 10.0)),
+    ParamSpec('obstacle_influence', ParamType.FLOAT, 0.03,
+              'The clearance penalty acts below clearance_margin + this (m).',
+              range=(0.0, 10.0)),
+    ParamSpec('obstacle_gain', ParamType.FLOAT, 2e4,
+              "Gain of the clearance penalty gradient in g (1/(m^2 s) in q's units squared).",
+              range=(0.0, 1e9)),
+    ParamSpec('points_per_section', ParamType.INT, 5,
+              'Backbone samples per section for the clearance.', range=(1, 100)),
+    ParamSpec('velocity_limits', ParamType.FLOAT_LIST, (2.0, 10.0),
+              'Joint velocity limits (phi rad/s, kappa 1/(m s)): 1 value, (phi, kappa) or 2N '
+              'values; the whole vector is scaled to respect them.', range=(1e-9, 1e6),
+              check=_not_empty),
+    ParamSpec('bend_margin', ParamType.FLOAT, 0.1,
+              'Curvature limit margin: |kappa l| <= max_bend - this (rad).',
+              range=(0.0, math.pi)),
+    ParamSpec('limit_gain', ParamType.FLOAT, 5.0,
+              'Outward curvature rate near a limit <= this times the room left (1/s).',
+              range=(1e-6, 1e6)),
+    ParamSpec('singular_threshold', ParamType.FLOAT, 0.02,
+              'Singular values of J below this are filtered; above, J# = J^+. 0.02 keeps '
+              'the noise of vision estimates near the straight pose (phi columns of J '
+              '~1e-3) from being inverted into saturating twist rates.',
+              range=(1e-12, 1e3)),
+    ParamSpec('damping', ParamType.FLOAT, 0.02,
+              'Damping of the filtered singular values.', range=(1e-12, 1e3)),
+    ParamSpec('escape_gain', ParamType.FLOAT, 1.0,
+              'Rate of the straight-pose singularity escape (1/s).', range=(0.0, 1e3)),
+    ParamSpec('escape_bend', ParamType.FLOAT, 0.05,
+              'A section counts as straight for the escape below |kappa l| = this (rad).',
+              range=(0.0, math.pi)),
+    ParamSpec('tolerance', ParamType.FLOAT, 5e-3,
+              "||e|| at or below this counts as converged; above the estimate's noise, or "
+              'a noisy plateau reads as GOAL_UNREACHABLE.', range=(1e-12, 10.0)),
+    ParamSpec('stall_time', ParamType.FLOAT, 2.0,
+              'GOAL_UNREACHABLE when ||e|| has not fallen by stall_fraction for this long '
+              '(s).', range=(1e-6, 1e6)),
+    ParamSpec('stall_fraction', ParamType.FLOAT, 1e-3,
+              'Relative decrease of ||e|| that counts as progress over stall_time.',
+              range=(1e-9, 1.0)),
+    ParamSpec('unreachable_damping', ParamType.FLOAT, 0.01,
+              'Damping of the least-squares inverse used once a goal is unreachable.',
+              range=(1e-9, 1e3)),
+])
+"""The controller core's parameters: the one source of their defaults."""
+
+_D = {k: tuple(v) if isinstance(v, list) else v
+      for k, v in CONTROLLER_PARAMETERS.defaults().items()}
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The settings of a SetpointController (the names of CONTROLLER_PARAMETERS)."""
+
+    beta: Union[float, ArrayLike] = _D['beta']
+    gamma: float = _D['gamma']
+    q_r: Optional[ArrayLike] = None
+    subtask: str = _D['subtask']
+    clearance_margin: float = _D['clearance_margin']
+    obstacle_influence: float = _D['obstacle_influence']
+    obstacle_gain: float = _D['obstacle_gain']
+    points_per_section: int = _D['points_per_section']
+    velocity_limits: Optional[ArrayLike] = _D['velocity_limits']
+    bend_margin: float = _D['bend_margin']
+    limit_gain: float = _D['limit_gain']
+    singular_threshold: float = _D['singular_threshold']
+    damping: float = _D['damping']
+    escape_gain: float = _D['escape_gain']
+    escape_bend: float = _D['escape_bend']
+    tolerance: float = _D['tolerance']
+    stall_time: float = _D['stall_time']
+    stall_fraction: float = _D['stall_fraction']
+    unreachable_damping: float = _D['unreachable_damping']
+
+    def __post_init__(self) -> None:
+        """Hold the vector settings as tuples, so that configs compare by value."""
+        for name in ('beta', 'q_r', 'velocity_limits'):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, (int, float)):
+                object.__setattr__(self, name,
+                                   tuple(float(v) for v in np.asarray(value).reshape(-1)))
+
+    @classmethod
+    def from_values(cls, values: Mapping[str, Any]) -> 'ControllerConfig':
+        """
+        Build from parameter values (the table's names), coerced and checked.
+
+        Names not given take the table's defaults; q_r, which has none, stays None
+        (no posture term) unless given.
+
+        Raises
+        ------
+        ParamError
+            Naming the first unknown or refused parameter.
+
+        """
+        return cls(**CONTROLLER_PARAMETERS.resolve(values))
+
+    @classmethod
+    def from_yaml(cls, path: Optional[str] = None) -> 'ControllerConfig':
+        """Read the trunk_controller section of a parameters file (default: the installed)."""
+        section = load_parameters(path, NODE_NAME)
+        return cls.from_values({k: v for k, v in section.items()
+                                if k in CONTROLLER_PARAMETERS})
+
+    def replaced(self, **changes: Any) -> 'ControllerConfig':
+        """Return a copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+
 # ------------------------------------------------------------------ controller
 class SetpointController:
     """
     The setpoint regulation law [34] with filtered pseudoinverse, subtasks and limits.
+
+    The defaults of the keywords are those of CONTROLLER_PARAMETERS (the node's
+    defaults too); ``configure`` changes them later without losing step()'s history.
 
     Parameters
     ----------
@@ -322,7 +474,7 @@ class SetpointController:
         Singular values of J below this are filtered (J's units: m and rad per rad
         and 1/m); above it J# = J^+.
     damping : float
-        Damping of the filtered singular values (same units); default the threshold.
+        Damping of the filtered singular values (same units); None: the threshold.
     escape_gain : float
         Rate (1/s) at which the twists of straight distal sections turn towards the
         tip error's direction while J is near the straight-pose singularity.
@@ -340,73 +492,119 @@ class SetpointController:
 
     """
 
-    def __init__(self, model: TrunkModel, beta: Union[float, ArrayLike] = 1.0,
-                 gamma: float = 0.0, q_r: Optional[ArrayLike] = None,
-                 subtask: str = 'both', body_radius: float = 0.03,
-                 clearance_margin: float = 0.02, obstacle_influence: float = 0.03,
-                 obstacle_gain: float = 2e4, points_per_section: int = 5,
-                 velocity_limits=None, bend_margin: float = 0.1, limit_gain: float = 5.0,
-                 singular_threshold: float = 2e-4, damping: Optional[float] = None,
-                 escape_gain: float = 1.0, escape_bend: float = 0.05,
-                 tolerance: float = 1e-5, stall_time: float = 2.0,
-                 stall_fraction: float = 1e-3, unreachable_damping: float = 0.01
-                 ) -> None:
+    def __init__(self, model: TrunkModel, beta: Union[float, ArrayLike] = _D['beta'],
+                 gamma: float = _D['gamma'], q_r: Optional[ArrayLike] = None,
+                 subtask: str = _D['subtask'], body_radius: float = 0.03,
+                 clearance_margin: float = _D['clearance_margin'],
+                 obstacle_influence: float = _D['obstacle_influence'],
+                 obstacle_gain: float = _D['obstacle_gain'],
+                 points_per_section: int = _D['points_per_section'],
+                 velocity_limits=_D['velocity_limits'],
+                 bend_margin: float = _D['bend_margin'],
+                 limit_gain: float = _D['limit_gain'],
+                 singular_threshold: float = _D['singular_threshold'],
+                 damping: Optional[float] = _D['damping'],
+                 escape_gain: float = _D['escape_gain'],
+                 escape_bend: float = _D['escape_bend'],
+                 tolerance: float = _D['tolerance'], stall_time: float = _D['stall_time'],
+                 stall_fraction: float = _D['stall_fraction'],
+                 unreachable_damping: float = _D['unreachable_damping']) -> None:
         self.model = model
+        if not (math.isfinite(body_radius) and body_radius >= 0.0):
+            raise ValueError(f'body_radius must be finite and >= 0, got {body_radius}')
+        self.body_radius = float(body_radius)
+        self.config = ControllerConfig(
+            beta=beta, gamma=gamma, q_r=q_r, subtask=subtask,
+            clearance_margin=clearance_margin, obstacle_influence=obstacle_influence,
+            obstacle_gain=obstacle_gain, points_per_section=points_per_section,
+            velocity_limits=velocity_limits, bend_margin=bend_margin,
+            limit_gain=limit_gain, singular_threshold=singular_threshold,
+            damping=singular_threshold if damping is None else damping,
+            escape_gain=escape_gain, escape_bend=escape_bend, tolerance=tolerance,
+            stall_time=stall_time, stall_fraction=stall_fraction,
+            unreachable_damping=unreachable_damping)
+        self.configure(self.config)
+        self.reset()
+
+    @classmethod
+    def from_config(cls, model: TrunkModel, config: 'ControllerConfig',
+                    body_radius: float = 0.03) -> 'SetpointController':
+        """Make a controller from a ControllerConfig (e.g. ``ControllerConfig.from_values``)."""
+        return cls(model, body_radius=body_radius, **dataclasses.asdict(config))
+
+    def check(self, config: 'ControllerConfig') -> Optional[str]:
+        """Return why ``config`` cannot be applied to this robot, or None when it can."""
+        try:
+            self._checked(config)
+        except (TypeError, ValueError) as err:
+            return str(err)
+        return None
+
+    def configure(self, config: 'ControllerConfig') -> None:
+        """
+        Apply new gains and settings, keeping step()'s progress (stall) history.
+
+        Raises
+        ------
+        ValueError
+            With the reason; the controller is then unchanged.
+
+        """
+        values = self._checked(config)
+        for name, value in values.items():
+            setattr(self, name, value)
+        self.config = config
+
+    def _checked(self, c: 'ControllerConfig') -> dict:
+        """Return the attributes of a config, checked against the model (ValueError)."""
+        model = self.model
         n = model.n_joints
-        beta = np.broadcast_to(np.asarray(beta, dtype=float), (5,)).copy()
-        if not np.all(np.isfinite(beta)) or np.any(beta <= 0.0):
-            raise ValueError(f'beta must be finite and > 0, got {beta}')
-        self.beta = beta
-        if not (math.isfinite(gamma) and gamma >= 0.0):
-            raise ValueError(f'gamma must be finite and >= 0, got {gamma}')
-        self.gamma = float(gamma)
-        if q_r is not None:
-            q_r = model.check_q(q_r).copy()
+        beta = np.asarray(c.beta, dtype=float).reshape(-1)
+        if beta.size not in (1, 5):
+            raise ValueError(f'beta must be a scalar or 5 values, got {c.beta}')
+        beta = np.broadcast_to(beta, (5,)).copy()
+        if not (np.all(np.isfinite(beta)) and np.all(beta > 0.0)):
+            raise ValueError(f'beta must be finite and > 0, got {c.beta}')
+        if not (math.isfinite(c.gamma) and c.gamma >= 0.0):
+            raise ValueError(f'gamma must be finite and >= 0, got {c.gamma}')
+        q_r = None
+        if c.q_r is not None:
+            q_r = np.asarray(c.q_r, dtype=float).reshape(-1)
+            if q_r.size != n:
+                raise ValueError(f'q_r must have {n} values, got {q_r.size}')
             if not np.all(np.isfinite(q_r)):
                 raise ValueError('q_r must be finite')
-        self.q_r = q_r
-        if subtask not in SUBTASK_MODES:
-            raise ValueError(f'subtask must be one of {SUBTASK_MODES}, got {subtask!r}')
-        self.subtask = subtask
-        for name, value in (('body_radius', body_radius),
-                            ('clearance_margin', clearance_margin),
-                            ('obstacle_influence', obstacle_influence),
-                            ('obstacle_gain', obstacle_gain), ('bend_margin', bend_margin),
-                            ('escape_gain', escape_gain), ('escape_bend', escape_bend)):
+        if c.subtask not in SUBTASK_MODES:
+            raise ValueError(f'subtask must be one of {SUBTASK_MODES}, got {c.subtask!r}')
+        for name in ('clearance_margin', 'obstacle_influence', 'obstacle_gain',
+                     'bend_margin', 'escape_gain', 'escape_bend'):
+            value = getattr(c, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f'{name} must be finite and >= 0, got {value}')
-        for name, value in (('limit_gain', limit_gain), ('tolerance', tolerance),
-                            ('stall_time', stall_time), ('stall_fraction', stall_fraction),
-                            ('singular_threshold', singular_threshold),
-                            ('unreachable_damping', unreachable_damping)):
+        for name in ('limit_gain', 'tolerance', 'stall_time', 'stall_fraction',
+                     'singular_threshold', 'damping', 'unreachable_damping'):
+            value = getattr(c, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f'{name} must be finite and > 0, got {value}')
-        if np.any(bend_margin >= model.max_bend):
-            raise ValueError(f'bend_margin {bend_margin} leaves no range below max_bend '
+        if np.any(c.bend_margin >= model.max_bend):
+            raise ValueError(f'bend_margin {c.bend_margin} leaves no range below max_bend '
                              f'{model.max_bend}')
-        self.body_radius = float(body_radius)
-        self.clearance_margin = float(clearance_margin)
-        self.obstacle_influence = float(obstacle_influence)
-        self.obstacle_gain = float(obstacle_gain)
-        self.points_per_section = int(points_per_section)
-        if self.points_per_section < 1:
+        if int(c.points_per_section) < 1:
             raise ValueError('points_per_section must be >= 1')
-        self.velocity_limits = _as_limits(velocity_limits, n, 'velocity_limits')
-        self.bend_margin = float(bend_margin)
-        self.limit_gain = float(limit_gain)
-        self.singular_threshold = float(singular_threshold)
-        damping = self.singular_threshold if damping is None else float(damping)
-        if not (math.isfinite(damping) and damping > 0.0):
-            raise ValueError(f'damping must be finite and > 0, got {damping}')
-        self.damping = damping
-        self.unreachable_damping = float(unreachable_damping)
-        self.escape_gain = float(escape_gain)
-        self.escape_bend = float(escape_bend)
-        self.tolerance = float(tolerance)
-        self.stall_time = float(stall_time)
-        self.stall_fraction = float(stall_fraction)
-        self.kappa_max = (model.max_bend - self.bend_margin) / model.section_lengths
-        self.reset()
+        return {
+            'beta': beta, 'gamma': float(c.gamma), 'q_r': q_r, 'subtask': c.subtask,
+            'clearance_margin': float(c.clearance_margin),
+            'obstacle_influence': float(c.obstacle_influence),
+            'obstacle_gain': float(c.obstacle_gain),
+            'points_per_section': int(c.points_per_section),
+            'velocity_limits': _as_limits(c.velocity_limits, n, 'velocity_limits'),
+            'bend_margin': float(c.bend_margin), 'limit_gain': float(c.limit_gain),
+            'singular_threshold': float(c.singular_threshold), 'damping': float(c.damping),
+            'unreachable_damping': float(c.unreachable_damping),
+            'escape_gain': float(c.escape_gain), 'escape_bend': float(c.escape_bend),
+            'tolerance': float(c.tolerance), 'stall_time': float(c.stall_time),
+            'stall_fraction': float(c.stall_fraction),
+            'kappa_max': (model.max_bend - float(c.bend_margin)) / model.section_lengths}
 
     @property
     def lam(self) -> float:
@@ -492,29 +690,27 @@ class SetpointController:
             points = self.model.backbone(q, self.points_per_section)
             min_clearance = float(clearances(points, centres, radii, self.body_radius).min())
         near_singular = bool(sigma[-1] < self.singular_threshold)
-        # The subtasks go through the exact null-space projector I - J^+ J: with the
-        # filtered J# in its place, J (I - J# J) g is not 0 in the filtered directions,
-        # and a strong obstacle gradient then holds the tip off the goal (2.6 mm at
-        # threshold 0.02 in the default scenario).
+        # the subtasks go through the exact null-space projector I - J^+ J (see
+        # _exact_null_projection), here and at the curvature limits
         if np.any(g):
-            J_exact = np.linalg.pinv(J, rcond=1e-10)
-            qdot += g - J_exact @ (J @ g)
+            qdot += _exact_null_projection(J, g)
+        g_escape = np.zeros(n)
         if escape and near_singular and self.escape_gain > 0.0:
             # the escape is meant to act where J is singular: its filtered projection
             # lets it bend the straight sections out of the singularity
             g_escape = self._escape(q, e, sigma)
             qdot += g_escape - J_pinv @ (J @ g_escape)
-            g = g + g_escape
 
-        qdot, limited = self._curvature_limits(q, qdot, J, inverse, e, g)
+        qdot, limited = self._curvature_limits(q, qdot, J, inverse, e, g, g_escape)
+        if not np.all(np.isfinite(qdot)):
+            return halted
         scale = 1.0
         if self.velocity_limits is not None:
             ratio = float(np.max(np.abs(qdot) / self.velocity_limits))
             if ratio > 1.0:
                 scale = 1.0 / ratio
-                qdot = qdot * scale
-        if not np.all(np.isfinite(qdot)):
-            return halted
+                # the clip only removes the rounding of the division: never beyond a limit
+                qdot = np.clip(qdot * scale, -self.velocity_limits, self.velocity_limits)
 
         progress = math.nan
         if e_norm > 0.0:
@@ -629,7 +825,7 @@ class SetpointController:
         return g
 
     def _curvature_limits(self, q: np.ndarray, qdot: np.ndarray, J: np.ndarray,
-                          inverse, e: np.ndarray, g: np.ndarray
+                          inverse, e: np.ndarray, g: np.ndarray, g_escape: np.ndarray
                           ) -> Tuple[np.ndarray, list]:
         """
         Cap outward curvature rates near the limits and re-solve the task without them.
@@ -637,7 +833,10 @@ class SetpointController:
         Allowed rate of kappa_s towards its bound: limit_gain * (bound - kappa_s) (a
         first-order barrier; negative when beyond the bound, which pulls back). The
         capped joints are fixed at their allowed rate and the task rate -beta e is
-        re-solved on the remaining joints, repeatedly, until no joint exceeds.
+        re-solved on the remaining joints, repeatedly, until no joint exceeds. As in
+        compute(), the subtasks ``g`` go through the exact projector of the free
+        joints' Jacobian (so they do not change J qdot), the escape ``g_escape``
+        through the filtered one.
         """
         kappa = q[1::2]
         upper = self.limit_gain * (self.kappa_max - kappa)
@@ -661,8 +860,9 @@ class SetpointController:
             task_rate = -(self.beta * e) - J[:, fixed] @ fixed_rate[fixed]
             Jf_pinv, _ = inverse(Jf)
             sub = Jf_pinv @ task_rate
-            gf = g[free]
-            sub += gf - Jf_pinv @ (Jf @ gf)
+            sub += _exact_null_projection(Jf, g[free])
+            ef = g_escape[free]
+            sub += ef - Jf_pinv @ (Jf @ ef)
             out = fixed_rate.copy()
             out[free] = sub
         return out, sorted(limited)

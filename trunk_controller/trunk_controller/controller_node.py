@@ -9,63 +9,75 @@ null-space subtasks). A watchdog zeroes the command when estimates stop.
 Subscriptions
 -------------
 trunk/joint_states (sensor_msgs/JointState, position = q), reliable depth 10.
+    Refused (counted, zero command): wrong names or length, non-finite values, a
+    malformed stamp (sec < 0 or nanosec >= 1e9; the zero command then carries the
+    clock's now), a stamp later than the node clock by more than future_tolerance,
+    one before the last accepted estimate's, one older than input_timeout.
 trunk/goal_pose (geometry_msgs/PoseStamped in trunk_base), transient local depth 1:
     p_d from the position and the z axis of the orientation; non-finite values, a
-    zero quaternion or another frame are refused with a reason (the last good goal
-    stays).
+    zero quaternion, a position beyond goal_max_distance or another frame are
+    refused with a reason (the last good goal stays). Goals are logged when they
+    change, at most once a second, and counted.
 trunk/obstacles (visualization_msgs/MarkerArray of SPHERE markers in trunk_base),
     transient local depth 1: replaces the set; markers in another frame refuse the
-    whole message.
+    whole message; spheres beyond obstacle_max_distance (centre or radius) are
+    refused, and those beyond the first max_obstacles ignored, each counted.
+
+Every refused message is counted in /diagnostics and warned about (rate-limited);
+no callback raises.
 
 Publications
 ------------
 trunk/velocity_command (sensor_msgs/JointState, velocity = qdot, names phi1,
     kappa1, ...), reliable depth 10: one per estimate received, with its stamp; zero
-    when the estimate is invalid or stale or there is no goal yet; and, while no
-    valid estimate has come for input_timeout, zeros every watchdog_period (stamped
-    with the node clock's now) until estimates return.
+    when the estimate is refused or there is no goal yet; and, while no valid
+    estimate has been received for input_timeout (by the node clock at receipt,
+    whatever the stamps), zeros every watchdog_period (stamped with the node clock's
+    now) until estimates return. Always finite and within velocity_limits.
 velocity_controller/commands (std_msgs/Float64MultiArray), when
     publish_group_command is true: the same vector, for a ros2_control
     JointGroupVelocityController (remap the topic to the controller's).
 /diagnostics (diagnostic_msgs/DiagnosticArray): status, ||e||, condition number of
     J, smallest singular value, minimum clearance, velocity scaling, limited joints,
-    counts of estimates, commands, refused input.
+    counts of estimates, commands, goals, refused input.
 
 Parameters
 ----------
-The shared robot description (read only, from the /** section), and, validated on
-set (a bad value is refused with the reason):
-beta (1/s, 1 or 5 values > 0), gamma (1/s, >= 0), q_r (2N values), subtask
-('posture', 'obstacles', 'both', 'none'), clearance_margin (m), obstacle_influence
-(m), obstacle_gain, velocity_limits (phi, kappa) or 2N values (rad/s, 1/(m s)),
-bend_margin (rad), limit_gain (1/s), singular_threshold, damping, escape_gain (1/s),
-tolerance, stall_time (s), input_timeout (s, > 0), publish_group_command (bool);
-read only: watchdog_period (s), diagnostics_period (s).
+The shared robot description (read only, from the /** section), and the table
+CONTROLLER_NODE_PARAMETERS (the core's CONTROLLER_PARAMETERS and the node's own:
+names, defaults, ranges and descriptions; the README lists them): start values are
+checked at start (a bad or unknown name stops the node with one line naming it),
+changes are validated on set (refused with the reason) and applied after set,
+without rebuilding the controller (its stall history stays).
 
 The node clock may be simulated time (use_sim_time); every age and timer uses it.
 
 """
 
 import math
-from typing import Optional
+import time
+from typing import Optional, Tuple
 
+from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
-from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters, describe,
-                                            diagnostic_array, DropCounter,
+from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
+from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
+                                            declare_table, diagnostic_array, DropCounter,
                                             joint_state_vector, LATCHED_QOS,
-                                            make_joint_state, RELIABLE_QOS,
-                                            spheres_from_markers, spin_node)
+                                            make_joint_state, refuse_unknown_parameters,
+                                            RELIABLE_QOS, spheres_from_markers, spin_node,
+                                            watch_table)
 from visualization_msgs.msg import MarkerArray
 
-from .controller import (ControllerOutput, ControllerStatus, goal_from_pose, GoalStatus,
-                         SetpointController, SUBTASK_MODES)
+from .controller import (CONTROLLER_PARAMETERS, ControllerConfig, ControllerOutput,
+                         ControllerStatus, goal_from_pose, GoalStatus, NODE_NAME,
+                         SetpointController)
 
 _LEVEL = {
     ControllerStatus.CONVERGING: DiagnosticStatus.OK,
@@ -78,27 +90,38 @@ _LEVEL = {
     ControllerStatus.HALTED_INVALID_INPUT: DiagnosticStatus.ERROR,
 }
 
-# Parameters that configure the core: name -> (default, description).
-_GAINS = {
-    'beta': ([1.0] * 5, 'Task gain beta (1/s): 1 value or the 5 diagonal entries, > 0.'),
-    'gamma': (0.5, 'Posture subtask gain gamma of g = gamma (q_r - q) (1/s), >= 0.'),
-    'subtask': ('obstacles', "Null-space subtask: 'posture', 'obstacles', 'both' or "
-                "'none'."),
-    'clearance_margin': (0.02, 'Clearance kept between body and obstacle surfaces (m).'),
-    'obstacle_influence': (0.03, 'The clearance penalty acts below margin + this (m).'),
-    'obstacle_gain': (2e4, 'Gain of the clearance penalty gradient in g, >= 0.'),
-    'velocity_limits': ([2.0, 10.0], 'Joint velocity limits (phi rad/s, kappa 1/(m s)) or '
-                        '2N values; the whole vector is scaled to respect them.'),
-    'bend_margin': (0.1, 'Curvature limit margin: |kappa l| <= max_bend - this (rad).'),
-    'limit_gain': (5.0, 'Outward curvature rate near a limit <= this times the room (1/s).'),
-    'singular_threshold': (2e-4, 'Singular values of J below this are filtered; above, '
-                           'J# = J^+ (> 0).'),
-    'damping': (2e-4, 'Damping of the filtered singular values (> 0).'),
-    'escape_gain': (1.0, 'Rate of the straight-pose singularity escape (1/s), >= 0.'),
-    'tolerance': (5e-3, '||e|| at or below this counts as converged (> 0); above the '
-                  "estimate's noise, or a noisy plateau reads as GOAL_UNREACHABLE."),
-    'stall_time': (2.0, 'GOAL_UNREACHABLE when ||e|| has not fallen for this long (s).'),
-}
+_NODE_PARAMETERS = [
+    ParamSpec('input_timeout', ParamType.FLOAT, 0.1,
+              'No valid estimate received for this long (by the node clock at receipt; an '
+              'estimate stamped longer ago counts as none) -> zero command (s).',
+              range=(1e-3, 60.0)),
+    ParamSpec('future_tolerance', ParamType.FLOAT, 0.5,
+              'An estimate stamped later than the node clock by more than this is refused '
+              '(s).', range=(0.0, 60.0)),
+    ParamSpec('publish_group_command', ParamType.BOOL, False,
+              'Also publish qdot as std_msgs/Float64MultiArray on '
+              'velocity_controller/commands.'),
+    ParamSpec('max_obstacles', ParamType.INT, 64,
+              'Obstacle spheres beyond this many in one message are ignored, with a '
+              'warning.', range=(0, 100000)),
+    ParamSpec('obstacle_max_distance', ParamType.FLOAT, 10.0,
+              'Spheres whose centre lies farther from the base, or whose radius is larger, '
+              'are refused (m).', range=(0.0, 1e6)),
+    ParamSpec('goal_max_distance', ParamType.FLOAT, 10.0,
+              'Goals whose position lies farther from the base are refused (m).',
+              range=(0.0, 1e6)),
+    ParamSpec('watchdog_period', ParamType.FLOAT, 0.02,
+              'Period of the watchdog and of its zero commands (s).', read_only=True,
+              range=(1e-3, 10.0)),
+    ParamSpec('diagnostics_period', ParamType.FLOAT, 1.0, 'Period of /diagnostics (s).',
+              read_only=True, range=(0.01, 3600.0)),
+]
+
+CONTROLLER_NODE_PARAMETERS = ParamTable(list(CONTROLLER_PARAMETERS) + _NODE_PARAMETERS)
+"""The node's parameters: the core's (CONTROLLER_PARAMETERS) and the node's own."""
+
+_GOAL_LOG_PERIOD = 1.0
+"""At most one goal line per this many seconds (wall clock); a goal flood is counted."""
 
 
 class ControllerNode(Node):
@@ -106,34 +129,38 @@ class ControllerNode(Node):
 
     def __init__(self, **kwargs) -> None:
         """Declare parameters, build the controller, create the endpoints."""
-        super().__init__('trunk_controller', **kwargs)
+        super().__init__(NODE_NAME, **kwargs)
         self.config = declare_robot_parameters(self)
         self.model = self.config.model()
         self.names = self.model.joint_names()
-        for name, (default, description) in _GAINS.items():
-            self.declare_parameter(name, default, describe(description))
-        self.declare_parameter('q_r', [float(v) for v in self.config.q_ref],
-                               describe('Posture of the posture subtask, q (rad, 1/m).'))
-        self.declare_parameter('input_timeout', 0.1, describe(
-            'No valid estimate for this long (by the node clock; an estimate stamped '
-            'longer ago counts as none) -> zero command (s).', range_min=1e-3,
-            range_max=60.0))
-        self.declare_parameter('publish_group_command', False, describe(
-            'Also publish qdot as std_msgs/Float64MultiArray on '
-            'velocity_controller/commands.'))
-        self.declare_parameter('watchdog_period', 0.02, describe(
-            'Period of the watchdog and of its zero commands (s).', read_only=True,
-            range_min=1e-3, range_max=10.0))
-        self.declare_parameter('diagnostics_period', 1.0, describe(
-            'Period of /diagnostics (s).', read_only=True, range_min=0.01, range_max=3600.0))
-        self.controller = self._build(self._values({}))
-        self.input_timeout = float(self.get_parameter('input_timeout').value)
-        self.publish_group = bool(self.get_parameter('publish_group_command').value)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        # q_r's default is the robot's reference pose, of the robot's size
+        self.table = CONTROLLER_NODE_PARAMETERS.replace(
+            'q_r', default=tuple(float(v) for v in self.config.q_ref),
+            length=self.model.n_joints)
+        values = declare_table(self, self.table)
+        try:
+            self.controller = SetpointController.from_config(
+                self.model, self._core_config(values), self.config.body_radius)
+        except ValueError as err:
+            raise ValueError(f'controller parameters: {err}') from None
+        self.input_timeout = values['input_timeout']
+        self.future_tolerance = values['future_tolerance']
+        self.publish_group = values['publish_group_command']
+        self.max_obstacles = values['max_obstacles']
+        self.obstacle_max_distance = values['obstacle_max_distance']
+        self.goal_max_distance = values['goal_max_distance']
+        watch_table(self, self.table, self._apply, validate=self._validate)
+        refuse_unknown_parameters(self)
 
         self.goal: Optional[np.ndarray] = None
+        self.goals = 0
+        self._logged_goal: Optional[np.ndarray] = None
+        self._goal_logged_at = -math.inf
         self.obstacles = []
-        self.last_valid_stamp: Optional[Time] = None
+        self.last_stamp: Optional[Time] = None
+        """Stamp of the last accepted estimate (estimates must not go back before it)."""
+        self.last_receipt: Optional[Time] = None
+        """Node clock when the last accepted estimate was received (the watchdog's)."""
         self.last: ControllerOutput = ControllerOutput(
             np.zeros(self.model.n_joints), ControllerStatus.NO_GOAL)
         self.received = 0
@@ -153,69 +180,49 @@ class ControllerNode(Node):
         self.create_subscription(PoseStamped, 'trunk/goal_pose', self.on_goal, LATCHED_QOS)
         self.create_subscription(MarkerArray, 'trunk/obstacles', self.on_obstacles,
                                  LATCHED_QOS)
-        self.create_timer(float(self.get_parameter('watchdog_period').value), self.watchdog)
-        self.create_timer(float(self.get_parameter('diagnostics_period').value),
-                          self.publish_diagnostics)
+        self.create_timer(values['watchdog_period'], self.watchdog)
+        self.create_timer(values['diagnostics_period'], self.publish_diagnostics)
         self.get_logger().info(
             f'trunk_controller: {self.model.n_sections} sections, lambda = '
             f'{self.controller.lam:g} 1/s, subtask {self.controller.subtask}, '
             f'input_timeout {self.input_timeout:g} s')
 
     # ------------------------------------------------------------- parameters
-    def _values(self, changes: dict) -> dict:
-        """Return the controller parameters with ``changes`` applied."""
-        names = list(_GAINS) + ['q_r']
-        values = {n: self.get_parameter(n).value for n in names}
-        values.update({k: v for k, v in changes.items() if k in values})
-        return values
+    @staticmethod
+    def _core_config(values: dict, base: Optional[ControllerConfig] = None
+                     ) -> ControllerConfig:
+        """Return the core's config from (coerced) parameter values over ``base``."""
+        core = {k: v for k, v in values.items() if k in CONTROLLER_PARAMETERS}
+        if base is None:
+            return ControllerConfig(**core)
+        return base.replaced(**core)
 
-    def _build(self, v: dict) -> SetpointController:
-        """Make the core controller from parameter values; ValueError with a reason."""
-        beta = list(v['beta'])
-        if len(beta) not in (1, 5):
-            raise ValueError(f'beta: 1 or 5 values, got {len(beta)}')
-        subtask = str(v['subtask'])
-        if subtask not in SUBTASK_MODES:
-            raise ValueError(f'subtask: one of {SUBTASK_MODES}, got {subtask!r}')
-        q_r = list(v['q_r'])
-        if len(q_r) != self.model.n_joints:
-            raise ValueError(f'q_r: {self.model.n_joints} values, got {len(q_r)}')
-        return SetpointController(
-            self.model, beta=beta[0] if len(beta) == 1 else beta, gamma=float(v['gamma']),
-            q_r=q_r, subtask=subtask, body_radius=self.config.body_radius,
-            clearance_margin=float(v['clearance_margin']),
-            obstacle_influence=float(v['obstacle_influence']),
-            obstacle_gain=float(v['obstacle_gain']),
-            velocity_limits=list(v['velocity_limits']),
-            bend_margin=float(v['bend_margin']), limit_gain=float(v['limit_gain']),
-            singular_threshold=float(v['singular_threshold']), damping=float(v['damping']),
-            escape_gain=float(v['escape_gain']), tolerance=float(v['tolerance']),
-            stall_time=float(v['stall_time']))
+    def _validate(self, changes: dict) -> Optional[str]:
+        """On set: refuse a change the core cannot take (rules that need the robot)."""
+        reason = self.controller.check(self._core_config(changes, self.controller.config))
+        return None if reason is None else f'controller parameters: {reason}'
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
-        """Validate a change by building the controller it gives; refuse with a reason."""
-        changes = {p.name: p.value for p in params}
-        timeout = changes.get('input_timeout', self.input_timeout)
-        try:
-            timeout = float(timeout)
-        except (TypeError, ValueError):
-            timeout = math.nan
-        if not (math.isfinite(timeout) and timeout > 0.0):
-            return SetParametersResult(
-                successful=False, reason=f'input_timeout: must be finite and > 0, got '
-                f'{changes.get("input_timeout")}')
-        try:
-            controller = self._build(self._values(changes))
-        except (TypeError, ValueError) as err:
-            return SetParametersResult(successful=False, reason=str(err))
-        self.controller = controller
-        self.input_timeout = timeout
-        self.publish_group = bool(changes.get('publish_group_command', self.publish_group))
-        return SetParametersResult(successful=True)
+    def _apply(self, changes: dict) -> None:
+        """After set: reconfigure the core in place (its stall history stays)."""
+        if any(k in CONTROLLER_PARAMETERS for k in changes):
+            self.controller.configure(self._core_config(changes, self.controller.config))
+        self.input_timeout = changes.get('input_timeout', self.input_timeout)
+        self.future_tolerance = changes.get('future_tolerance', self.future_tolerance)
+        self.publish_group = changes.get('publish_group_command', self.publish_group)
+        self.max_obstacles = changes.get('max_obstacles', self.max_obstacles)
+        self.obstacle_max_distance = changes.get('obstacle_max_distance',
+                                                 self.obstacle_max_distance)
+        self.goal_max_distance = changes.get('goal_max_distance', self.goal_max_distance)
 
     # ------------------------------------------------------------- inputs
     def on_goal(self, msg: PoseStamped) -> None:
         """Take a new goal pose; refuse a bad one with a reason (the old one stays)."""
+        try:
+            self._take_goal(msg)
+        except Exception as err:  # noqa: B902 - nothing may raise out of a callback
+            self.goal_drops.drop(f'error {type(err).__name__}: {err}')
+
+    def _take_goal(self, msg: PoseStamped) -> None:
         if msg.header.frame_id not in ('', BASE_FRAME):
             self.goal_drops.drop(f'frame {msg.header.frame_id!r} is not {BASE_FRAME}')
             return
@@ -226,11 +233,34 @@ class ControllerNode(Node):
                       else 'non-finite value')
             self.goal_drops.drop(reason)
             return
+        if float(np.linalg.norm(p_d[:3])) > self.goal_max_distance:
+            self.goal_drops.drop('position beyond goal_max_distance')
+            return
         self.goal = p_d
-        self.get_logger().info(f'goal p_d = {np.array2string(p_d, precision=4)}')
+        self.goals += 1
+        self._log_goal()
+
+    def _log_goal(self) -> None:
+        """Log the goal when it changed, at most once per _GOAL_LOG_PERIOD (wall clock)."""
+        if self.goal is None or (self._logged_goal is not None
+                                 and np.array_equal(self.goal, self._logged_goal)):
+            return
+        now = time.monotonic()
+        if now - self._goal_logged_at < _GOAL_LOG_PERIOD:
+            return   # the diagnostics timer logs the latest one later
+        self._goal_logged_at = now
+        self._logged_goal = self.goal.copy()
+        self.get_logger().info(f'goal p_d = {np.array2string(self.goal, precision=4)} '
+                               f'({self.goals} goals so far)')
 
     def on_obstacles(self, msg: MarkerArray) -> None:
         """Take the obstacle spheres (refused markers counted; another frame: all)."""
+        try:
+            self._take_obstacles(msg)
+        except Exception as err:  # noqa: B902 - nothing may raise out of a callback
+            self.obstacle_drops.drop(f'error {type(err).__name__}: {err}')
+
+    def _take_obstacles(self, msg: MarkerArray) -> None:
         frames = {m.header.frame_id for m in msg.markers} - {'', BASE_FRAME}
         if frames:
             self.obstacle_drops.drop(f'frame {sorted(frames)[0]!r} is not {BASE_FRAME}')
@@ -238,45 +268,85 @@ class ControllerNode(Node):
         spheres, refused = spheres_from_markers(msg)
         for _ in range(refused):
             self.obstacle_drops.drop('not a finite ADD SPHERE')
-        self.obstacles = spheres
+        near = []
+        for centre, radius in spheres:
+            if float(np.linalg.norm(centre)) > self.obstacle_max_distance or \
+                    radius > self.obstacle_max_distance:
+                self.obstacle_drops.drop('beyond obstacle_max_distance')
+            else:
+                near.append((centre, radius))
+        if len(near) > self.max_obstacles:
+            self.obstacle_drops.counts['beyond max_obstacles'] = (
+                self.obstacle_drops.counts.get('beyond max_obstacles', 0)
+                + len(near) - self.max_obstacles - 1)
+            self.obstacle_drops.drop('beyond max_obstacles')
+            near = near[:self.max_obstacles]
+        self.obstacles = near
 
     def on_estimate(self, msg: JointState) -> None:
         """Publish one command for one estimate (zero when invalid, stale or no goal)."""
         self.received += 1
-        stamp = Time.from_msg(msg.header.stamp, clock_type=self.get_clock().clock_type)
-        q, problem = joint_state_vector(msg, self.names)
+        now = self.get_clock().now()
+        try:
+            out, stamp = self._answer(msg, now)
+        except Exception as err:  # noqa: B902 - nothing may raise out of a callback
+            self.estimate_drops.drop(f'error {type(err).__name__}: {err}')
+            out = ControllerOutput(np.zeros(self.model.n_joints),
+                                   ControllerStatus.HALTED_INVALID_INPUT)
+            stamp = now.to_msg()
+        self._publish(out, stamp)
+
+    def _answer(self, msg: JointState, now: Time) -> Tuple[ControllerOutput, TimeMsg]:
+        """Return the command for one estimate and the stamp it carries."""
         n = self.model.n_joints
+        invalid = ControllerOutput(np.zeros(n), ControllerStatus.HALTED_INVALID_INPUT)
+        stale = ControllerOutput(np.zeros(n), ControllerStatus.HALTED_STALE_INPUT)
+        sec, nanosec = msg.header.stamp.sec, msg.header.stamp.nanosec
+        if sec < 0 or nanosec >= 10 ** 9:
+            # a malformed stamp is not passed on: the zero command carries the clock's
+            self.estimate_drops.drop('malformed stamp')
+            return invalid, now.to_msg()
+        stamp = Time(seconds=sec, nanoseconds=nanosec, clock_type=now.clock_type)
+        q, problem = joint_state_vector(msg, self.names)
         if problem is not None:
             self.estimate_drops.drop(problem.value)
-            out = ControllerOutput(np.zeros(n), ControllerStatus.HALTED_INVALID_INPUT)
-        elif self._age(stamp) > self.input_timeout:
+            return invalid, msg.header.stamp
+        age = (now - stamp).nanoseconds * 1e-9
+        if -age > self.future_tolerance:
+            self.estimate_drops.drop('stamp in the future')
+            return invalid, msg.header.stamp
+        if age > self.input_timeout:
             self.estimate_drops.drop('stale stamp')
-            out = ControllerOutput(np.zeros(n), ControllerStatus.HALTED_STALE_INPUT)
-        else:
-            if self.last_valid_stamp is None or stamp > self.last_valid_stamp:
-                self.last_valid_stamp = stamp
-            if self.goal is None:
-                out = ControllerOutput(np.zeros(n), ControllerStatus.NO_GOAL)
-            else:
-                out = self.controller.step(q, self.goal, self.obstacles,
-                                           t=stamp.nanoseconds * 1e-9)
-        self._publish(out, msg.header.stamp)
+            return stale, msg.header.stamp
+        if self.last_stamp is not None and stamp < self.last_stamp:
+            self.estimate_drops.drop('stamp before the previous estimate')
+            return invalid, msg.header.stamp
+        self.last_stamp = stamp
+        self.last_receipt = now
+        if self.goal is None:
+            return ControllerOutput(np.zeros(n), ControllerStatus.NO_GOAL), msg.header.stamp
+        out = self.controller.step(q, self.goal, self.obstacles, t=stamp.nanoseconds * 1e-9)
+        return out, msg.header.stamp
 
     def watchdog(self) -> None:
-        """Publish a zero command while no valid estimate has come for input_timeout."""
-        if self.last_valid_stamp is not None and \
-                self._age(self.last_valid_stamp) <= self.input_timeout:
-            return
+        """
+        Publish a zero command while no valid estimate has been received for input_timeout.
+
+        Freshness is judged by the node clock at receipt, never by the estimates'
+        stamps, so that no stamp can keep the watchdog quiet; a clock that went back
+        (a restarted simulation) makes the last receipt stale too.
+        """
+        now = self.get_clock().now()
+        if self.last_receipt is not None:
+            age = (now - self.last_receipt).nanoseconds * 1e-9
+            if 0.0 <= age <= self.input_timeout:
+                return
         self.watchdog_commands += 1
         out = ControllerOutput(np.zeros(self.model.n_joints),
                                ControllerStatus.HALTED_STALE_INPUT)
-        self._publish(out, self.get_clock().now().to_msg())
+        self._publish(out, now.to_msg())
 
     # ------------------------------------------------------------- outputs
-    def _age(self, stamp: Time) -> float:
-        """Return how long ago ``stamp`` was by the node clock (s)."""
-        return (self.get_clock().now() - stamp).nanoseconds * 1e-9
-
     def _publish(self, out: ControllerOutput, stamp) -> None:
         """Publish the command (and the group command when enabled)."""
         self.last = out
@@ -287,6 +357,7 @@ class ControllerNode(Node):
 
     def publish_diagnostics(self) -> None:
         """Publish the last status with ||e||, conditioning, clearance and counts."""
+        self._log_goal()   # the latest goal of a flood the throttle held back
         out = self.last
         drops = (self.estimate_drops.key_values() + self.goal_drops.key_values()
                  + self.obstacle_drops.key_values())
@@ -296,7 +367,7 @@ class ControllerNode(Node):
              'condition_number': out.condition_number, 'sigma_min': out.sigma_min,
              'min_clearance': out.min_clearance, 'velocity_scale': out.scale,
              'limited_joints': ' '.join(self.names[j] for j in out.limited_joints),
-             'estimates': self.received, 'commands': self.commands,
+             'estimates': self.received, 'commands': self.commands, 'goals': self.goals,
              'watchdog_commands': self.watchdog_commands,
              'goal': 'none' if self.goal is None else np.array2string(self.goal,
                                                                       precision=4),

@@ -171,7 +171,9 @@ def obstacle_scenario(model, body_radius: float, radius: float = 0.04,
     q_goal[1::2] = 0.4 / lengths
     q_goal[1] = 0.5 / lengths[0]
     p_d = model.task_pose(q_goal)
-    free = SetpointController(model, beta=beta, subtask='none', body_radius=body_radius)
+    # the unobstructed path of the exact model: fine filter, no velocity limits
+    free = SetpointController(model, beta=beta, subtask='none', body_radius=body_radius,
+                              velocity_limits=None, singular_threshold=2e-4, damping=2e-4)
     dt = 0.1 / beta
     run = simulate(free, q0, p_d, dt, 1.0 / beta)
     pps = 5
