@@ -70,8 +70,15 @@ def tables() -> str:
             cls = _node_class(module, cls_name)
             node = cls(context=ros.context, parameter_overrides=overrides)
             rows = []
+            # a node on a parameter table (trunk_kinematics.params) gives its own rows,
+            # in the table's order; the others are read from their declarations
+            table = getattr(node, 'parameter_table', None)
+            if table is not None:
+                rows = [row.replace('| (node) |', f'| {_fmt(node.get_parameter(spec.name).value)} |')
+                        for spec, row in zip(table, table.readme_rows())]
             for name in sorted(node._parameters):
-                if name in ('use_sim_time', 'start_type_description_service'):
+                if name in ('use_sim_time', 'start_type_description_service') or \
+                        (table is not None and name in table):
                     continue
                 desc = node.describe_parameters([name])[0]
                 value = node.get_parameter(name).value

@@ -137,6 +137,7 @@ class ControllerNode(Node):
         self.table = CONTROLLER_NODE_PARAMETERS.replace(
             'q_r', default=tuple(float(v) for v in self.config.q_ref),
             length=self.model.n_joints)
+        self.parameter_table = self.table   # the README's rows (trunk_system.param_docs)
         values = declare_table(self, self.table)
         try:
             self.controller = SetpointController.from_config(

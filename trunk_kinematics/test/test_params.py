@@ -102,3 +102,8 @@ def test_readme_rows():
     assert rows[4] == '| `limits` | [1.0, 2.0] | Limits (m). (range [0.0, 5.0]; 1 or 2 entries) |'
     assert rows[8] == '| `period` | 1.0 | Period (s). (read-only) |'
     assert rows[2] == '| `on` | false | A switch. |'
+
+
+def test_readme_rows_escape_bars():
+    table = ParamTable([ParamSpec('m', ParamType.FLOAT, 0.1, 'Margin: |kappa l| <= b (rad).')])
+    assert table.readme_rows() == ['| `m` | 0.1 | Margin: \\|kappa l\\| <= b (rad). |']

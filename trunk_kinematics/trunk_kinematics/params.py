@@ -257,7 +257,7 @@ class ParamTable:
         return out
 
     def readme_rows(self) -> List[str]:
-        """Return one Markdown table row per parameter: name, default, description."""
+        """Return one Markdown table row per parameter: name, default, description (| escaped)."""
         rows = []
         for spec in self:
             notes = []
@@ -271,5 +271,6 @@ class ParamTable:
             if lengths is not None:
                 notes.append(' or '.join(str(n) for n in lengths) + ' entries')
             text = spec.description + (f' ({"; ".join(notes)})' if notes else '')
+            text = text.replace('|', '\\|')   # a Markdown cell: |x| is not a column
             rows.append(f'| `{spec.name}` | {_fmt(spec.default)} | {text} |')
         return rows

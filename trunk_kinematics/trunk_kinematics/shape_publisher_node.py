@@ -60,6 +60,7 @@ class ShapePublisher(Node):
         self.config = declare_robot_parameters(self)
         self.model = self.config.model()
         self.names = self.model.joint_names()
+        self.parameter_table = SHAPE_PUBLISHER_PARAMETERS   # the README's rows
         values = declare_table(self, SHAPE_PUBLISHER_PARAMETERS)
         self.points_per_section = values['points_per_section']
         watch_table(self, SHAPE_PUBLISHER_PARAMETERS, self._apply)
