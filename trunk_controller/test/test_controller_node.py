@@ -474,3 +474,18 @@ def test_bad_or_unknown_start_values_stop_the_node_naming_them(ros):
     assert node.controller.lam == 2.0 and node.controller.singular_threshold == 0.02
     assert node.controller.gamma == 1.0
     assert list(node.get_parameter('q_r').value) == [0.0] * 8
+
+
+def test_before_the_clock_starts_an_estimate_is_judged_by_its_receipt(ros):
+    # use_sim_time before the first /clock: the node clock reads 0 and cannot tell
+    # whether a stamp lies in the future; the estimate is answered, not refused
+    loop = Loop(ros)
+    node = loop.node
+    assert node.get_clock().now().nanoseconds == 0
+    model = node.model
+    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(49), bend=0.6)))
+    q = model.sample_q(np.random.default_rng(50), bend=0.6)
+    loop.estimate_pub.publish(make_joint_state(loop.names, _stamp(T0_NS), position=q))
+    assert ros.spin_until(lambda: loop.answers(T0_NS), timeout=5.0)
+    assert np.any(np.asarray(loop.answers(T0_NS)[0].velocity) != 0.0)
+    assert node.estimate_drops.total == 0

@@ -11,7 +11,8 @@ Subscriptions
 trunk/joint_states (sensor_msgs/JointState, position = q), reliable depth 10.
     Refused (counted, zero command): wrong names or length, non-finite values, a
     malformed stamp (sec < 0 or nanosec >= 1e9; the zero command then carries the
-    clock's now), a stamp later than the node clock by more than future_tolerance,
+    clock's now), a stamp later than the node clock by more than future_tolerance
+    (once the clock has started),
     one before the last accepted estimate's, one older than input_timeout.
 trunk/goal_pose (geometry_msgs/PoseStamped in trunk_base), transient local depth 1:
     p_d from the position and the z axis of the orientation; non-finite values, a
@@ -313,7 +314,9 @@ class ControllerNode(Node):
             self.estimate_drops.drop(problem.value)
             return invalid, msg.header.stamp
         age = (now - stamp).nanoseconds * 1e-9
-        if -age > self.future_tolerance:
+        # a clock that has not started (sim time before the first /clock) cannot tell
+        # the future: such an estimate is judged by its receipt alone
+        if now.nanoseconds > 0 and -age > self.future_tolerance:
             self.estimate_drops.drop('stamp in the future')
             return invalid, msg.header.stamp
         if age > self.input_timeout:
