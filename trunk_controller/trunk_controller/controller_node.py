@@ -278,10 +278,7 @@ class ControllerNode(Node):
             else:
                 near.append((centre, radius))
         if len(near) > self.max_obstacles:
-            self.obstacle_drops.counts['beyond max_obstacles'] = (
-                self.obstacle_drops.counts.get('beyond max_obstacles', 0)
-                + len(near) - self.max_obstacles - 1)
-            self.obstacle_drops.drop('beyond max_obstacles')
+            self.obstacle_drops.drop('beyond max_obstacles', len(near) - self.max_obstacles)
             near = near[:self.max_obstacles]
         self.obstacles = near
 

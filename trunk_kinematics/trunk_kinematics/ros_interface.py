@@ -392,9 +392,9 @@ class DropCounter:
         """Return the number of drops so far."""
         return sum(self.counts.values())
 
-    def drop(self, reason: str) -> None:
-        """Count one refused message and warn at most once per ``throttle_s``."""
-        self.counts[reason] = self.counts.get(reason, 0) + 1
+    def drop(self, reason: str, count: int = 1) -> None:
+        """Count ``count`` refused items and warn at most once per ``throttle_s``."""
+        self.counts[reason] = self.counts.get(reason, 0) + int(count)
         now = time.monotonic()
         if now - self._last_warn >= self.throttle_s:
             self._last_warn = now
