@@ -74,7 +74,9 @@ def tables() -> str:
             # in the table's order; the others are read from their declarations
             table = getattr(node, 'parameter_table', None)
             if table is not None:
-                rows = [row.replace('| (node) |', f'| {_fmt(node.get_parameter(spec.name).value)} |')
+                # a spec without a default in the table shows the node's value
+                rows = [row.replace('| (node) |',
+                                    f'| {_fmt(node.get_parameter(spec.name).value)} |')
                         for spec, row in zip(table, table.readme_rows())]
             for name in sorted(node._parameters):
                 if name in ('use_sim_time', 'start_type_description_service') or \
