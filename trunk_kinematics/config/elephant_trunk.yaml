@@ -76,12 +76,11 @@
                  0.0, 0.996545758245, -0.0830454798537]
       translation: [0.0, 0.398618303298, 1.23737764982]
 
-# The controller on vision estimates: the estimate's noise near the straight pose
-# (kappa ~ 0.03 1/m, so the phi columns of J are ~1e-3, not 0) would otherwise be
-# inverted into saturating twist rates; singular values below 0.02 are filtered.
-trunk_controller:
-  ros__parameters:
-    beta: [2.0]
-    clearance_margin: 0.02
-    singular_threshold: 0.02
-    damping: 0.02
+# Each node's own parameters have their defaults in its parameter table (the controller's:
+# trunk_controller.controller.CONTROLLER_PARAMETERS and the node's CONTROLLER_NODE_PARAMETERS;
+# the README lists them). A node's section here holds only what differs from its table;
+# today nothing does. For example:
+#
+# trunk_controller:
+#   ros__parameters:
+#     beta: [2.0, 2.0, 2.0, 1.0, 1.0]
