@@ -30,7 +30,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data,
 from sensor_msgs.msg import JointState
 import yaml
 
-from .config import (describe_shared, load_parameters, robot_values, RobotConfig,
+from .config import (describe_shared, robot_values, RobotConfig,
                      shared_parameter_names)
 from .params import ParamError, ParamSpec, ParamTable, ParamType
 from .transforms import quaternion_from_matrix

@@ -176,6 +176,7 @@ def test_written_file_loads_with_the_calibrated_poses(cfg, tmp_path):
     np.testing.assert_array_equal(loaded.section_lengths, cfg.section_lengths)
     assert loaded.markers.ids == cfg.markers.ids and loaded.rig == cfg.rig
     np.testing.assert_array_equal(loaded.markers.corners_local, cfg.markers.corners_local)
+    document['trunk_controller'] = {'ros__parameters': {'beta': [3.0]}}
     assert parameters_document(document, loaded.cameras)['trunk_controller'] == \
         document['trunk_controller']
 

@@ -10,10 +10,12 @@ import os
 import cv2
 import numpy as np
 import pytest
-from trunk_kinematics import RobotConfig
+from trunk_kinematics import default_config_path, RobotConfig
 from trunk_sim.camera import TrunkCamera
 from trunk_vision.detection import (DetectionStatus, DICTIONARY_NAMES, MarkerDetector,
                                     refine_corners)
+
+ONE_CAMERA = default_config_path().replace('elephant_trunk.yaml', 'one_camera.yaml')
 
 DATA = os.path.join(os.path.dirname(__file__), 'data', 'real_photos')
 BOARD_PHOTOS = ('choriginal.jpg', 'img_00.jpg', 'img_02.jpg', 'img_03.jpg',
@@ -182,7 +184,7 @@ def _motion_kernel(length: int, angle_deg: float) -> np.ndarray:
 
 
 def test_motion_blur_falls_back_to_raw_corners():
-    cfg = RobotConfig.from_yaml()
+    cfg = RobotConfig.from_yaml(ONE_CAMERA)
     model = cfg.model()
     cam = TrunkCamera.from_config(cfg, noise_sigma=1.0, seed=3)
     detector = MarkerDetector(ids=range(1, model.n_sections + 1))
@@ -242,7 +244,7 @@ def test_dictionary_and_ids_are_checked():
 @pytest.fixture(scope='module')
 def sequence():
     """Render a smooth motion of the trunk whose four plates are all seen, with noise."""
-    cfg = RobotConfig.from_yaml()
+    cfg = RobotConfig.from_yaml(ONE_CAMERA)
     model = cfg.model()
     cam = TrunkCamera.from_config(cfg, noise_sigma=1.0, seed=4)
     detector = MarkerDetector(ids=range(1, model.n_sections + 1))
@@ -313,7 +315,7 @@ def test_track_reports_lost_markers_and_detect_finds_them_again(sequence):
 
 
 def test_detect_rejects_ids_not_of_the_robot():
-    cfg = RobotConfig.from_yaml()
+    cfg = RobotConfig.from_yaml(ONE_CAMERA)
     cam = TrunkCamera.from_config(cfg, seed=1)
     img = cam.render(np.zeros(8))
     det = MarkerDetector(ids=[1, 2]).detect(img)

@@ -2,15 +2,17 @@
 
 import numpy as np
 import pytest
-from trunk_kinematics import RobotConfig
+from trunk_kinematics import default_config_path, RobotConfig
 from trunk_sim.camera import TrunkCamera
 from trunk_vision import ShapeEstimator
-from trunk_vision.detection import MarkerDetector, refine_corners
+from trunk_vision.detection import corner_sigmas, MarkerDetector, refine_corners
+
+ONE_CAMERA = default_config_path().replace('elephant_trunk.yaml', 'one_camera.yaml')
 
 
 @pytest.fixture(scope='module')
 def rendered():
-    cfg = RobotConfig.from_yaml()
+    cfg = RobotConfig.from_yaml(ONE_CAMERA)
     model = cfg.model()
     cam = TrunkCamera.from_config(cfg, noise_sigma=1.0, seed=21)
     detector = MarkerDetector(ids=range(1, model.n_sections + 1))
@@ -40,7 +42,7 @@ def test_corner_refinement_beats_aruco(rendered):
 
 
 def test_detector_rejects_and_refines():
-    cfg = RobotConfig.from_yaml()
+    cfg = RobotConfig.from_yaml(ONE_CAMERA)
     cam = TrunkCamera.from_config(cfg, seed=1)
     img = cam.render(np.zeros(8))
     # a detector for two sections rejects ids 3 and 4 as unknown
@@ -61,7 +63,8 @@ def test_refined_tip_error_on_rendered_images(rendered):
     tip_err, section_err = [], []
     for q, _, det in frames:
         est.reset()
-        r = est.estimate_full(det.corners, method='refined')
+        r = est.estimate_full(det.corners, method='refined',
+                              sigmas=corner_sigmas(det, est.corner_sigma))
         T_true = model.frames(q)
         T = model.frames(r.q)
         for s in np.nonzero(r.valid)[0]:
@@ -111,7 +114,8 @@ def test_hidden_middle_plate_on_rendered_images(rendered):
             continue
         corners = {s: c for s, c in det.corners.items() if s != 2}
         est.reset()
-        r = est.estimate_full(corners, method='refined')
+        r = est.estimate_full(corners, method='refined',
+                              sigmas=corner_sigmas(det, est.corner_sigma))
         T_true = model.frames(q)
         T = model.frames(r.q)
         assert r.valid[0] and r.valid[3]

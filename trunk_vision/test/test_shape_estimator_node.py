@@ -130,9 +130,9 @@ def test_a_cold_start_does_not_block_the_image_callback(ros):
     release = threading.Event()
     real_cold = node._cold
 
-    def slow_cold(t, observations):
+    def slow_cold(*args):
         release.wait(20.0)          # a deliberately slow fit
-        real_cold(t, observations)
+        real_cold(*args)
 
     node._cold = slow_cold
     feed = _Feed(ros, cfg)
@@ -164,7 +164,8 @@ def test_malformed_images_and_camera_info_survived(ros):
     rgb = image_msg(np.zeros((256, 256), np.uint8), Time(sec=1), 'x')
     rgb.encoding = '16UC1'
     for msg in bad + [wrong_step, neg, rgb]:
-        feed.pubs['cam0'].publish(msg)
+        feed.pubs['cam0'].publish(msg)      # one at a time: the node keeps only the newest
+        ros.spin_for(0.05)
     good_K = node.slots['cam1'].model.K.copy()
     for k_bad, d_bad, model in [(1e300, [0.0] * 5, 'plumb_bob'), (1e10, [0.0] * 5, 'plumb_bob'),
                                 (240.0, [0.01, 0.0, 0.0], 'plumb_bob'),
@@ -175,6 +176,7 @@ def test_malformed_images_and_camera_info_survived(ros):
         info.d = d_bad
         info.distortion_model = model
         feed.info['cam1'].publish(info)
+        ros.spin_for(0.05)
     assert ros.spin_until(lambda: node.slots['cam0'].drops.total >= 5
                           and node.slots['cam1'].info_drops.total >= 4, 10.0)
     np.testing.assert_array_equal(node.slots['cam1'].model.K, good_K)

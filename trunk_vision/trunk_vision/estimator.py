@@ -113,7 +113,9 @@ def points_jacobian(model: TrunkModel, q: np.ndarray, sections: np.ndarray,
     Parameters
     ----------
     model : TrunkModel
+        The robot.
     q : (2N,)
+        Joint vector.
     sections : (P,) int
         The section (1..N) whose end frame holds each point.
     local : (P, 3)
@@ -199,7 +201,7 @@ class _Pack:
     @property
     def anchors(self) -> List[int]:
         """Return the sections with at least one observed marker, ascending."""
-        return sorted(set(int(s) for s in self.sections))
+        return sorted({int(s) for s in self.sections})
 
 
 class MultiCameraEstimator:
@@ -585,7 +587,7 @@ class MultiCameraEstimator:
         if valid.any():
             self.q_prev = q.copy()
         return ShapeEstimate(q, valid, rms, Method.HOMOGRAPHY, status,
-                             tuple(sorted(set(k[1] for k in pack.keys))), 0,
+                             tuple(sorted({k[1] for k in pack.keys})), 0,
                              np.full(n, np.inf), np.full(n, np.inf),
                              np.logical_and.accumulate(valid), converged=bool(valid.any()))
 
@@ -914,8 +916,9 @@ class ShapeEstimator(MultiCameraEstimator):
         return result.q, result.valid
 
     def estimate_full(self, corners: Corners, method=None,
-                      q_init: Optional[np.ndarray] = None, allow_cold: bool = True
-                      ) -> ShapeEstimate:
-        """Estimate from corners keyed by section (see MultiCameraEstimator)."""
-        return super().estimate_full({LEGACY_CAMERA_NAME: corners}, method, q_init,
-                                     allow_cold)
+                      q_init: Optional[np.ndarray] = None, allow_cold: bool = True,
+                      sigmas: Optional[Mapping[int, float]] = None) -> ShapeEstimate:
+        """Estimate from corners (and sigmas) keyed by section (see MultiCameraEstimator)."""
+        return super().estimate_full(
+            {LEGACY_CAMERA_NAME: corners}, method, q_init, allow_cold,
+            None if sigmas is None else {LEGACY_CAMERA_NAME: sigmas})

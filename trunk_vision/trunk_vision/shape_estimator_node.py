@@ -80,10 +80,9 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters
                                             pose_stamped, positive, refuse_unless,
                                             RELIABLE_QOS, SENSOR_QOS, spin_node)
 
-from .detection import MarkerDetector
+from .detection import corner_sigmas, MarkerDetector
 from .estimator import EstimateStatus, Method, MultiCameraEstimator, ShapeEstimate
 from .reference import load_reference, save_reference
-from .detection import corner_sigmas
 from .state_filter import StateFilter
 
 NEWEST_ONLY = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -214,7 +213,7 @@ class ShapeEstimatorNode(Node):
                 raise ValueError(f'parameter reference_file: {err}') from None
         self.q_ref = np.asarray(q_ref, dtype=float)
         self.references = references
-        self.estimator = self._make_estimator([c for c in self.config.cameras])
+        self.estimator = self._make_estimator(list(self.config.cameras))
         ids = self.config.markers.ids
         self.slots: Dict[str, _CameraSlot] = {}
         for cam in self.config.cameras:
@@ -304,7 +303,7 @@ class ShapeEstimatorNode(Node):
         img, problem = image_to_mono(msg)
         if problem is None and (img.shape[1], img.shape[0]) != (slot.model.width,
                                                                 slot.model.height):
-            problem = (f'size {img.shape[1]}x{img.shape[0]} is not the camera\'s '
+            problem = (f"size {img.shape[1]}x{img.shape[0]} is not the camera's "
                        f'{slot.model.width}x{slot.model.height}')
         stamp = msg.header.stamp
         if problem is None and not (0 <= stamp.sec and 0 <= stamp.nanosec < 1_000_000_000):
