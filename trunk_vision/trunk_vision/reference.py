@@ -11,6 +11,7 @@ A file of the first design (``corners: {section: ...}``, one camera) reads as th
 corners of the camera named ``camera`` keyed by marker id (= section for the flags).
 """
 
+import os
 from typing import Dict, Mapping, Optional, Tuple
 
 import numpy as np
@@ -39,8 +40,11 @@ def save_reference(path: str, corners: Mapping, q_ref: np.ndarray,
     }
     if image_size is not None:
         doc['image_size'] = [int(image_size[0]), int(image_size[1])]
-    with open(path, 'w', encoding='utf-8') as stream:
+    # written whole, then renamed: a reader never sees half a file
+    tmp = f'{path}.tmp{os.getpid()}'
+    with open(tmp, 'w', encoding='utf-8') as stream:
         yaml.safe_dump(doc, stream, sort_keys=False)
+    os.replace(tmp, path)
 
 
 def _corners(path: str, where: str, markers) -> Dict[int, np.ndarray]:

@@ -558,10 +558,10 @@ class ShapeEstimatorNode(Node):
         self.no_estimate[reason] = self.no_estimate.get(reason, 0) + 1
 
     def _capture(self, observations) -> None:
-        self.capture_pending = False
         seen = {n: dict(c) for n, c in observations.items() if c}
         if not seen:
             self.get_logger().error('capture_reference: no marker seen; reference kept')
+            self.capture_pending = False
             return
         with self._lock:
             self.references = seen
@@ -569,6 +569,7 @@ class ShapeEstimatorNode(Node):
         path = self.get_parameter('reference_file').value
         if path:
             save_reference(path, seen, self.q_ref)
+        self.capture_pending = False        # done: the file (if any) is complete
         self.get_logger().info(
             f"reference captured{' and saved to ' + path if path else ''}: "
             + ', '.join(f'{n}: {len(c)} markers' for n, c in seen.items())
