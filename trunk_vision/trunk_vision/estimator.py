@@ -324,6 +324,36 @@ class MultiCameraEstimator:
             out[cam.name] = {m.id: bool(cos[i] > min_cos) for i, m in enumerate(self.markers)}
         return out
 
+    def expected_markers(self, q, min_cos: float = 0.2, margin: float = 2.0
+                         ) -> Dict[str, Dict[int, np.ndarray]]:
+        """
+        Return, per camera, the raw (distorted) corners of the markers it should see at q.
+
+        A marker is expected when it lies in front of the camera, faces it (cosine
+        between its normal and the line of sight above ``min_cos``) and all its
+        corners lie ``margin`` px inside the image: the predictions a tracker refines.
+        One walk of the chain for every camera.
+        """
+        q = self.model.check_q(q)
+        T = self.model.frames(q)
+        X = self.markers.corners_base(T)                                   # (M, 4, 3)
+        centre = X.mean(axis=1)
+        normals = np.einsum('mij,mj->mi', T[self.markers.sections, :3, :3],
+                            self._R_end_marker[:, :, 2])
+        out = {}
+        for cam in self.cameras:
+            view = cam.position - centre
+            cos = np.einsum('mi,mi->m', normals, view) / np.linalg.norm(view, axis=1)
+            z = cam.depth(X)
+            front = np.all(z > 1e-3, axis=1) & (cos > min_cos)
+            rows = np.flatnonzero(front)
+            px = cam.project(X[rows]) if rows.size else np.zeros((0, 4, 2))
+            inside = np.all(cam.in_image(px, margin), axis=1) if rows.size else \
+                np.zeros(0, bool)
+            out[cam.name] = {self.markers.markers[r].id: px[k]
+                             for k, r in enumerate(rows) if inside[k]}
+        return out
+
     def reset(self) -> None:
         """Forget the previous estimate (the next refinement starts cold)."""
         self.q_prev = None

@@ -405,18 +405,13 @@ class ShapeEstimatorNode(Node):
                 return self.filter.current().q
             return self.filter.predict(t).q
 
-    def _track(self, name: str, frame: _Frame, q: Optional[np.ndarray]):
+    def _track(self, name: str, frame: _Frame, expected: Optional[Dict[int, np.ndarray]]):
         """Return (raw corners id -> (4, 2), detection) of one camera's frame."""
         slot = self.slots[name]
-        if q is None:
+        if expected is None:
             det = slot.detector.detect(frame.image)
             return det.corners, det
-        est = self.estimator
-        cam = slot.model
-        predicted = est.predict_all(q, undistorted=False)[name]
-        facing = est.facing(q, _FACING_COS)[name]
-        wanted = {m: c for m, c in predicted.items()
-                  if facing[m] and cam.in_image(c, _BORDER_PX).all()}
+        wanted = dict(expected)
         for m, c in list(slot.reacquired.items()):
             wanted[m] = c            # found by the search where tracking lost it
         slot.reacquired.clear()
@@ -435,7 +430,11 @@ class ShapeEstimatorNode(Node):
         t = stamp_ns * 1e-9
         self.counts['frame sets'] += 1
         prior = self._predicted_q(t)
-        jobs = {n: self._pool.submit(self._track, n, f, prior) for n, f in frames.items()}
+        expected = None if prior is None else \
+            self.estimator.expected_markers(prior, _FACING_COS, _BORDER_PX)
+        jobs = {n: self._pool.submit(self._track, n, f,
+                                     None if expected is None else expected.get(n, {}))
+                for n, f in frames.items()}
         raw, dets = {}, {}
         for n, job in jobs.items():
             raw[n], dets[n] = job.result()
