@@ -55,6 +55,13 @@ def test_joint_state_in_poses_out(ros):
                         atol=1e-12)
     line = markers[0].markers[0]
     assert len(line.points) == 1 + 4 * 10
+    # a thin box at every ArUco marker of the rig, at the marker's pose
+    boxes = {m.id: m for m in markers[0].markers if m.ns == 'trunk/markers'}
+    assert sorted(boxes) == list(node.config.markers.ids)
+    for marker in node.config.markers:
+        box = boxes[marker.id].pose.position
+        assert_allclose([box.x, box.y, box.z],
+                        (T[marker.section] @ marker.T_end_marker)[:3, 3], atol=1e-12)
 
 
 def test_malformed_joint_states_are_dropped(ros):

@@ -490,15 +490,15 @@ def spin_node(node_factory: Callable[[], Node], args=None, executor_factory=None
 
 # ------------------------------------------------------------------ RViz markers
 def shape_markers(frames: np.ndarray, backbone: np.ndarray, stamp: TimeMsg,
-                  marker_size: float, marker_offset: Sequence[float],
-                  body_radius: float = 0.03,
+                  markers, body_radius: float = 0.03,
                   obstacles: Sequence[Tuple[np.ndarray, float]] = (),
                   frame_id: str = BASE_FRAME, ns: str = 'trunk'):
     """
-    Make a MarkerArray of the backbone (LINE_STRIP), plates (CUBEs) and obstacles.
+    Make a MarkerArray of the backbone (LINE_STRIP), the markers (CUBEs) and obstacles.
 
-    ``frames`` (N+1, 4, 4) section end frames; ``backbone`` (M, 3) points;
-    ``obstacles`` (centre (3,), radius) pairs.
+    ``frames`` (N+1, 4, 4) section end frames; ``backbone`` (M, 3) points; ``markers``
+    the robot's MarkerSet (a thin white CUBE per ArUco marker at its pose, id = its
+    ArUco id); ``obstacles`` (centre (3,), radius) pairs.
     """
     from geometry_msgs.msg import Point
     from visualization_msgs.msg import Marker, MarkerArray
@@ -516,18 +516,15 @@ def shape_markers(frames: np.ndarray, backbone: np.ndarray, stamp: TimeMsg,
     line.color.r, line.color.g, line.color.b, line.color.a = 0.8, 0.5, 0.3, 1.0
     line.points = [Point(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in backbone]
     out.markers.append(line)
-    offset = np.array([marker_offset[0], marker_offset[1], 0.0])
-    for s in range(1, len(frames)):
+    for m in markers:
         plate = Marker()
         plate.header = line.header
-        plate.ns = ns + '/plates'
-        plate.id = s
+        plate.ns = ns + '/markers'
+        plate.id = int(m.id)
         plate.type = Marker.CUBE
         plate.action = Marker.ADD
-        T = frames[s].copy()
-        T[:3, 3] = T[:3, 3] + T[:3, :3] @ offset
-        plate.pose = pose_from_matrix(T)
-        plate.scale.x = plate.scale.y = float(marker_size)
+        plate.pose = pose_from_matrix(frames[m.section] @ m.T_end_marker)
+        plate.scale.x = plate.scale.y = float(m.size)
         plate.scale.z = 0.004
         plate.color.r = plate.color.g = plate.color.b = 0.95
         plate.color.a = 1.0

@@ -109,8 +109,7 @@ class ShapePublisher(Node):
         self.tip_pub.publish(pose_stamped(frames[-1], stamp))
         self.sections_pub.publish(pose_array(frames[1:], stamp))
         self.markers_pub.publish(shape_markers(
-            frames, backbone, stamp, self.config.marker_size,
-            self.config.marker_offset, self.config.body_radius))
+            frames, backbone, stamp, self.config.markers, self.config.body_radius))
         self.published += 1
 
     def publish_diagnostics(self) -> None:

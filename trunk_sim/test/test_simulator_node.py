@@ -12,7 +12,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from trunk_kinematics import default_config_path, load_parameters, RobotConfig
 from trunk_kinematics.ros_interface import (joint_state_vector, LATCHED_QOS, make_joint_state,
-                                            RELIABLE_QOS, SENSOR_QOS, shape_markers)
+                                            RELIABLE_QOS, SENSOR_QOS, sphere_markers)
 from trunk_kinematics.testing import RosHarness
 from trunk_sim import CameraRig, TrunkCamera
 from trunk_sim.simulator_node import TrunkSimulator
@@ -175,8 +175,7 @@ def test_obstacles_and_realtime_frames(ros):
     probe = Probe(ros, node.model.joint_names())
     pub = probe.node.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
     obstacles = [(np.array([0.2, 0.0, 0.5]), 0.05)]
-    markers = shape_markers(node.model.frames(np.zeros(8)), np.zeros((2, 3)), Time(), 0.1,
-                            (0.0, 0.0), obstacles=obstacles)
+    markers = sphere_markers(obstacles, Time())
     pub.publish(markers)
     assert ros.spin_until(lambda: len(node.obstacles) == 1 and len(probe.images) >= 5,
                           timeout=10.0)
@@ -324,8 +323,7 @@ def test_hostile_obstacles_do_not_stop_frames(ros):
     pub = probe.node.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
     far = [(np.array([0.0, 1e6, 0.0]), 0.1), (np.array([1e300, 0.0, 1e300]), 1e300)]
     far += [(np.array([x, 1e5, 0.0]), 0.1) for x in range(200)]
-    pub.publish(shape_markers(node.model.frames(np.zeros(8)), np.zeros((2, 3)), Time(),
-                              0.1, (0.0, 0.0), obstacles=far))
+    pub.publish(sphere_markers(far, Time()))
     assert ros.spin_until(lambda: len(node.obstacles) == 100, timeout=10.0)
     assert node.counts['obstacles ignored (over max_obstacles)'] == len(far) - 100
     mark = len(probe.images['cam0'])
