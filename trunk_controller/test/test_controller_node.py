@@ -489,3 +489,25 @@ def test_before_the_clock_starts_an_estimate_is_judged_by_its_receipt(ros):
     assert ros.spin_until(lambda: loop.answers(T0_NS), timeout=5.0)
     assert np.any(np.asarray(loop.answers(T0_NS)[0].velocity) != 0.0)
     assert node.estimate_drops.total == 0
+
+
+def test_timer_mode_answers_the_newest_estimate_on_each_tick(ros):
+    loop = Loop(ros, command_mode='timer', command_rate=100.0)
+    model = loop.node.model
+    rng = np.random.default_rng(8)
+    loop.start()
+    loop.send_goal(model.tip_frame(model.sample_q(rng, bend=0.6)))
+    q = model.sample_q(rng, bend=0.6)
+    loop.set_clock(T0_NS + 10 ** 6)
+    stamps = [T0_NS + k * 10 ** 5 for k in range(1, 4)]     # three estimates in one tick
+    for ns in stamps:
+        loop.estimate_pub.publish(make_joint_state(loop.names, _stamp(ns), position=q))
+    assert ros.spin_until(lambda: loop.node.received == 3, timeout=5.0)
+    assert all(not loop.answers(ns) for ns in stamps)       # nothing until the tick
+    loop.set_clock(T0_NS + 2 * 10 ** 7)
+    assert ros.spin_until(lambda: loop.answers(stamps[-1]), timeout=5.0)
+    ros.spin_for(0.1)
+    assert [len(loop.answers(ns)) for ns in stamps] == [0, 0, 1]
+    assert loop.node.skipped == 2
+    expected = _core(loop.node).velocity(q, loop.node.goal)
+    assert_allclose(loop.answers(stamps[-1])[0].velocity, expected, rtol=1e-6, atol=1e-9)

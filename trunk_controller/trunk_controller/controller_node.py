@@ -2,9 +2,11 @@
 trunk_controller: regulate the trunk's tip to a goal pose from the joint estimate.
 
 One command per estimate: each JointState on trunk/joint_states (the vision
-estimate) gives one velocity command, stamped with the estimate's stamp, computed by
-``SetpointController.step`` (paper [34] with a filtered pseudoinverse, limits and
-null-space subtasks). A watchdog zeroes the command when estimates stop.
+estimate) gives one velocity command at once, stamped with the estimate's stamp,
+computed by ``SetpointController.step`` (paper [34] with a filtered pseudoinverse,
+limits and null-space subtasks). With ``command_mode: timer`` a timer at
+``command_rate`` answers the newest estimate instead (src/bench_loop.py compares the
+two). A watchdog zeroes the command when estimates stop.
 
 Subscriptions
 -------------
@@ -111,6 +113,13 @@ _NODE_PARAMETERS = [
     ParamSpec('goal_max_distance', ParamType.FLOAT, 10.0,
               'Goals whose position lies farther from the base are refused (m).',
               range=(0.0, 1e6)),
+    ParamSpec('command_mode', ParamType.STR, 'estimate',
+              "'estimate': one command per estimate, at once; 'timer': a timer at "
+              'command_rate answers the newest estimate received since its last tick (older '
+              'ones are skipped).', read_only=True, choices=('estimate', 'timer')),
+    ParamSpec('command_rate', ParamType.FLOAT, 955.0,
+              "Rate of the command timer in 'timer' mode (Hz).", read_only=True,
+              range=(0.1, 1e5)),
     ParamSpec('watchdog_period', ParamType.FLOAT, 0.02,
               'Period of the watchdog and of its zero commands (s).', read_only=True,
               range=(1e-3, 10.0)),
@@ -182,6 +191,11 @@ class ControllerNode(Node):
         self.create_subscription(PoseStamped, 'trunk/goal_pose', self.on_goal, LATCHED_QOS)
         self.create_subscription(MarkerArray, 'trunk/obstacles', self.on_obstacles,
                                  LATCHED_QOS)
+        self.command_mode = values['command_mode']
+        self._pending: Optional[JointState] = None
+        self.skipped = 0
+        if self.command_mode == 'timer':
+            self.create_timer(1.0 / values['command_rate'], self._on_command_timer)
         self.create_timer(values['watchdog_period'], self.watchdog)
         self.create_timer(values['diagnostics_period'], self.publish_diagnostics)
         self.get_logger().info(
@@ -283,8 +297,23 @@ class ControllerNode(Node):
         self.obstacles = near
 
     def on_estimate(self, msg: JointState) -> None:
-        """Publish one command for one estimate (zero when invalid, stale or no goal)."""
+        """Answer one estimate at once, or keep it for the command timer ('timer' mode)."""
         self.received += 1
+        if self.command_mode == 'timer':
+            if self._pending is not None:
+                self.skipped += 1
+            self._pending = msg
+            return
+        self._command(msg)
+
+    def _on_command_timer(self) -> None:
+        """'timer' mode: answer the newest estimate received since the last tick."""
+        msg, self._pending = self._pending, None
+        if msg is not None:
+            self._command(msg)
+
+    def _command(self, msg: JointState) -> None:
+        """Publish one command for one estimate (zero when invalid, stale or no goal)."""
         now = self.get_clock().now()
         try:
             out, stamp = self._answer(msg, now)
@@ -370,6 +399,7 @@ class ControllerNode(Node):
              'limited_joints': ' '.join(self.names[j] for j in out.limited_joints),
              'estimates': self.received, 'commands': self.commands, 'goals': self.goals,
              'watchdog_commands': self.watchdog_commands,
+             'command mode': self.command_mode, 'estimates skipped (timer)': self.skipped,
              'goal': 'none' if self.goal is None else np.array2string(self.goal,
                                                                       precision=4),
              'obstacles': len(self.obstacles)},
