@@ -87,11 +87,12 @@ _trunk_bootstrap() {
     export TRUNK_WS="$root"
     # Fast DDS's default 0.5 MiB shared-memory segment holds ~7 frames of 64 KiB: a
     # reader that stalls ~7 ms at 955 Hz loses images. The workspace profile raises it
-    # to 16 MiB (trunk_tools/fastdds_profile.xml, installed with trunk_tools: its
-    # trunk_tools.dds.PROFILE_PATH); a profile already chosen wins.
+    # to 16 MiB (trunk_tools/fastdds_profile.xml, installed with trunk_tools). With
+    # TRUNK_DDS_TRANSPORT=udp (hosts on a network, README "Two machines") the UDP-only
+    # profile fastdds_udp_profile.xml is exported instead. A profile of your own wins.
     if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ] && [ -z "${FASTDDS_DEFAULT_PROFILES_FILE:-}" ]; then
         FASTRTPS_DEFAULT_PROFILES_FILE="$(python -c \
-            'from trunk_tools.dds import PROFILE_PATH; print(PROFILE_PATH)')" || return 1
+            'from trunk_tools.dds import profile_path; print(profile_path())')" || return 1
         export FASTRTPS_DEFAULT_PROFILES_FILE
     fi
     return 0

@@ -7,8 +7,8 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
-    # The workspace's Fast DDS profile lives next to dds.py, which finds it there.
-    package_data={package_name: ['fastdds_profile.xml']},
+    # The workspace's Fast DDS profiles live next to dds.py, which finds them there.
+    package_data={package_name: ['fastdds_profile.xml', 'fastdds_udp_profile.xml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
