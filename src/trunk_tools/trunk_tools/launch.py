@@ -21,7 +21,10 @@ returned::
 
 Executables of packages are found through the ament index as ``ros2 run`` does
 (``trunk_tools.run.find_executable``); the environment of each child is the
-workspace's DDS environment (``trunk_tools.dds``) with the set's ROS_DOMAIN_ID.
+workspace's DDS environment (``trunk_tools.dds``) with the set's ROS_DOMAIN_ID and
+transport. A child may have a command prefix that runs it elsewhere, e.g.
+``prefix=['ip', 'netns', 'exec', 'vision']`` for a network namespace (``ip netns exec``
+execs the command, so signals reach the node itself).
 """
 
 import collections
@@ -32,9 +35,9 @@ import signal
 import subprocess
 import threading
 import time
-from typing import Callable, Dict, List, Mapping, Optional, Sequence
+from typing import Callable, Dict, List, Mapping, Optional, Sequence, Union
 
-from .dds import dds_environment
+from .dds import dds_environment, Transport
 from .run import find_executable
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
@@ -144,7 +147,8 @@ class NodeSet:
 
     def __init__(self, output_dir: str, domain_id: Optional[int] = None,
                  env: Optional[Mapping[str, str]] = None, stop_timeout: float = 5.0,
-                 localhost: bool = True) -> None:
+                 localhost: bool = True,
+                 transport: Union[Transport, str, None] = None) -> None:
         """
         Prepare an empty set.
 
@@ -160,11 +164,15 @@ class NodeSet:
             Seconds to wait after each signal when stopping, before escalating.
         localhost : bool
             Set ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless the environment has one.
+        transport : Transport or 'shm' / 'udp', optional
+            Fast DDS profile of the children (default: $TRUNK_DDS_TRANSPORT, else SHM;
+            see trunk_tools.dds).
 
         """
         self.output_dir = os.path.abspath(output_dir)
         os.makedirs(self.output_dir, exist_ok=True)
-        self.base_env = dds_environment(env, domain_id, localhost=localhost)
+        self.base_env = dds_environment(env, domain_id, localhost=localhost,
+                                        transport=transport)
         self.domain_id = domain_id
         self.stop_timeout = float(stop_timeout)
         self.children: Dict[str, Child] = {}
@@ -174,13 +182,20 @@ class NodeSet:
     # --- building the set ------------------------------------------------------------
 
     def add(self, name: str, command: Sequence[str], env: Optional[Mapping[str, str]] = None,
-            cwd: Optional[str] = None, required: bool = True) -> Child:
-        """Add a process: ``command`` (argv list), env overrides (None values unset)."""
+            cwd: Optional[str] = None, required: bool = True,
+            prefix: Sequence[str] = ()) -> Child:
+        """
+        Add a process: ``command`` (argv list), env overrides (None values unset).
+
+        ``prefix`` goes before the command (e.g. ``['ip', 'netns', 'exec', NAME]``); it
+        must exec the command, not fork it, for the stop signals to reach the command.
+        """
         if name in self.children:
             raise ValueError(f'a child named {name!r} exists already')
         if not command:
             raise ValueError('empty command')
-        child = Child(name, [str(c) for c in command], dict(env or {}), cwd, required)
+        child = Child(name, [str(c) for c in list(prefix) + list(command)], dict(env or {}),
+                      cwd, required)
         child.log_path = os.path.join(self.output_dir, f'{name}.log')
         self.children[name] = child
         return child
@@ -190,12 +205,13 @@ class NodeSet:
                  parameters: Optional[Mapping[str, object]] = None,
                  remaps: Optional[Mapping[str, str]] = None,
                  node_name: Optional[str] = None, namespace: Optional[str] = None,
-                 env: Optional[Mapping[str, str]] = None, required: bool = True) -> Child:
+                 env: Optional[Mapping[str, str]] = None, required: bool = True,
+                 prefix: Sequence[str] = ()) -> Child:
         """Add a package's executable (found as ros2 run does) with its --ros-args."""
         path = find_executable(package, executable, self.base_env)
         command = [path] + list(args) + ros_arguments(params_file, parameters, remaps,
                                                       node_name, namespace)
-        return self.add(name, command, env=env, required=required)
+        return self.add(name, command, env=env, required=required, prefix=prefix)
 
     # --- running ---------------------------------------------------------------------
 
