@@ -27,6 +27,8 @@ setup(
             'bench_controller = trunk_system.bench_controller:main',
             'bench_kinematics = trunk_system.bench_kinematics:main',
             'bench_loop = trunk_system.bench_loop:main',
+            'bench_link = trunk_system.bench_link:main',
+            'watch = trunk_system.watch:main',
             'bench_record = trunk_system.bench_record:main',
             'bench_sim = trunk_system.bench_sim:main',
             'bench_vision = trunk_system.bench_vision:main',

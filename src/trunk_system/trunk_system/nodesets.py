@@ -6,12 +6,28 @@ Usage::
     src/run_nodes real [--params YAML] [--remap FROM:=TO ...] [--out DIR]
     src/run_nodes estimator [...]
     src/run_nodes sim [...]        # the simulator alone, for a controller elsewhere
+    src/run_nodes vision-host [--sim] [--lockstep] [--transport udp] [...]   # machine 1
+    src/run_nodes control-host [--lockstep] [--transport udp] [...]          # machine 2
 
 - ``real``: the shape estimator and the controller, against a real camera driver's
   ``camera/image_raw`` + ``camera/camera_info`` and a robot that takes
   ``trunk/velocity_command`` (remap them to your drivers' topics with --remap);
 - ``estimator``: the shape estimator alone (shape sensing only);
 - ``sim``: the simulator alone (real-time clock).
+- ``vision-host``: the machine by the cameras: the shape estimator, on a camera
+  driver's topics, or with ``--sim`` beside the simulator (which plays camera and
+  robot, and takes the commands from the control host);
+- ``control-host``: the machine of the robot's I/O: the controller, whose
+  ``trunk/velocity_command`` goes to the robot's driver (or to the simulator on the
+  vision host).
+
+Each host set is started on its own machine with the same parameters file; the two
+find each other over the network (README, "Two machines"): they use the UDP-only DDS
+profile (``--transport udp``, the default of these two sets) and
+ROS_AUTOMATIC_DISCOVERY_RANGE from ``--discovery-range`` (default SUBNET).
+``--lockstep`` on both hosts runs the simulator's lockstep across them: the simulator
+publishes /clock and every other node uses sim time (use_sim_time), so /clock
+crosses the network.
 
 Runs in the foreground until Ctrl-C (or SIGTERM), which stops every node; a node that
 dies stops the set and reports its name, exit code and the tail of its log. Every
@@ -24,23 +40,83 @@ import os
 import sys
 import time
 
+from typing import Mapping, Optional, Sequence
+
 from trunk_system.workspace import workspace_root
 from trunk_tools.launch import Launcher, NodeSet, Reason
 
+SIMULATOR = ('simulator', 'trunk_sim', 'simulator')
+ESTIMATOR = ('shape_estimator', 'trunk_vision', 'shape_estimator')
+CONTROLLER = ('controller', 'trunk_controller', 'controller')
 SETS = {
-    'real': [('shape_estimator', 'trunk_vision', 'shape_estimator'),
-             ('controller', 'trunk_controller', 'controller')],
-    'estimator': [('shape_estimator', 'trunk_vision', 'shape_estimator')],
-    'sim': [('simulator', 'trunk_sim', 'simulator')],
+    'real': [ESTIMATOR, CONTROLLER],
+    'estimator': [ESTIMATOR],
+    'sim': [SIMULATOR],
+    'vision-host': [ESTIMATOR],       # + SIMULATOR with sim=True
+    'control-host': [CONTROLLER],
 }
+HOST_SETS = ('vision-host', 'control-host')
+"""The sets of the two-machine split: UDP transport and SUBNET discovery by default."""
+DISCOVERY_RANGES = ('SUBNET', 'LOCALHOST', 'OFF', 'SYSTEM_DEFAULT')
 
 
-def build(name: str, params: str, remaps: dict, out: str, parameters=None) -> NodeSet:
-    """Return the NodeSet ``name`` (not started)."""
-    nodes = NodeSet(out)
-    for child, package, executable in SETS[name]:
+def build(name: str, params: str, remaps: Mapping[str, str], out: str,
+          parameters: Optional[Mapping[str, object]] = None, sim: bool = False,
+          lockstep: bool = False, transport: Optional[str] = None,
+          discovery_range: Optional[str] = None, prefix: Sequence[str] = (),
+          nodes: Optional[NodeSet] = None, domain_id: Optional[int] = None) -> NodeSet:
+    """
+    Return the NodeSet ``name`` (not started), or add its nodes to ``nodes``.
+
+    Parameters
+    ----------
+    name : str
+        A key of SETS.
+    params : str
+        The parameters file of every node.
+    remaps : mapping
+        Topic remaps of every node.
+    out : str
+        Log folder (of a new set).
+    parameters : mapping, optional
+        Parameters of every node (a node ignores those it does not declare).
+    sim : bool
+        vision-host: run the simulator beside the estimator.
+    lockstep : bool
+        The simulator in lockstep (it publishes /clock), every other node on sim time.
+    transport : str, optional
+        'shm' or 'udp' (default: udp for the host sets, else $TRUNK_DDS_TRANSPORT).
+    discovery_range : str, optional
+        ROS_AUTOMATIC_DISCOVERY_RANGE of the children (default: SUBNET for the host
+        sets, else the environment's or LOCALHOST).
+    prefix : sequence of str
+        Command prefix of every node (e.g. ``ip netns exec NAME``).
+    nodes : NodeSet, optional
+        Add to this set instead of making one (out, transport, domain_id unused).
+    domain_id : int, optional
+        ROS_DOMAIN_ID of a new set (default: the environment's).
+
+    """
+    host = name in HOST_SETS
+    if sim and name != 'vision-host':
+        raise ValueError(f'sim applies to vision-host only, not {name!r}')
+    if discovery_range is None and host:
+        discovery_range = 'SUBNET'
+    if discovery_range is not None and discovery_range not in DISCOVERY_RANGES:
+        raise ValueError(f'discovery range {discovery_range!r}: one of {DISCOVERY_RANGES}')
+    if nodes is None:
+        nodes = NodeSet(out, domain_id=domain_id, localhost=not host,
+                        transport=transport or ('udp' if host else None))
+    env = {} if discovery_range is None else {'ROS_AUTOMATIC_DISCOVERY_RANGE': discovery_range}
+    members = ([SIMULATOR] if sim else []) + SETS[name]
+    for child, package, executable in members:
+        node_parameters = dict(parameters or {})
+        if lockstep and child == 'simulator':
+            node_parameters['clock_mode'] = 'lockstep'
+        elif lockstep:
+            node_parameters['use_sim_time'] = True
         nodes.add_node(child, package, executable, params_file=params, remaps=remaps,
-                       parameters=parameters)
+                       parameters=node_parameters or None, env=env, prefix=prefix)
     return nodes
 
 
@@ -58,7 +134,20 @@ def main(argv=None) -> int:
     p.add_argument('--param', action='append', default=[], metavar='NAME:=VALUE',
                    help='parameter for every node, repeatable (YAML value syntax)')
     p.add_argument('--out', default=None, help='log folder (default: log/nodes/<set>)')
+    p.add_argument('--sim', action='store_true',
+                   help='vision-host: run the simulator (camera and robot) beside it')
+    p.add_argument('--lockstep', action='store_true',
+                   help='the simulator in lockstep publishing /clock, the other nodes on '
+                   'sim time (give it on both hosts)')
+    p.add_argument('--transport', choices=['shm', 'udp'], default=None,
+                   help='Fast DDS profile: shm (one host) or udp (hosts on a network; '
+                   'the default of vision-host and control-host)')
+    p.add_argument('--discovery-range', choices=DISCOVERY_RANGES, default=None,
+                   help='ROS_AUTOMATIC_DISCOVERY_RANGE of the nodes (default: SUBNET for '
+                   "vision-host and control-host, else the environment's)")
     args = p.parse_args(argv)
+    if args.sim and args.set != 'vision-host':
+        p.error('--sim applies to vision-host only')
     remaps = {}
     for r in args.remap:
         if ':=' not in r:
@@ -74,9 +163,13 @@ def main(argv=None) -> int:
         parameters[key] = yaml.safe_load(value)
     params = os.path.abspath(args.params or default_config_path())
     out = args.out or os.path.join(workspace_root(), 'log', 'nodes', args.set)
-    nodes = build(args.set, params, remaps, out, parameters or None)
+    nodes = build(args.set, params, remaps, out, parameters or None, sim=args.sim,
+                  lockstep=args.lockstep, transport=args.transport,
+                  discovery_range=args.discovery_range)
     names = ', '.join(nodes.children)
-    print(f'[run_nodes] {args.set}: {names}; logs in {out}; Ctrl-C stops', flush=True)
+    env = nodes.base_env
+    print(f'[run_nodes] {args.set}: {names}; ROS_DOMAIN_ID={env.get("ROS_DOMAIN_ID", "0")}, '
+          f'transport {env["TRUNK_DDS_TRANSPORT"]}; logs in {out}; Ctrl-C stops', flush=True)
     start = time.monotonic()
     outcome = Launcher(nodes).run()
     print(f'[run_nodes] {outcome.describe()} ({time.monotonic() - start:.1f} s)', flush=True)
