@@ -37,6 +37,8 @@ BENCHMARKS = {
     'controller_timing': (['src/bench_controller.py'], 'velocity() per call'),
     'record': (['src/bench_record.py'], 'recorder at 955 Hz'),
     'loop': (['src/bench_loop.py', '--duration', '10'], 'the closed loop in real time'),
+    'link': (['src/bench_link.py', '--duration', '10'],
+             'the closed loop in real time, one host and two hosts over a veth link'),
     'demo': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag'],
              'the main job, lockstep, default scenario'),
 }
