@@ -36,8 +36,7 @@ from trunk_tools.launch import NodeSet
 from trunk_tools.netns import namespaces, unavailable_reason, VethLink
 
 # The parameters file and the goal, shared with the link benchmark: the one-camera file
-# (the nodes handle one camera today) and a short move the detector follows today
-# (0.1 of the way to the main job's goal in q; see bench_link.GOAL_Q).
+# (a vision host with one camera) and a goal that camera follows (bench_link.GOAL_Q).
 PARAMS_FILE = bench_link.PARAMS_FILE
 GOAL_Q = bench_link.GOAL_Q
 BETA = 1.0                      # 1/s: task gain, the rate lambda of ||e|| (the default)
@@ -45,7 +44,7 @@ FRAME_RATE = 240.0              # Hz of the lockstep loop (dt = 1/240 s of sim t
 POSITION_TOL = 1e-3             # m, the main job's criterion ...
 ANGLE_TOL = math.radians(0.5)   # ... and rad,
 HOLD = 0.2                      # held this long (s of sim time)
-SIM_LIMIT = 6.0                 # s of sim time after the first estimate (needs ~2 s)
+SIM_LIMIT = 10.0                # s of sim time after the first estimate (needs ~4 s)
 WALL_LIMIT = 240.0              # s of wall time for the whole run
 JOINT_STATE_BYTES = 100         # less than one serialized JointState of 8 joints
 IMAGE_BYTES = 256 * 256         # one mono8 frame
@@ -100,12 +99,11 @@ def test_lockstep_loop_converges_across_two_hosts_over_udp(link, tmp_path, measu
         '--sim-limit', str(SIM_LIMIT), '--wall-limit', str(WALL_LIMIT)],
         env={'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'}, prefix=link.prefix('a'),
         required=False)
-    common = {'frame_rate': FRAME_RATE, 'pixel_noise': 1.0}
-    build('vision-host', PARAMS_FILE, {}, '', parameters=common, sim=True, lockstep=True,
-          prefix=link.prefix('a'), nodes=nodes)
-    build('control-host', PARAMS_FILE, {}, '', parameters={**common, 'beta': [BETA]},
-          lockstep=True,
-          prefix=link.prefix('b'), nodes=nodes)
+    camera = {'simulator': {'frame_rate': FRAME_RATE, 'pixel_noise': 1.0}}
+    build('vision-host', PARAMS_FILE, {}, '', sim=True, lockstep=True,
+          prefix=link.prefix('a'), nodes=nodes, node_parameters=camera)
+    build('control-host', PARAMS_FILE, {}, '', parameters={'beta': [BETA]},
+          lockstep=True, prefix=link.prefix('b'), nodes=nodes)
     assert set(nodes.children) == {'watch', 'simulator', 'shape_estimator', 'controller'}
     for name, child in nodes.children.items():
         side = 'b' if name == 'controller' else 'a'

@@ -416,12 +416,39 @@ class ShapeEstimatorNode(Node):
             wanted[m] = c            # found by the search where tracking lost it
         slot.reacquired.clear()
         det = slot.detector.track(frame.image, wanted)
+        if det.lost:
+            self._recover(slot, frame.image, det, wanted)
         slot.tracked += len(det.corners)
         slot.lost += len(det.lost)
         slot.lost_ids = set(det.lost)
         if det.lost:
             slot.search_image = frame.image
         return det.corners, det
+
+    @staticmethod
+    def _recover(slot: _CameraSlot, image: np.ndarray, det, wanted) -> None:
+        """
+        Search a small window around each lost marker's prediction (ArUco, same frame).
+
+        Tracking needs a marker's quiet border; one partly covered (by a neighbouring
+        plate, say) is lost by track() but still read by ArUco. The window costs a
+        fraction of a full-frame search and keeps that marker in this frame's fit.
+        """
+        h, w = image.shape
+        for m in list(det.lost):
+            c = wanted[m]
+            margin = max(6.0, 0.5 * float(np.ptp(c[:, 0]) + np.ptp(c[:, 1])) / 2.0)
+            x0 = int(max(0, np.floor(c[:, 0].min() - margin)))
+            y0 = int(max(0, np.floor(c[:, 1].min() - margin)))
+            x1 = int(min(w, np.ceil(c[:, 0].max() + margin) + 1))
+            y1 = int(min(h, np.ceil(c[:, 1].max() + margin) + 1))
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                continue
+            found = slot.detector.detect(np.ascontiguousarray(image[y0:y1, x0:x1]))
+            if m in found.corners:
+                det.corners[m] = found.corners[m] + [x0, y0]
+                det.refined[m] = found.refined.get(m, False)
+                det.lost = tuple(i for i in det.lost if i != m)
 
     def _estimate_set(self, frames: Dict[str, _Frame]) -> None:
         t_start = time.perf_counter()

@@ -34,7 +34,6 @@ import sys
 from typing import Dict, List, Optional
 
 from trunk_kinematics import default_config_path
-from trunk_system.demo import DEFAULT_GOAL_Q
 from trunk_system.nodesets import build
 from trunk_system.workspace import workspace_root
 from trunk_tools.launch import NodeSet
@@ -43,12 +42,9 @@ from trunk_tools.netns import unavailable_reason, VethLink
 # The one-camera parameters file: a configuration the nodes handle today (switch to
 # default_config_path() once they handle several cameras).
 PARAMS_FILE = default_config_path().replace('elephant_trunk.yaml', 'one_camera.yaml')
-# 0.1 of the way to the main job's goal in q (the tip moves 7.3 mm). With the one
-# camera the detector today loses a plate the simulator shows whole on the way to
-# larger goals (0.15, 0.2, 0.4, 0.6 and 1.0 of it, on one host too: checked on the
-# detector and estimator alone) and the loop then halts; along this move it keeps
-# every plate, in lockstep and in real time.
-GOAL_Q = [0.1 * v for v in DEFAULT_GOAL_Q]
+# A goal the one camera follows the whole way (all four plates seen): the tip pose of
+# this q, 87 mm and 12 deg from home's.
+GOAL_Q = [-0.747, 0.738, 0.551, -0.201, 0.068, -0.487, -0.18, -0.357]
 CASES = ('one-host-shm', 'one-host-udp', 'veth-udp')
 IN_FLIGHT = 5   # the last images of the window may still be in flight: not drops
 

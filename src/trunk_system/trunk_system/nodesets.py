@@ -64,7 +64,8 @@ def build(name: str, params: str, remaps: Mapping[str, str], out: str,
           parameters: Optional[Mapping[str, object]] = None, sim: bool = False,
           lockstep: bool = False, transport: Optional[str] = None,
           discovery_range: Optional[str] = None, prefix: Sequence[str] = (),
-          nodes: Optional[NodeSet] = None, domain_id: Optional[int] = None) -> NodeSet:
+          nodes: Optional[NodeSet] = None, domain_id: Optional[int] = None,
+          node_parameters: Optional[Mapping[str, Mapping[str, object]]] = None) -> NodeSet:
     """
     Return the NodeSet ``name`` (not started), or add its nodes to ``nodes``.
 
@@ -79,7 +80,10 @@ def build(name: str, params: str, remaps: Mapping[str, str], out: str,
     out : str
         Log folder (of a new set).
     parameters : mapping, optional
-        Parameters of every node (a node ignores those it does not declare).
+        Parameters of every node (each must declare them: the nodes refuse names they
+        do not know).
+    node_parameters : mapping child name -> mapping, optional
+        Parameters of one node of the set (e.g. the simulator's frame_rate).
     sim : bool
         vision-host: run the simulator beside the estimator.
     lockstep : bool
@@ -110,13 +114,14 @@ def build(name: str, params: str, remaps: Mapping[str, str], out: str,
     env = {} if discovery_range is None else {'ROS_AUTOMATIC_DISCOVERY_RANGE': discovery_range}
     members = ([SIMULATOR] if sim else []) + SETS[name]
     for child, package, executable in members:
-        node_parameters = dict(parameters or {})
+        values = dict(parameters or {})
+        values.update((node_parameters or {}).get(child, {}))
         if lockstep and child == 'simulator':
-            node_parameters['clock_mode'] = 'lockstep'
+            values['clock_mode'] = 'lockstep'
         elif lockstep:
-            node_parameters['use_sim_time'] = True
+            values['use_sim_time'] = True
         nodes.add_node(child, package, executable, params_file=params, remaps=remaps,
-                       parameters=node_parameters or None, env=env, prefix=prefix)
+                       parameters=values or None, env=env, prefix=prefix)
     return nodes
 
 
@@ -131,8 +136,9 @@ def main(argv=None) -> int:
                    'simulated Elephant Trunk; give your robot and camera here)')
     p.add_argument('--remap', action='append', default=[], metavar='FROM:=TO',
                    help='topic remap for every node, repeatable')
-    p.add_argument('--param', action='append', default=[], metavar='NAME:=VALUE',
-                   help='parameter for every node, repeatable (YAML value syntax)')
+    p.add_argument('--param', action='append', default=[], metavar='[NODE/]NAME:=VALUE',
+                   help='a parameter (YAML value syntax), repeatable: of every node of the '
+                   'set, or with NODE/ (simulator/, shape_estimator/, controller/) of one')
     p.add_argument('--out', default=None, help='log folder (default: log/nodes/<set>)')
     p.add_argument('--sim', action='store_true',
                    help='vision-host: run the simulator (camera and robot) beside it')
@@ -154,18 +160,23 @@ def main(argv=None) -> int:
             p.error(f'--remap takes FROM:=TO, got {r!r}')
         src, dst = r.split(':=', 1)
         remaps[src] = dst
-    parameters = {}
+    import yaml
+    parameters, per_node = {}, {}
     for item in args.param:
         if ':=' not in item:
-            p.error(f'--param takes NAME:=VALUE, got {item!r}')
-        import yaml
+            p.error(f'--param takes [NODE/]NAME:=VALUE, got {item!r}')
         key, value = item.split(':=', 1)
-        parameters[key] = yaml.safe_load(value)
+        child, _, name = key.rpartition('/')
+        (per_node.setdefault(child, {}) if child else parameters)[name] = yaml.safe_load(value)
     params = os.path.abspath(args.params or default_config_path())
     out = args.out or os.path.join(workspace_root(), 'log', 'nodes', args.set)
     nodes = build(args.set, params, remaps, out, parameters or None, sim=args.sim,
                   lockstep=args.lockstep, transport=args.transport,
-                  discovery_range=args.discovery_range)
+                  discovery_range=args.discovery_range, node_parameters=per_node)
+    unknown = set(per_node) - set(nodes.children)
+    if unknown:
+        p.error(f'--param for {sorted(unknown)}: not a node of {args.set} '
+                f'({", ".join(nodes.children)})')
     names = ', '.join(nodes.children)
     env = nodes.base_env
     print(f'[run_nodes] {args.set}: {names}; ROS_DOMAIN_ID={env.get("ROS_DOMAIN_ID", "0")}, '
