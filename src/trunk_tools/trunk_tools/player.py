@@ -5,7 +5,7 @@ Usage::
 
     src/trunk_play BAG [--rate F] [--start-offset S] [--loop] [--topics T ...]
                    [--remap FROM:=TO ...] [--clock [HZ]] [--wait-for-subscribers S]
-                   [--delay S] [--ros-args ...]
+                   [--delay S] [--ack-timeout S] [--ros-args ...]
 
 The messages are published as the raw bytes stored in the bag (no decoding), in the
 order of their bag timestamps and with the recorded spacing divided by ``--rate``.
@@ -14,6 +14,11 @@ first entry of offered_qos_profiles, keep-last 100 where it gives no history;
 reliable depth 100 when the bag gives none).
 ``--clock`` publishes rosgraph_msgs/Clock on /clock at HZ (default 40) with the bag
 time, for nodes run with use_sim_time. SIGINT / SIGTERM stop it.
+
+Before it exits, the player waits (up to ``--ack-timeout`` seconds) until every
+subscriber of its reliable publishers has acknowledged every message: a process that
+ends right after its last ``publish`` can take messages still in flight with it, which
+under load loses the end of the bag.
 """
 
 import argparse
@@ -23,6 +28,7 @@ import time
 from typing import Dict, List, Optional, Sequence
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.rosbag2 import Reader
@@ -105,6 +111,25 @@ class Player(Node):
             time.sleep(0.01)
         return all(p.get_subscription_count() > 0 for p in pubs)
 
+    def wait_for_acknowledgements(self, timeout: float) -> List[str]:
+        """
+        Wait (bounded) until every reliable publisher's messages are acknowledged.
+
+        Returns the topics whose subscribers had not acknowledged everything within
+        ``timeout`` seconds in all (empty when nothing is left in flight). Best-effort
+        publishers have nothing to wait for (rclpy returns at once for them).
+        """
+        deadline = time.monotonic() + timeout
+        pending = []
+        publishers = {id(p): (t, p) for t, p in self.publishers_by_id.values()}
+        if self.clock_pub is not None:
+            publishers[id(self.clock_pub)] = ('/clock', self.clock_pub)
+        for topic, pub in sorted(publishers.values(), key=lambda tp: tp[0]):
+            left = max(0.0, deadline - time.monotonic())
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                pending.append(topic)
+        return pending
+
     def _publish_clock(self, bag_ns: int) -> None:
         msg = Clock()
         msg.clock.sec, msg.clock.nanosec = divmod(int(bag_ns), 1_000_000_000)
@@ -168,6 +193,9 @@ def _parser() -> argparse.ArgumentParser:
                    help='first wait up to S seconds until every topic has a subscriber')
     p.add_argument('--delay', type=float, default=0.0,
                    help='wait S seconds before playing (after discovery)')
+    p.add_argument('--ack-timeout', type=float, default=10.0, metavar='S',
+                   help='at the end, wait up to S seconds until the subscribers of the '
+                        'reliable topics have acknowledged every message (default 10)')
     return p
 
 
@@ -203,6 +231,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             total += player.play_once(args.rate, args.start_offset, stop)
             if not args.loop:
                 break
+        # Nothing may be left in flight when the process (and its DDS writers) ends.
+        pending = player.wait_for_acknowledgements(max(0.0, args.ack_timeout))
+        if pending:
+            print(f'trunk_play: not acknowledged within {args.ack_timeout:g} s: '
+                  f'{", ".join(pending)}', file=sys.stderr, flush=True)
         for topic, n in sorted(player.published.items()):
             print(f'{topic}  published {n}', flush=True)
         print(f'total  published {total}', flush=True)
