@@ -34,6 +34,7 @@ IMAGE, JOINTS, POSE = '/camera/image_raw', '/trunk/joint_states', '/trunk/tip_po
 N_IMAGES, N_JOINTS, N_POSES = 30, 40, 12
 NAMES = ['phi1', 'kappa1', 'phi2', 'kappa2', 'phi3', 'kappa3', 'phi4', 'kappa4']
 WAIT = 20.0
+TYPES = {IMAGE: Image, JOINTS: JointState, POSE: PoseStamped}
 
 
 def _messages(rng):
@@ -85,7 +86,6 @@ def recorded(tmp_path_factory):
         [sys.executable, '-m', 'trunk_tools.recorder', '-o', everything, '--all', '--exclude',
          '^/(rosout|parameter_events)$'], env=env, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True)
-    expected = {IMAGE: [], JOINTS: [], POSE: []}
     msgs = {IMAGE: [], JOINTS: [], POSE: []}
     deep = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     latched = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
@@ -110,17 +110,20 @@ def recorded(tmp_path_factory):
         assert rc == 0, out
         rc_all, out_all = _stop(rec_all)
         assert rc_all == 0, out_all
-        # The bytes as they came over the wire (rclpy's serialize_message may pad
-        # differently); that they are the messages sent is checked by decoding them.
-        with Reader(bag) as reader:
-            for connection, _, data in reader.messages():
-                expected[connection.topic].append(bytes(data))
     finally:
         for proc in (rec, rec_all):
             if proc.poll() is None:
                 proc.kill()
                 proc.communicate()
-    return {'bag': bag, 'expected': expected, 'msgs': msgs, 'out': out,
+    # The bag's bytes (what the player must publish unchanged). They are not compared
+    # with rclpy's serialize_message of the sent messages: that leaves its padding
+    # bytes uninitialised. That they are the messages sent is checked by decoding them
+    # and comparing with ``msgs``, the message objects that were published.
+    bag_bytes = {IMAGE: [], JOINTS: [], POSE: []}
+    with Reader(bag) as reader:
+        for connection, _, data in reader.messages():
+            bag_bytes[connection.topic].append(bytes(data))
+    return {'bag': bag, 'bag_bytes': bag_bytes, 'msgs': msgs, 'out': out,
             'all_bag': everything, 'all_out': out_all}
 
 
@@ -154,18 +157,20 @@ def test_recorder_writes_every_message_with_qos(recorded):
     assert {'history', 'depth', 'deadline', 'lifespan', 'liveliness',
             'liveliness_lease_duration', 'avoid_ros_namespace_conventions'} <= set(qos[POSE][0])
     assert topics[IMAGE]['topic_metadata']['type_description_hash'].startswith('RIHS01_')
-    # Every message, byte for byte, in publishing order (rosbags' reader).
-    got = {IMAGE: [], JOINTS: [], POSE: []}
+    # Every message, in publishing order: the bag decoded against the message objects
+    # that were published (not against anything read from the bag).
+    stamps = []
     with Reader(recorded['bag']) as reader:
-        stamps = []
+        got = {IMAGE: [], JOINTS: [], POSE: []}
         for connection, stamp, data in reader.messages():
-            got[connection.topic].append(bytes(data))
+            got[connection.topic].append(deserialize_message(bytes(data),
+                                                             TYPES[connection.topic]))
             stamps.append(stamp)
-    assert got == recorded['expected']
     assert np.all(np.diff(stamps) >= 0)
-    types = {IMAGE: Image, JOINTS: JointState, POSE: PoseStamped}
     for topic, sent in recorded['msgs'].items():
-        assert [deserialize_message(b, types[topic]) for b in got[topic]] == sent, topic
+        assert len(got[topic]) == len(sent), topic
+        for i, (back, msg) in enumerate(zip(got[topic], sent)):
+            assert back == msg, (topic, i)
 
 
 def test_independent_mcap_reader_reads_every_message(recorded):
@@ -182,7 +187,7 @@ def test_independent_mcap_reader_reads_every_message(recorded):
             assert 'offered_qos_profiles' in channel.metadata
             raw[channel.topic].append(bytes(message.data))
             decoded[channel.topic].append((schema.name, ros_msg))
-    assert raw == recorded['expected']
+    assert raw == recorded['bag_bytes']
     for (name, img), sent in zip(decoded[IMAGE], recorded['msgs'][IMAGE]):
         assert name == 'sensor_msgs/msg/Image'
         assert (img.height, img.width, img.encoding, img.step) == (256, 256, 'mono8', 256)
@@ -208,6 +213,12 @@ def _player(env, bag, *args):
         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
+def _assert_matched_and_acknowledged(out):
+    """Check the player saw every subscriber before playing and got every ack at the end."""
+    assert 'not every topic has a subscriber' not in out, out
+    assert 'not acknowledged' not in out, out
+
+
 def _raw_subscriber(node, topic, msg_type, qos, sink):
     return node.create_subscription(msg_type, topic, sink.append, qos, raw=True)
 
@@ -225,9 +236,9 @@ def test_player_publishes_the_same_bytes_in_order(recorded):
         _raw_subscriber(node, POSE, PoseStamped, latched, got[POSE])
         player = _player(env, recorded['bag'])
         try:
-            assert ros.spin_until(lambda: all(len(got[t]) >= len(recorded['expected'][t])
+            assert ros.spin_until(lambda: all(len(got[t]) >= len(recorded['bag_bytes'][t])
                                               for t in got), timeout=30.0), \
-                {t: (len(v), [i for i, b in enumerate(recorded['expected'][t]) if b not in v])
+                {t: (len(v), [i for i, b in enumerate(recorded['bag_bytes'][t]) if b not in v])
                  for t, v in got.items()}
             out, _ = player.communicate(timeout=30.0)   # it ends after one pass
             rc = player.returncode
@@ -236,7 +247,10 @@ def test_player_publishes_the_same_bytes_in_order(recorded):
                 player.kill()
                 player.communicate()
     assert rc == 0, out
-    assert got == recorded['expected']
+    _assert_matched_and_acknowledged(out)
+    assert got == recorded['bag_bytes']
+    for topic, sent in recorded['msgs'].items():
+        assert [deserialize_message(b, TYPES[topic]) for b in got[topic]] == sent, topic
     assert f'total  published {N_IMAGES + N_JOINTS + N_POSES}' in out
 
 
@@ -247,7 +261,7 @@ def test_player_topics_remap_offset_rate_clock(recorded):
         end = reader.end_time
     mid = N_JOINTS // 2
     offset = (stamps[mid] - start - 1000) / 1e9   # 1 us before the middle JointState
-    want = recorded['expected'][JOINTS][mid:]
+    want = recorded['bag_bytes'][JOINTS][mid:]
     env = dds_domain('bag: remap')
     replayed, original, images, clock = [], [], [], []
     deep = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -271,7 +285,10 @@ def test_player_topics_remap_offset_rate_clock(recorded):
                 player.kill()
                 player.communicate()
     assert rc == 0, out
+    _assert_matched_and_acknowledged(out)
     assert replayed == want
+    assert ([deserialize_message(b, JointState) for b in replayed]
+            == recorded['msgs'][JOINTS][mid:])
     assert original == [] and images == []
     assert clock, 'no /clock'
     t = np.array([c.clock.sec * 1_000_000_000 + c.clock.nanosec for c in clock])
@@ -284,9 +301,9 @@ def test_recorder_all_topics_with_exclude(recorded):
     with Reader(recorded['all_bag']) as reader:
         for connection, _, data in reader.messages():
             got.setdefault(connection.topic, []).append(bytes(data))
-    assert got == recorded['expected']
+    assert got == recorded['bag_bytes']
     counts = _counts(recorded['all_out'])
-    assert sorted(counts) == sorted(recorded['expected'])
+    assert sorted(counts) == sorted(recorded['bag_bytes'])
 
 
 def test_recorder_stops_at_duration_with_a_valid_bag(tmp_path):
