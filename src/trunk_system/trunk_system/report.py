@@ -15,6 +15,11 @@ writes into DIR (default: the bag's parent folder):
 - estimation_error.png: tip position (mm) and direction (deg) error over time;
 - backbone_3d.png: the backbone at a few instants, with the obstacles and the camera;
 - clearance.png: the body's minimum clearance to the obstacles over time;
+- run_video.mp4: the estimator's debug images (vision/debug_image: every camera's tile
+  with the detected corners and the fitted model) at 30 frames per second of the run's
+  time, with the true tip error underneath (trunk_system.video; none when the bag has
+  no debug images, and summary.json says so);
+- backbone_3d.gif: the true backbone animated, with the goals and the obstacles;
 - summary.json: the figures.
 """
 
@@ -37,6 +42,8 @@ TOPICS = {
     'command': '/trunk/velocity_command',
     'image': '/camera/image_raw',
 }
+VIDEO_FPS = 30.0
+"""Frames of run_video.mp4 per second of the run's time."""
 
 
 @dataclass
@@ -362,6 +369,26 @@ def make_plots(run: RunData, cfg, lam: float, summary: dict, out_dir: str,
     return paths
 
 
+def write_movies(bag_path: str, run: RunData, cfg, out_dir: str,
+                 video_fps: float = VIDEO_FPS) -> dict:
+    """Write run_video.mp4 and backbone_3d.gif; return their summary entries."""
+    from trunk_system.video import write_animation, write_video
+
+    video = write_video(bag_path, run, cfg.model(), os.path.join(out_dir, 'run_video.mp4'),
+                        fps=video_fps)
+    out = {'video': None if video.path is None else os.path.basename(video.path),
+           'video_frames': video.frames, 'video_fps': video.fps,
+           'video_size': [video.width, video.height],
+           'video_debug_images': video.debug_images}
+    if video.path is None:
+        out['video_note'] = video.reason
+    gif = os.path.join(out_dir, 'backbone_3d.gif')
+    frames = write_animation(run, cfg, gif)
+    out['animation'] = os.path.basename(gif) if frames else None
+    out['animation_frames'] = frames
+    return out
+
+
 def write_report(bag_path: str, out_dir: Optional[str] = None, params: Optional[str] = None,
                  beta: float = 1.0, margin: float = 0.0, extra: Optional[dict] = None,
                  position_tol: float = 1e-3, angle_tol: float = math.radians(0.5)) -> dict:
@@ -377,6 +404,7 @@ def write_report(bag_path: str, out_dir: Optional[str] = None, params: Optional[
         summary.update(extra)
     summary['plots'] = [os.path.basename(p)
                         for p in make_plots(run, cfg, beta, summary, out_dir, margin)]
+    summary.update(write_movies(bag_path, run, cfg, out_dir))
     summary['bag'] = os.path.abspath(bag_path)
     with open(os.path.join(out_dir, 'summary.json'), 'w', encoding='utf-8') as f:
         json.dump(summary, f, indent=2, sort_keys=True)
