@@ -109,7 +109,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     from trunk_kinematics import default_config_path, RobotConfig
 
     from trunk_system.monitor import LoopMonitor
-    from trunk_system.report import write_report
+    from trunk_system.report import VIDEO_FPS, write_report
+    from trunk_system.video import DEBUG_IMAGE_TOPIC
 
     params = os.path.abspath(args.params or default_config_path())
     cfg = RobotConfig.from_yaml(params)
@@ -134,12 +135,15 @@ def main(argv: Optional[List[str]] = None) -> int:
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params,
                    parameters=sim_params)
     nodes.add_node('shape_estimator', 'trunk_vision', 'shape_estimator', params_file=params,
-                   parameters={**common, 'method': args.method, 'diagnostics_period': 0.01})
+                   parameters={**common, 'method': args.method, 'diagnostics_period': 0.01,
+                               # One debug image per video frame of the report's video.
+                               'debug_period': 1.0 / VIDEO_FPS})
     nodes.add_node('controller', 'trunk_controller', 'controller', params_file=params,
                    parameters=common)
     topics = ['/camera/image_raw', '/camera/camera_info', '/trunk/joint_states',
               '/trunk/joint_states_true', '/trunk/velocity_command', '/trunk/goal_pose',
-              '/trunk/obstacles', '/trunk/tip_pose', '/trunk/section_poses', '/diagnostics']
+              '/trunk/obstacles', '/trunk/tip_pose', '/trunk/section_poses', '/diagnostics',
+              DEBUG_IMAGE_TOPIC]
     if args.no_images_in_bag:
         topics.remove('/camera/image_raw')
     nodes.add('recorder', [sys.executable, '-m', 'trunk_tools.recorder', '-o', bag] + topics)
@@ -241,6 +245,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         ('latency image -> command (ms, median / p99)',
          f'{monitor_latency.get("latency_ms_median", float("nan")):.2f} / '
          f'{monitor_latency.get("latency_ms_p99", float("nan")):.2f}'),
+        ('video', summary.get('video') or summary.get('video_note')),
         ('report', out),
     ]
     for name, value in rows:
