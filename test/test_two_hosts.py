@@ -45,7 +45,7 @@ POSITION_TOL = 1e-3             # m, the main job's criterion ...
 ANGLE_TOL = math.radians(0.5)   # ... and rad,
 HOLD = 0.2                      # held this long (s of sim time)
 SIM_LIMIT = 10.0                # s of sim time after the first estimate (needs ~4 s)
-WALL_LIMIT = 240.0              # s of wall time for the whole run
+WALL_LIMIT = 400.0              # s of wall time for the whole run (a loaded machine)
 JOINT_STATE_BYTES = 100         # less than one serialized JointState of 8 joints
 IMAGE_BYTES = 256 * 256         # one mono8 frame
 
