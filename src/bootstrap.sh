@@ -85,6 +85,12 @@ _trunk_bootstrap() {
     # shellcheck disable=SC1091
     _trunk_source "$root/install/setup.bash"
     export TRUNK_WS="$root"
+    # numba's compiled kernels (@njit(cache=True)) are cached here, in the workspace's
+    # build/, so that they outlive a reinstall and a fresh process loads them instead
+    # of compiling; a cache directory already chosen wins.
+    if [ -z "${NUMBA_CACHE_DIR:-}" ]; then
+        export NUMBA_CACHE_DIR="$root/build/numba_cache"
+    fi
     # Fast DDS's default 0.5 MiB shared-memory segment holds ~7 frames of 64 KiB: a
     # reader that stalls ~7 ms at 955 Hz loses images. The workspace profile raises it
     # to 16 MiB (trunk_tools/fastdds_profile.xml, installed with trunk_tools: its

@@ -3,6 +3,7 @@
 from .camera import CameraModel, check_camera_name, LEGACY_CAMERA_NAME
 from .config import (ConfigError, default_config_path, load_parameters, marker_corners_local,
                      RobotConfig)
+from .kernels import warm_up
 from .markers import (ARUCO_DICTIONARIES, collar_rig, flag_marker, flag_rig, Marker,
                       MarkerSet, square_corners)
 from .model import (JointFit, rot_x, rot_y, rot_z, section_joints_fit, SectionJoints, skew,
@@ -17,5 +18,5 @@ __all__ = [
     'matrix_from_quaternion', 'quaternion_from_matrix', 'RobotConfig', 'rot_x', 'rot_y',
     'rot_z', 'section_joints_fit', 'SectionJoints', 'skew', 'square_corners',
     'tangent_angles', 'tangent_from_angles', 'task_pose_from_frame', 'TrunkModel',
-    'unit_quaternion',
+    'unit_quaternion', 'warm_up',
 ]

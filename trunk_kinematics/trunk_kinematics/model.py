@@ -16,7 +16,8 @@ Joint vector ``q = [phi_1, kappa_1, ..., phi_N, kappa_N]`` [9]; task pose
 ``a = R_0^N e_z = Ry(theta_y) Rx(theta_x) e_z``.
 
 Everything that walks the chain does so once forward and once backward, so the task
-pose with its Jacobian costs O(N).
+pose with its Jacobian costs O(N). The walks themselves are the compiled kernels of
+``kernels.py`` (numba); this class checks its inputs and calls them.
 """
 
 from dataclasses import dataclass
@@ -25,41 +26,13 @@ from typing import Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from . import kernels as _kernels
+
 ArrayLike = Union[Sequence[float], np.ndarray]
 
-# Below this |theta| = |kappa l| the derivative series are used (error < 1e-15).
-_SERIES_THETA = 2e-2
-
-
-def _f(theta: np.ndarray) -> np.ndarray:
-    """(cos(theta) - 1) / theta, exact at 0: -sin(theta/2) * sinc(theta/2)."""
-    half = 0.5 * theta
-    return -np.sin(half) * np.sinc(half / np.pi)
-
-
-def _g(theta: np.ndarray) -> np.ndarray:
-    """sin(theta) / theta, exact at 0."""
-    return np.sinc(theta / np.pi)
-
-
-def _df(theta: np.ndarray) -> np.ndarray:
-    """Return d/dtheta of _f: (1 - cos(theta) - theta sin(theta)) / theta^2."""
-    theta = np.asarray(theta, dtype=float)
-    t2 = theta * theta
-    series = -0.5 + t2 / 8.0 - t2 * t2 / 144.0 + 7.0 * t2 ** 3 / 40320.0
-    safe = np.where(np.abs(theta) < _SERIES_THETA, 1.0, theta)
-    direct = (1.0 - np.cos(safe) - safe * np.sin(safe)) / (safe * safe)
-    return np.where(np.abs(theta) < _SERIES_THETA, series, direct)
-
-
-def _dg(theta: np.ndarray) -> np.ndarray:
-    """Return d/dtheta of _g: (theta cos(theta) - sin(theta)) / theta^2."""
-    theta = np.asarray(theta, dtype=float)
-    t2 = theta * theta
-    series = theta * (-1.0 / 3.0 + t2 / 30.0 - t2 * t2 / 840.0 + t2 ** 3 / 45360.0)
-    safe = np.where(np.abs(theta) < _SERIES_THETA, 1.0, theta)
-    direct = (safe * np.cos(safe) - np.sin(safe)) / (safe * safe)
-    return np.where(np.abs(theta) < _SERIES_THETA, series, direct)
+# The section functions f, g and their derivatives (series near 0) are compiled
+# ufuncs of kernels.py: scalars or arrays of any shape.
+_f, _g, _df, _dg = _kernels.arc_f, _kernels.arc_g, _kernels.arc_df, _kernels.arc_dg
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -199,7 +172,7 @@ class TrunkModel:
 
     def check_q(self, q: ArrayLike) -> np.ndarray:
         """Return q as a float (2N,) array, or raise ValueError for a wrong size."""
-        q = np.asarray(q, dtype=float).reshape(-1)
+        q = np.ascontiguousarray(q, dtype=float).reshape(-1)
         if q.size != self.n_joints:
             raise ValueError(f'q must have {self.n_joints} entries, got {q.size}')
         return q
@@ -262,27 +235,7 @@ class TrunkModel:
     # ---------------------------------------------------------- the chain [7]
     def section_transforms(self, q: ArrayLike) -> np.ndarray:
         """Return every section's A_s at once, (N, 4, 4) (vectorised [4]-[5])."""
-        q = self.check_q(q)
-        phi = q[0::2]
-        length = self.section_lengths
-        theta = q[1::2] * length
-        cp, sp = np.cos(phi), np.sin(phi)
-        c, s = np.cos(theta), np.sin(theta)
-        x = length * _f(theta)
-        A = np.zeros((self.n_sections, 4, 4))
-        A[:, 0, 0] = cp * c
-        A[:, 0, 1] = -sp
-        A[:, 0, 2] = -cp * s
-        A[:, 1, 0] = sp * c
-        A[:, 1, 1] = cp
-        A[:, 1, 2] = -sp * s
-        A[:, 2, 0] = s
-        A[:, 2, 2] = c
-        A[:, 0, 3] = cp * x
-        A[:, 1, 3] = sp * x
-        A[:, 2, 3] = length * _g(theta)
-        A[:, 3, 3] = 1.0
-        return A
+        return _kernels.section_transforms(self.check_q(q), self.section_lengths)
 
     def frames(self, q: ArrayLike) -> np.ndarray:
         """
@@ -294,12 +247,7 @@ class TrunkModel:
             ``T_0^s`` for s = 0..N; the first is the identity.
 
         """
-        A = self.section_transforms(q)
-        T = np.empty((self.n_sections + 1, 4, 4))
-        T[0] = np.eye(4)
-        for s in range(self.n_sections):
-            np.matmul(T[s], A[s], out=T[s + 1])
-        return T
+        return _kernels.chain_frames(self.check_q(q), self.section_lengths)
 
     def tip_frame(self, q: ArrayLike) -> np.ndarray:
         """Return T_0^N, the tip frame in the base frame, (4, 4)."""
@@ -310,35 +258,6 @@ class TrunkModel:
         return task_pose_from_frame(self.tip_frame(q))
 
     # ------------------------------------------------------- Jacobians [10]
-    def _joint_twists(self, q: np.ndarray, T: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """
-        Return each joint's angular axis and the velocity of its section's end.
-
-        For joint j of section s (0-based), a change dq_j moves every frame beyond
-        section s's start rigidly about ``omega_j`` plus, for kappa, the section's own
-        deformation. Returns ``omega (2N, 3)`` (rotation rate of frames >= s+1 per unit
-        dq_j, in base) and ``v_end (2N, 3)`` (velocity of the origin of T_0^{s+1}).
-        """
-        n = self.n_sections
-        omega = np.empty((2 * n, 3))
-        v_end = np.empty((2 * n, 3))
-        R_prev = T[:-1, :3, :3]
-        z_prev = R_prev[:, :, 2]
-        # phi: a rotation about the start frame's z axis through its origin.
-        omega[0::2] = z_prev
-        v_end[0::2] = _cross(z_prev, T[1:, :3, 3] - T[:-1, :3, 3])
-        # kappa: the end frame turns about its own -y by l per unit kappa, and its
-        # origin moves with d t / d kappa.
-        length = self.section_lengths
-        theta = q[1::2] * length
-        phi = q[0::2]
-        dx = length * length * _df(theta)
-        dt_local = np.stack([np.cos(phi) * dx, np.sin(phi) * dx,
-                             length * length * _dg(theta)], axis=1)
-        omega[1::2] = -length[:, None] * T[1:, :3, 1]
-        v_end[1::2] = np.einsum('nij,nj->ni', R_prev, dt_local)
-        return omega, v_end
-
     def tip_jacobian(self, q: ArrayLike) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """
         Return the tip frame with the Jacobians of its position and tangent.
@@ -350,17 +269,7 @@ class TrunkModel:
         J_tangent : (3, 2N), d(a = R_0^N e_z)/dq in base
 
         """
-        q = self.check_q(q)
-        T = self.frames(q)
-        omega, v_end = self._joint_twists(q, T)
-        p_tip = T[-1, :3, 3]
-        a_tip = T[-1, :3, 2]
-        n = self.n_sections
-        J_pos = np.empty((3, 2 * n))
-        # A joint of section s moves the tip by v_end + omega x (p_tip - o_{s+1}).
-        ends = np.repeat(T[1:, :3, 3], 2, axis=0)
-        J_pos[:] = (v_end + _cross(omega, p_tip - ends)).T
-        J_tan = _cross(omega, a_tip).T
+        T, J_pos, J_tan = _kernels.tip_jacobian(self.check_q(q), self.section_lengths)
         return T[-1], J_pos, J_tan
 
     def jacobian(self, q: ArrayLike) -> np.ndarray:
@@ -369,18 +278,7 @@ class TrunkModel:
 
     def task_pose_and_jacobian(self, q: ArrayLike) -> Tuple[np.ndarray, np.ndarray]:
         """Return the task pose (5,) and its Jacobian (5, 2N) from one walk of the chain."""
-        T_tip, J_pos, J_tan = self.tip_jacobian(q)
-        ax, ay, az = T_tip[:3, 2]
-        h2 = ax * ax + az * az
-        h = np.sqrt(h2)
-        J = np.empty((5, J_pos.shape[1]))
-        J[:3] = J_pos
-        dax, day, daz = J_tan
-        # theta_y = atan2(ax, az); theta_x = atan2(-ay, h), |a| = 1.
-        J[4] = (az * dax - ax * daz) / h2
-        dh = (ax * dax + az * daz) / h
-        J[3] = (-h * day + ay * dh) / (ay * ay + h2)
-        return task_pose_from_frame(T_tip), J
+        return _kernels.task_pose_and_jacobian(self.check_q(q), self.section_lengths)
 
     # ------------------------------------------------------------- backbone
     def backbone_arc(self, points_per_section: int) -> Tuple[np.ndarray, np.ndarray]:
@@ -433,40 +331,12 @@ class TrunkModel:
 
         """
         q = self.check_q(q)
-        T = self.frames(q) if frames is None else frames
+        T = _kernels.chain_frames(q, self.section_lengths) if frames is None else \
+            np.ascontiguousarray(frames, dtype=float)
         section, arc = self.backbone_arc(points_per_section)
-        n = self.n_sections
-        m = section.size
-        phi = q[0::2][section]
-        kappa = q[1::2][section]
-        theta = kappa * arc
-        x = arc * _f(theta)
-        local = np.stack([np.cos(phi) * x, np.sin(phi) * x, arc * _g(theta)], axis=1)
-        R_start = T[section, :3, :3]
-        o_start = T[section, :3, 3]
-        points = o_start + np.einsum('mij,mj->mi', R_start, local)
-        if not with_jacobians:
-            return points, None
-        omega, v_end = self._joint_twists(q, T)
-        # Joints of earlier sections move a point rigidly about their section's end:
-        # v_end_j + omega_j x (point - o_end_j), for every (point, joint) pair at once.
-        joint_section = np.repeat(np.arange(n), 2)
-        o_end = T[joint_section + 1, :3, 3]
-        rel = points[:, None, :] - o_end[None, :, :]
-        J = v_end[None, :, :] + _cross(np.broadcast_to(omega, rel.shape), rel)  # (M, 2N, 3)
-        J[joint_section[None, :] >= section[:, None]] = 0.0
-        # The point's own section: phi turns it about the start frame's z axis; kappa
-        # moves it along d t(u) / d kappa at its partial arc length u.
-        rows = np.arange(m)
-        own_phi = 2 * section
-        z_prev = T[section, :3, 2]
-        J[rows, own_phi] = _cross(z_prev, points - o_start)
-        dx = arc * arc * _df(theta)
-        dt_local = np.stack([np.cos(phi) * dx, np.sin(phi) * dx, arc * arc * _dg(theta)],
-                            axis=1)
-        J[rows, own_phi + 1] = np.einsum('mij,mj->mi', R_start, dt_local)
-        J = J.transpose(0, 2, 1).copy()
-        return points, J
+        points, J = _kernels.backbone_jacobians(q, self.section_lengths, T, section, arc,
+                                                with_jacobians)
+        return points, (J if with_jacobians else None)
 
     # ---------------------------------------------- inverse of one section [27]
     def section_joints(self, R_rel: np.ndarray, length: float) -> Tuple[float, float]:

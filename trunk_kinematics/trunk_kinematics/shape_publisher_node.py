@@ -36,6 +36,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import MarkerArray
 
+from .kernels import warm_up
 from .params import ParamSpec, ParamTable, ParamType
 from .ros_interface import (declare_robot_parameters, declare_table, diagnostic_array,
                             DropCounter, joint_state_vector, pose_array, pose_stamped,
@@ -59,6 +60,7 @@ class ShapePublisher(Node):
         super().__init__('shape_publisher', **kwargs)
         self.config = declare_robot_parameters(self)
         self.model = self.config.model()
+        warm_up()  # load the compiled kernels now, not in the first callbacks
         self.names = self.model.joint_names()
         self.parameter_table = SHAPE_PUBLISHER_PARAMETERS   # the README's rows
         values = declare_table(self, SHAPE_PUBLISHER_PARAMETERS)

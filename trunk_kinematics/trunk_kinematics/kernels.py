@@ -1,0 +1,329 @@
+"""
+Compiled kernels of the constant-curvature chain (numba, ROS-free).
+
+These are the one implementation of the section functions and of the chain walk
+(frames, joint twists, task pose with its Jacobian, points fixed in end frames and
+backbone points with their Jacobians); ``TrunkModel`` and the packages that
+differentiate through the model (trunk_vision, trunk_controller) call them.
+
+Every function is compiled with ``cache=True``: the machine code is written once to
+numba's cache (next to this module, or under ``NUMBA_CACHE_DIR``) and loaded from it by
+later processes. ``warm_up()`` runs each kernel once on a small input so that a node
+that calls it in its constructor never compiles (or loads) a kernel in its first frames.
+
+Shapes follow ``TrunkModel``: ``q (2N,)`` as ``[phi_1, kappa_1, ...]``, ``lengths (N,)``,
+frames ``T (N+1, 4, 4)`` with ``T[0]`` the identity.
+"""
+
+import math
+
+from numba import float64, njit, vectorize
+import numpy as np
+
+# Below this |theta| = |kappa l| the derivative series are used (error < 1e-15).
+SERIES_THETA = 2e-2
+
+
+@njit(cache=True)
+def f_scalar(theta: float) -> float:
+    """(cos(theta) - 1) / theta, exact at 0: -sin(theta/2)^2 / (theta/2)."""
+    half = 0.5 * theta
+    if half == 0.0:
+        return 0.0
+    s = math.sin(half)
+    return -s * (s / half)
+
+
+@njit(cache=True)
+def g_scalar(theta: float) -> float:
+    """sin(theta) / theta, exact at 0."""
+    if theta == 0.0:
+        return 1.0
+    return math.sin(theta) / theta
+
+
+@njit(cache=True)
+def df_scalar(theta: float) -> float:
+    """Return d/dtheta of f: (1 - cos(theta) - theta sin(theta)) / theta^2 (series near 0)."""
+    t2 = theta * theta
+    if abs(theta) < SERIES_THETA:
+        return -0.5 + t2 / 8.0 - t2 * t2 / 144.0 + 7.0 * t2 * t2 * t2 / 40320.0
+    return (1.0 - math.cos(theta) - theta * math.sin(theta)) / t2
+
+
+@njit(cache=True)
+def dg_scalar(theta: float) -> float:
+    """Return d/dtheta of g: (theta cos(theta) - sin(theta)) / theta^2 (series near 0)."""
+    t2 = theta * theta
+    if abs(theta) < SERIES_THETA:
+        return theta * (-1.0 / 3.0 + t2 / 30.0 - t2 * t2 / 840.0 + t2 * t2 * t2 / 45360.0)
+    return (theta * math.cos(theta) - math.sin(theta)) / t2
+
+
+# The same functions as numpy ufuncs (scalars or arrays of any shape).
+@vectorize([float64(float64)], cache=True)
+def arc_f(theta):
+    """(cos(theta) - 1) / theta elementwise, exact at 0."""
+    return f_scalar(theta)
+
+
+@vectorize([float64(float64)], cache=True)
+def arc_g(theta):
+    """sin(theta) / theta elementwise, exact at 0."""
+    return g_scalar(theta)
+
+
+@vectorize([float64(float64)], cache=True)
+def arc_df(theta):
+    """Return d/dtheta of arc_f elementwise."""
+    return df_scalar(theta)
+
+
+@vectorize([float64(float64)], cache=True)
+def arc_dg(theta):
+    """Return d/dtheta of arc_g elementwise."""
+    return dg_scalar(theta)
+
+
+# ------------------------------------------------------------------ the chain
+@njit(cache=True)
+def section_transforms(q: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Return every section's A_s (N, 4, 4): Rz(phi) Ry(-kappa l) and t of [5]."""
+    n = lengths.shape[0]
+    A = np.zeros((n, 4, 4))
+    for s in range(n):
+        length = lengths[s]
+        phi = q[2 * s]
+        theta = q[2 * s + 1] * length
+        cp, sp = math.cos(phi), math.sin(phi)
+        c, si = math.cos(theta), math.sin(theta)
+        x = length * f_scalar(theta)
+        A[s, 0, 0] = cp * c
+        A[s, 0, 1] = -sp
+        A[s, 0, 2] = -cp * si
+        A[s, 1, 0] = sp * c
+        A[s, 1, 1] = cp
+        A[s, 1, 2] = -sp * si
+        A[s, 2, 0] = si
+        A[s, 2, 2] = c
+        A[s, 0, 3] = cp * x
+        A[s, 1, 3] = sp * x
+        A[s, 2, 3] = length * g_scalar(theta)
+        A[s, 3, 3] = 1.0
+    return A
+
+
+@njit(cache=True)
+def chain_frames(q: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Return T_0^s for s = 0..N, (N+1, 4, 4), the first the identity [7]."""
+    n = lengths.shape[0]
+    A = section_transforms(q, lengths)
+    T = np.zeros((n + 1, 4, 4))
+    for i in range(4):
+        T[0, i, i] = 1.0
+    for s in range(n):
+        for i in range(3):
+            for j in range(4):
+                acc = 0.0
+                for k in range(3):
+                    acc += T[s, i, k] * A[s, k, j]
+                if j == 3:
+                    acc += T[s, i, 3]
+                T[s + 1, i, j] = acc
+        T[s + 1, 3, 3] = 1.0
+    return T
+
+
+@njit(cache=True)
+def joint_twists(q: np.ndarray, lengths: np.ndarray, T: np.ndarray):
+    """
+    Return each joint's angular axis and the velocity of its section's end.
+
+    A change dq_j of a joint of section s (0-based) turns every frame beyond the
+    section's start about ``omega_j`` (in base) and moves the origin of T_0^{s+1} at
+    ``v_end_j``: phi turns about the start frame's z axis through its origin; kappa
+    turns the end frame about its own -y by l per unit kappa and moves its origin
+    along d t / d kappa. Returns ``omega (2N, 3)`` and ``v_end (2N, 3)``.
+    """
+    n = lengths.shape[0]
+    omega = np.empty((2 * n, 3))
+    v_end = np.empty((2 * n, 3))
+    for s in range(n):
+        length = lengths[s]
+        phi = q[2 * s]
+        theta = q[2 * s + 1] * length
+        z0, z1, z2 = T[s, 0, 2], T[s, 1, 2], T[s, 2, 2]
+        d0 = T[s + 1, 0, 3] - T[s, 0, 3]
+        d1 = T[s + 1, 1, 3] - T[s, 1, 3]
+        d2 = T[s + 1, 2, 3] - T[s, 2, 3]
+        omega[2 * s, 0], omega[2 * s, 1], omega[2 * s, 2] = z0, z1, z2
+        v_end[2 * s, 0] = z1 * d2 - z2 * d1
+        v_end[2 * s, 1] = z2 * d0 - z0 * d2
+        v_end[2 * s, 2] = z0 * d1 - z1 * d0
+        dx = length * length * df_scalar(theta)
+        t0 = math.cos(phi) * dx
+        t1 = math.sin(phi) * dx
+        t2 = length * length * dg_scalar(theta)
+        for i in range(3):
+            omega[2 * s + 1, i] = -length * T[s + 1, i, 1]
+            v_end[2 * s + 1, i] = T[s, i, 0] * t0 + T[s, i, 1] * t1 + T[s, i, 2] * t2
+    return omega, v_end
+
+
+@njit(cache=True)
+def tip_jacobian(q: np.ndarray, lengths: np.ndarray):
+    """
+    Return the frames, with the Jacobians of the tip position and tangent.
+
+    Returns ``T (N+1, 4, 4)``, ``J_position (3, 2N)`` and ``J_tangent (3, 2N)``
+    (d(a = R_0^N e_z)/dq), both in base.
+    """
+    n = lengths.shape[0]
+    T = chain_frames(q, lengths)
+    omega, v_end = joint_twists(q, lengths, T)
+    J_pos = np.empty((3, 2 * n))
+    J_tan = np.empty((3, 2 * n))
+    p0, p1, p2 = T[n, 0, 3], T[n, 1, 3], T[n, 2, 3]
+    a0, a1, a2 = T[n, 0, 2], T[n, 1, 2], T[n, 2, 2]
+    for j in range(2 * n):
+        e = j // 2 + 1
+        # the tip moves by v_end + omega x (p_tip - o_end) for a joint of section e
+        r0, r1, r2 = p0 - T[e, 0, 3], p1 - T[e, 1, 3], p2 - T[e, 2, 3]
+        w0, w1, w2 = omega[j, 0], omega[j, 1], omega[j, 2]
+        J_pos[0, j] = v_end[j, 0] + w1 * r2 - w2 * r1
+        J_pos[1, j] = v_end[j, 1] + w2 * r0 - w0 * r2
+        J_pos[2, j] = v_end[j, 2] + w0 * r1 - w1 * r0
+        J_tan[0, j] = w1 * a2 - w2 * a1
+        J_tan[1, j] = w2 * a0 - w0 * a2
+        J_tan[2, j] = w0 * a1 - w1 * a0
+    return T, J_pos, J_tan
+
+
+@njit(cache=True)
+def task_pose_and_jacobian(q: np.ndarray, lengths: np.ndarray):
+    """Return the task pose p (5,) of [8] and its Jacobian (5, 2N) of [10]."""
+    n = lengths.shape[0]
+    T, J_pos, J_tan = tip_jacobian(q, lengths)
+    ax, ay, az = T[n, 0, 2], T[n, 1, 2], T[n, 2, 2]
+    h2 = ax * ax + az * az
+    h = math.sqrt(h2)
+    p = np.empty(5)
+    p[0], p[1], p[2] = T[n, 0, 3], T[n, 1, 3], T[n, 2, 3]
+    p[3] = math.atan2(-ay, h)
+    p[4] = math.atan2(ax, az)
+    J = np.empty((5, 2 * n))
+    for j in range(2 * n):
+        J[0, j], J[1, j], J[2, j] = J_pos[0, j], J_pos[1, j], J_pos[2, j]
+        dax, day, daz = J_tan[0, j], J_tan[1, j], J_tan[2, j]
+        # theta_y = atan2(ax, az); theta_x = atan2(-ay, h), |a| = 1
+        J[4, j] = (az * dax - ax * daz) / h2
+        dh = (ax * dax + az * daz) / h
+        J[3, j] = (-h * day + ay * dh) / (ay * ay + h2)
+    return p, J
+
+
+@njit(cache=True)
+def points_jacobian(q: np.ndarray, lengths: np.ndarray, T: np.ndarray,
+                    sections: np.ndarray, local: np.ndarray, with_jacobian: bool):
+    """
+    Return points fixed in section end frames, in base, with dX/dq.
+
+    ``sections (P,)`` (1..N) holds the end frame of each point, ``local (P, 3)`` the
+    point in it. Returns ``X (P, 3)`` and ``J (P, 3, 2N)`` (zeros of shape (0, 3, 2N)
+    without the Jacobian): a point of section s depends on sections 1..s only.
+    """
+    n = lengths.shape[0]
+    m = sections.shape[0]
+    X = np.empty((m, 3))
+    for i in range(m):
+        s = sections[i]
+        for a in range(3):
+            X[i, a] = (T[s, a, 0] * local[i, 0] + T[s, a, 1] * local[i, 1]
+                       + T[s, a, 2] * local[i, 2] + T[s, a, 3])
+    if not with_jacobian:
+        return X, np.zeros((0, 3, 2 * n))
+    omega, v_end = joint_twists(q, lengths, T)
+    J = np.zeros((m, 3, 2 * n))
+    for i in range(m):
+        for j in range(2 * sections[i]):
+            e = j // 2 + 1
+            # every joint up to the point's section moves it rigidly about that
+            # joint's section end: v_end + omega x (X - o_end)
+            r0, r1, r2 = X[i, 0] - T[e, 0, 3], X[i, 1] - T[e, 1, 3], X[i, 2] - T[e, 2, 3]
+            w0, w1, w2 = omega[j, 0], omega[j, 1], omega[j, 2]
+            J[i, 0, j] = v_end[j, 0] + w1 * r2 - w2 * r1
+            J[i, 1, j] = v_end[j, 1] + w2 * r0 - w0 * r2
+            J[i, 2, j] = v_end[j, 2] + w0 * r1 - w1 * r0
+    return X, J
+
+
+@njit(cache=True)
+def backbone_jacobians(q: np.ndarray, lengths: np.ndarray, T: np.ndarray,
+                       section: np.ndarray, arc: np.ndarray, with_jacobian: bool):
+    """
+    Return backbone points in base, with their Jacobians, from the frames T at q.
+
+    Sample i lies in section ``section[i]`` (0-based) at arc length ``arc[i]`` from
+    its start. Returns ``points (M, 3)`` and ``J (M, 3, 2N)`` (shape (0, 3, 2N)
+    without the Jacobian).
+    """
+    n = lengths.shape[0]
+    m = section.shape[0]
+    points = np.empty((m, 3))
+    for i in range(m):
+        s = section[i]
+        u = arc[i]
+        phi = q[2 * s]
+        theta = q[2 * s + 1] * u
+        x = u * f_scalar(theta)
+        l0, l1, l2 = math.cos(phi) * x, math.sin(phi) * x, u * g_scalar(theta)
+        for a in range(3):
+            points[i, a] = T[s, a, 0] * l0 + T[s, a, 1] * l1 + T[s, a, 2] * l2 + T[s, a, 3]
+    if not with_jacobian:
+        return points, np.zeros((0, 3, 2 * n))
+    omega, v_end = joint_twists(q, lengths, T)
+    J = np.zeros((m, 3, 2 * n))
+    for i in range(m):
+        s = section[i]
+        # joints of earlier sections move the point rigidly about their section's end
+        for j in range(2 * s):
+            e = j // 2 + 1
+            r0, r1, r2 = (points[i, 0] - T[e, 0, 3], points[i, 1] - T[e, 1, 3],
+                          points[i, 2] - T[e, 2, 3])
+            w0, w1, w2 = omega[j, 0], omega[j, 1], omega[j, 2]
+            J[i, 0, j] = v_end[j, 0] + w1 * r2 - w2 * r1
+            J[i, 1, j] = v_end[j, 1] + w2 * r0 - w0 * r2
+            J[i, 2, j] = v_end[j, 2] + w0 * r1 - w1 * r0
+        # its own section: phi turns it about the start frame's z axis; kappa moves it
+        # along d t(u) / d kappa at its partial arc length u
+        z0, z1, z2 = T[s, 0, 2], T[s, 1, 2], T[s, 2, 2]
+        d0, d1, d2 = (points[i, 0] - T[s, 0, 3], points[i, 1] - T[s, 1, 3],
+                      points[i, 2] - T[s, 2, 3])
+        J[i, 0, 2 * s] = z1 * d2 - z2 * d1
+        J[i, 1, 2 * s] = z2 * d0 - z0 * d2
+        J[i, 2, 2 * s] = z0 * d1 - z1 * d0
+        u = arc[i]
+        phi = q[2 * s]
+        theta = q[2 * s + 1] * u
+        dx = u * u * df_scalar(theta)
+        t0, t1, t2 = math.cos(phi) * dx, math.sin(phi) * dx, u * u * dg_scalar(theta)
+        for a in range(3):
+            J[i, a, 2 * s + 1] = T[s, a, 0] * t0 + T[s, a, 1] * t1 + T[s, a, 2] * t2
+    return points, J
+
+
+def warm_up() -> None:
+    """Run every kernel of this module once, so that none compiles or loads later."""
+    q = np.array([0.3, 1.0, -0.2, 0.0])
+    lengths = np.array([0.2, 0.2])
+    arc_f(q), arc_g(q), arc_df(q), arc_dg(q)
+    T = chain_frames(q, lengths)
+    task_pose_and_jacobian(q, lengths)
+    sections = np.array([1, 2])
+    local = np.zeros((2, 3))
+    points_jacobian(q, lengths, T, sections, local, True)
+    points_jacobian(q, lengths, T, sections, local, False)
+    section = np.array([0, 0, 1])
+    arc = np.array([0.0, 0.2, 0.1])
+    backbone_jacobians(q, lengths, T, section, arc, True)
+    backbone_jacobians(q, lengths, T, section, arc, False)
