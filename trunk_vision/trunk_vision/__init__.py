@@ -4,6 +4,7 @@ from .estimator import (EstimateStatus, Method, MultiCameraEstimator, plate_poin
                         points_jacobian, ShapeEstimate, ShapeEstimator)
 from .homography import (decompose_homography, homography_dlt, plane_rotation,
                          plane_rotation_full, PlaneRotation, PlaneStatus)
+from .kernels import warm_up
 from .state_filter import (CorrectionResult, CorrectionStatus, FilteredState, FilterStatus,
                            StateFilter, wrap_to_pi)
 
@@ -12,5 +13,5 @@ __all__ = [
     'FilteredState', 'FilterStatus', 'homography_dlt', 'Method', 'MultiCameraEstimator',
     'plane_rotation', 'plane_rotation_full', 'plate_points_jacobian', 'PlaneRotation',
     'PlaneStatus', 'points_jacobian', 'ShapeEstimate', 'ShapeEstimator', 'StateFilter',
-    'wrap_to_pi',
+    'warm_up', 'wrap_to_pi',
 ]

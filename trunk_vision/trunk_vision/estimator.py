@@ -35,13 +35,14 @@ of q (Gauss-Newton, ``corner_sigma`` px per corner) comes with each estimate.
 
 from dataclasses import dataclass, field
 import enum
+import math
 from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 from trunk_kinematics import CameraModel, flag_rig, LEGACY_CAMERA_NAME, MarkerSet, TrunkModel
-from trunk_kinematics.model import arc_df as _df, arc_dg as _dg
-from trunk_kinematics.model import cross3 as _cross
+from trunk_kinematics import kernels as _kin
 
+from . import kernels as _kernels
 from .homography import plane_rotation_full, PlaneStatus
 
 Corners = Mapping[int, np.ndarray]
@@ -133,31 +134,13 @@ def points_jacobian(model: TrunkModel, q: np.ndarray, sections: np.ndarray,
         A point of section s depends on the joints of sections 1..s only.
 
     """
-    T = model.frames(q) if frames is None else frames
-    R = T[:, :3, :3]
-    o = T[:, :3, 3]
-    X = np.einsum('pij,pj->pi', R[sections], local) + o[sections]
-    if not with_jacobian:
-        return T, X, None
-    n = model.n_sections
-    lengths = model.section_lengths
-    phi = q[0::2]
-    theta = q[1::2] * lengths
-    dx = lengths * lengths * _df(theta)
-    dt_local = np.stack([np.cos(phi) * dx, np.sin(phi) * dx, lengths * lengths * _dg(theta)],
-                        axis=1)
-    v_kappa = np.einsum('nij,nj->ni', R[:-1], dt_local)     # velocity of o_k per kappa_k
-    w_kappa = -lengths[:, None] * R[1:, :, 1]               # rotation rate per kappa_k
-    z_prev = R[:-1, :, 2]
-    d_start = X[:, None, :] - o[None, :-1, :]                # (P, N, 3)
-    d_end = X[:, None, :] - o[None, 1:, :]
-    j_phi = _cross(z_prev[None], d_start)                    # (P, N, 3)
-    j_kappa = v_kappa[None] + _cross(w_kappa[None], d_end)
-    mask = (np.arange(1, n + 1)[None, :] <= sections[:, None])[:, :, None]
-    J = np.empty((X.shape[0], 3, 2 * n))
-    J[:, :, 0::2] = np.where(mask, j_phi, 0.0).transpose(0, 2, 1)
-    J[:, :, 1::2] = np.where(mask, j_kappa, 0.0).transpose(0, 2, 1)
-    return T, X, J
+    q = model.check_q(q)
+    with_jacobian = bool(with_jacobian)
+    T = model.frames(q) if frames is None else np.ascontiguousarray(frames, dtype=float)
+    X, J = _kin.points_jacobian(q, model.section_lengths, T,
+                                np.ascontiguousarray(sections, dtype=np.int64),
+                                np.ascontiguousarray(local, dtype=float), with_jacobian)
+    return T, X, (J if with_jacobian else None)
 
 
 def plate_points_jacobian(model: TrunkModel, q: np.ndarray, local: np.ndarray,
@@ -333,11 +316,12 @@ class MultiCameraEstimator:
     def _pack(self, observations: Observations,
               sigmas: Optional[Mapping[str, Mapping[int, float]]] = None) -> Optional[_Pack]:
         """Return the usable observations as arrays (None when there is none)."""
-        keys, sections, local, meas, KR, Kx, weight = [], [], [], [], [], [], []
+        keys, rows, cams, meas, weight = [], [], [], [], []
         for name, corners in observations.items():
             ci = self.camera_index.get(name)
             if ci is None or corners is None:
                 continue
+            cam_sigmas = (sigmas.get(name) or {}) if sigmas is not None else None
             for mid, c in corners.items():
                 try:
                     mid = int(mid)
@@ -345,25 +329,37 @@ class MultiCameraEstimator:
                 except (TypeError, ValueError):
                     continue
                 k = self.markers.index.get(mid)
-                if k is None or c.shape != (4, 2) or not np.all(np.isfinite(c)):
+                if k is None or c.shape != (4, 2):
                     continue
                 sigma = self.corner_sigma
-                if sigmas is not None:
-                    sigma = float((sigmas.get(name) or {}).get(mid, sigma))
-                    if not (np.isfinite(sigma) and sigma > 0.0):
+                if cam_sigmas is not None:
+                    sigma = float(cam_sigmas.get(mid, sigma))
+                    if not (math.isfinite(sigma) and sigma > 0.0):
                         continue
                 keys.append((name, mid))
-                weight.append(self.corner_sigma / sigma)
-                sections.append(self.markers.sections[k])
-                local.append(self.markers.corners_local[k])
+                rows.append(k)
+                cams.append(ci)
                 meas.append(c)
-                KR.append(self._KR[ci])
-                Kx.append(self._Kx[ci])
+                weight.append(self.corner_sigma / sigma)
         if not keys:
             return None
-        sections = np.array(sections, dtype=int)
-        return _Pack(keys, sections, np.array(local), np.array(meas), np.array(KR),
-                     np.array(Kx), int(sections.max()), np.array(weight))
+        # one finiteness check for all, then the arrays by fancy indexing: contiguous
+        # float64 / int64, the types the compiled kernels take
+        meas = np.array(meas, dtype=float)
+        finite = np.isfinite(meas).all(axis=(1, 2))
+        if not finite.all():
+            keep = np.flatnonzero(finite)
+            if keep.size == 0:
+                return None
+            keys = [keys[i] for i in keep]
+            rows = [rows[i] for i in keep]
+            cams = [cams[i] for i in keep]
+            weight = [weight[i] for i in keep]
+            meas = meas[keep]
+        sections = self.markers.sections[rows].astype(np.int64)
+        return _Pack(keys, sections, self.markers.corners_local[rows].astype(float), meas,
+                     self._KR[cams], self._Kx[cams], int(sections.max()),
+                     np.array(weight, dtype=float))
 
     def residuals_jacobian(self, q: np.ndarray, pack: _Pack, with_jacobian: bool = True):
         """
@@ -373,22 +369,10 @@ class MultiCameraEstimator:
         measurement (px), weighted by corner_sigma over that marker's sigma (so that
         every residual has the noise of corner_sigma), in the order of the pack.
         """
-        V = len(pack.keys)
-        secs = np.repeat(pack.sections, 4)
-        _, X, J = points_jacobian(self.model, q, secs, pack.local.reshape(-1, 3),
-                                  with_jacobian)
-        KR = np.repeat(pack.KR, 4, axis=0)                        # (4V, 3, 3)
-        p = np.einsum('pij,pj->pi', KR, X) + np.repeat(pack.Kx, 4, axis=0)
-        w = p[:, 2:3]
-        uv = p[:, :2] / w
-        wt = np.repeat(pack.weight, 4)[:, None]                   # (4V, 1)
-        r = ((uv - pack.meas.reshape(-1, 2)) * wt).reshape(-1)
-        if not with_jacobian:
-            return r, None
-        dp = np.einsum('pij,pjn->pin', KR, J)                     # (4V, 3, 2N)
-        duv = (dp[:, :2, :] - uv[:, :, None] * dp[:, 2:3, :]) * (wt / w)[:, :, None]
-        del V
-        return r, duv.reshape(-1, self.model.n_joints)
+        r, J = _kernels.residuals_jacobian(
+            self.model.check_q(q), self.model.section_lengths, pack.sections, pack.local,
+            pack.meas, pack.KR, pack.Kx, pack.weight, self.model.n_joints, with_jacobian)
+        return r, (J if with_jacobian else None)
 
     # ------------------------------------------------------------ public API
     def estimate(self, observations: Observations) -> Tuple[np.ndarray, np.ndarray]:
@@ -524,7 +508,7 @@ class MultiCameraEstimator:
         """Return (camera, id) -> weighted RMS corner error at q."""
         r, _ = self.residuals_jacobian(q, pack, False)
         e2 = (r.reshape(-1, 4, 2) ** 2).sum(axis=2)
-        return {k: float(np.sqrt(e2[v].mean())) for v, k in enumerate(pack.keys)}
+        return dict(zip(pack.keys, np.sqrt(e2.mean(axis=1)).tolist()))
 
     # ------------------------------------------------------------ homography
     def _end_rotations(self, pack: _Pack) -> Dict[int, np.ndarray]:
@@ -739,7 +723,7 @@ class MultiCameraEstimator:
         Jr = Jr[:, :na]
         e2 = (r.reshape(-1, 4, 2) ** 2).sum(axis=2)                  # (V, 4), weighted
         rms = float(np.sqrt((e2 / pack.weight[:, None] ** 2).mean()))   # px
-        marker_rms = {k: float(np.sqrt(e2[v].mean())) for v, k in enumerate(pack.keys)}
+        marker_rms = dict(zip(pack.keys, np.sqrt(e2.mean(axis=1)).tolist()))
         pos_std = np.full(n, np.inf)
         chord_std = np.full(n, np.inf)
         valid = np.zeros(n, bool)
@@ -753,24 +737,8 @@ class MultiCameraEstimator:
             cov = None
         if cov is not None and np.all(np.isfinite(cov)):
             cov_full[:na, :na] = cov
-            T = self.model.frames(q)
-            _, _, Jo = points_jacobian(self.model, q, np.arange(1, pack.n_active + 1),
-                                       np.zeros((pack.n_active, 3)), True, T)
-            for s in range(pack.n_active):
-                Js = Jo[s][:, :na]
-                pos_std[s] = float(np.sqrt(max(np.trace(Js @ cov @ Js.T), 0.0)))
-                # the section's own shape: its chord in its start frame, a function of
-                # (phi_s, kappa_s) alone
-                chord = T[s, :3, :3].T @ (T[s + 1, :3, 3] - T[s, :3, 3])
-                length = self.model.section_lengths[s]
-                theta = q[2 * s + 1] * length
-                phi = q[2 * s]
-                dx = length * length * _df(theta)
-                Jc = np.column_stack([
-                    [-chord[1], chord[0], 0.0],
-                    [np.cos(phi) * dx, np.sin(phi) * dx, length * length * _dg(theta)]])
-                C = cov[2 * s:2 * s + 2, 2 * s:2 * s + 2]
-                chord_std[s] = float(np.sqrt(max(np.trace(Jc @ C @ Jc.T), 0.0)))
+            pos_std[:pack.n_active], chord_std[:pack.n_active] = _kernels.section_stds(
+                q, self.model.section_lengths, np.ascontiguousarray(cov), pack.n_active)
             # structurally observable: between two observed anchors (the base or
             # section ends) with at most one unobserved end between them
             anchors = [0] + pack.anchors
@@ -796,61 +764,16 @@ class MultiCameraEstimator:
         corner), a weak prior, curvature bounds. Converged when a step lowers the cost
         by less than 1e-10 of it or moves q by less than 1e-10 (rad, and kappa l), or
         when no step lowers it at all (a stationary point); not converged when the
-        iterations run out. Returns ``(x, iterations, converged)``.
+        iterations run out. Returns ``(x, iterations, converged)``. The whole fit is
+        one compiled kernel (kernels.levenberg_marquardt).
         """
-        na = x0.size
-        P2 = prior_scale * prior_scale
-        fs = self.f_scale
-
-        def cost_of(r, x):
-            e = np.sqrt((r.reshape(-1, 2) ** 2).sum(axis=1))
-            rho = np.where(e <= fs, e * e, 2.0 * fs * e - fs * fs)
-            return float(rho.sum() + (P2 * (x - x_prior) ** 2).sum())
-
-        x = x0.copy()
-        q_work[:na] = x
-        r, J = self.residuals_jacobian(q_work, pack, True)
-        J = J[:, :na]
-        cost = cost_of(r, x)
-        lam = 1e-4
-        converged = False
-        it = 0
-        for it in range(1, max_iterations + 1):
-            e = np.sqrt((r.reshape(-1, 2) ** 2).sum(axis=1))
-            w = np.repeat(np.where(e <= fs, 1.0, fs / np.maximum(e, 1e-12)), 2)
-            Jw = J * w[:, None]
-            A = Jw.T @ J + np.diag(P2)
-            g = Jw.T @ r + P2 * (x - x_prior)
-            improved = False
-            for _ in range(8):
-                try:
-                    step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
-                except np.linalg.LinAlgError:
-                    lam *= 10.0
-                    continue
-                x_new = np.clip(x + step, lo, hi)
-                q_work[:na] = x_new
-                r_new, J_new = self.residuals_jacobian(q_work, pack, True)
-                c_new = cost_of(r_new, x_new)
-                if c_new <= cost:
-                    improved = True
-                    break
-                lam *= 10.0
-            if not improved:
-                q_work[:na] = x
-                # no step lowers the cost, however damped: a stationary point (whether
-                # it is the right one is for the data to tell: marker_rms)
-                converged = True
-                break
-            moved = float(np.max(np.abs((x_new - x) * prior_scale / prior_scale[0])))
-            drop = cost - c_new
-            x, cost, r, J = x_new, c_new, r_new, J_new[:, :na]
-            lam = max(lam * 0.1, 1e-12)
-            if moved < 1e-10 or drop <= 1e-10 * max(cost, 1e-300) or cost < 1e-18:
-                converged = True
-                break
-        q_work[:na] = x
-        return x, it, converged
+        x, iterations, converged = _kernels.levenberg_marquardt(
+            np.ascontiguousarray(x0, dtype=float), q_work, self.model.section_lengths,
+            pack.sections, pack.local, pack.meas, pack.KR, pack.Kx, pack.weight,
+            np.ascontiguousarray(lo, dtype=float), np.ascontiguousarray(hi, dtype=float),
+            np.ascontiguousarray(prior_scale, dtype=float),
+            np.ascontiguousarray(x_prior, dtype=float), self.f_scale, int(max_iterations))
+        return x, int(iterations), bool(converged)
 
 
 class ShapeEstimator(MultiCameraEstimator):

@@ -82,6 +82,7 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters
 
 from .detection import corner_sigmas, MarkerDetector
 from .estimator import EstimateStatus, Method, MultiCameraEstimator, ShapeEstimate
+from .kernels import warm_up
 from .reference import load_reference, save_reference
 from .state_filter import StateFilter
 
@@ -138,6 +139,7 @@ class ShapeEstimatorNode(Node):
         super().__init__('shape_estimator', **kwargs)
         self.config = declare_robot_parameters(self)
         self.model = self.config.model()
+        warm_up()  # load the compiled kernels now, not in the first image callbacks
         self.names = self.model.joint_names()
         d = self.declare_parameter
         d('method', 'refined', describe(
