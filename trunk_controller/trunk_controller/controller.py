@@ -49,10 +49,14 @@ from trunk_kinematics import (load_parameters, matrix_from_quaternion, tangent_a
                               TrunkModel, unit_quaternion)
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 
+from . import kernels as _kernels
+
 ArrayLike = Union[Sequence[float], np.ndarray]
 Obstacles = Sequence[Tuple[ArrayLike, float]]
 
 SUBTASK_MODES = ('posture', 'obstacles', 'both', 'none')
+_PINV_RCOND = 1e-10
+"""The exact pseudoinverse J^+ drops singular values below this times the largest."""
 NODE_NAME = 'trunk_controller'
 """The controller node's default name: its section of the parameters file."""
 
@@ -178,16 +182,9 @@ def filtered_pseudoinverse(J: np.ndarray, threshold: float, damping: float
     sigma : (m,), descending
 
     """
-    U, sigma, Vt = np.linalg.svd(J, full_matrices=False)
-    h = np.zeros_like(sigma)
-    big = sigma >= threshold
-    h[big] = 1.0 / sigma[big]
-    small = ~big
-    if np.any(small):
-        s = sigma[small]
-        lam2 = damping * damping * (1.0 - (s / threshold) ** 2)
-        h[small] = s / (s * s + lam2)
-    return (Vt.T * h) @ U.T, sigma
+    J_pinv, _, sigma = _kernels.pseudoinverses(_as_matrix(J), float(threshold),
+                                               float(damping), False, _PINV_RCOND)
+    return J_pinv, sigma
 
 
 def damped_least_squares(J: np.ndarray, damping: float) -> Tuple[np.ndarray, np.ndarray]:
@@ -198,9 +195,14 @@ def damped_least_squares(J: np.ndarray, damping: float) -> Tuple[np.ndarray, np.
     that the robot settles at a local minimum of the error (the nearest reachable
     pose) instead of pushing along the workspace boundary.
     """
-    U, sigma, Vt = np.linalg.svd(J, full_matrices=False)
-    h = sigma / (sigma * sigma + damping * damping)
-    return (Vt.T * h) @ U.T, sigma
+    J_inv, _, sigma = _kernels.pseudoinverses(_as_matrix(J), 1.0, float(damping), True,
+                                              _PINV_RCOND)
+    return J_inv, sigma
+
+
+def _as_matrix(J: np.ndarray) -> np.ndarray:
+    """Return J as a contiguous float64 matrix (what the kernels take; J[:, free] is not)."""
+    return np.ascontiguousarray(J, dtype=float)
 
 
 def obstacle_array(obstacles: Obstacles) -> Tuple[np.ndarray, np.ndarray]:
@@ -259,33 +261,27 @@ def clearance_penalty(model: TrunkModel, q: ArrayLike, centres: np.ndarray,
     q = model.check_q(q)
     if centres.shape[0] == 0:
         return 0.0, np.zeros(model.n_joints), math.inf
-    points = model.backbone(q, points_per_section)
-    diff = points[:, None, :] - centres[None, :, :]
-    dist = np.linalg.norm(diff, axis=2)
-    d = dist - radii[None, :] - body_radius
-    depth = np.maximum(activation - d, 0.0)
-    penalty = 0.5 * float(np.sum(depth * depth))
-    if penalty == 0.0:  # nothing near: the backbone Jacobians are not needed
-        return 0.0, np.zeros(model.n_joints), float(d.min())
-    _, J_points = model.backbone_jacobians(q, points_per_section)
-    normal = diff / np.maximum(dist, 1e-12)[:, :, None]
-    # dd_ik/dq = n_ik^T J_i; dP/dq = -sum depth n^T J
-    weighted = np.einsum('mk,mkj->mj', depth, normal)
-    gradient = -np.einsum('mj,mjn->n', weighted, J_points)
-    return penalty, gradient, float(d.min())
+    section, arc = model.backbone_arc(points_per_section)
+    penalty, gradient, d_min = _kernels.clearance_penalty(
+        q, model.section_lengths, section, arc, np.ascontiguousarray(centres, dtype=float),
+        np.ascontiguousarray(radii, dtype=float), float(body_radius), float(activation))
+    return float(penalty), gradient, float(d_min)
 
 
-def _exact_null_projection(J: np.ndarray, g: np.ndarray) -> np.ndarray:
+def _exact_null_projection(J: np.ndarray, g: np.ndarray,
+                           J_exact: Optional[np.ndarray] = None) -> np.ndarray:
     """
     Return (I - J^+ J) g with the exact pseudoinverse, (n,).
 
     The subtasks go through it: with the filtered J# in its place, J (I - J# J) g is
     not 0 in the filtered directions, and a strong obstacle gradient then holds the
-    tip off the goal (2.6 mm at threshold 0.02 in the default scenario).
+    tip off the goal (2.6 mm at threshold 0.02 in the default scenario). ``J_exact``
+    is J^+ when already computed (from the SVD that gave J#).
     """
     if not np.any(g):
         return np.zeros_like(g)
-    J_exact = np.linalg.pinv(J, rcond=1e-10)
+    if J_exact is None:
+        _, J_exact, _ = _kernels.pseudoinverses(_as_matrix(J), 1.0, 1.0, True, _PINV_RCOND)
     return g - J_exact @ (J @ g)
 
 
@@ -674,7 +670,10 @@ class SetpointController:
         e = task_error(p, p_d)
         e_norm = float(np.linalg.norm(e))
         inverse = self._least_squares if least_squares else self._filtered
-        J_pinv, sigma = inverse(J)
+        # one SVD gives both the law's inverse and the exact J^+ of the projector
+        J_pinv, J_exact, sigma = _kernels.pseudoinverses(
+            J, self.singular_threshold, self.unreachable_damping if least_squares
+            else self.damping, least_squares, _PINV_RCOND)
         qdot = -J_pinv @ (self.beta * e)
 
         g = np.zeros(n)
@@ -693,7 +692,7 @@ class SetpointController:
         # the subtasks go through the exact null-space projector I - J^+ J (see
         # _exact_null_projection), here and at the curvature limits
         if np.any(g):
-            qdot += _exact_null_projection(J, g)
+            qdot += _exact_null_projection(J, g, J_exact)
         g_escape = np.zeros(n)
         if escape and near_singular and self.escape_gain > 0.0:
             # the escape is meant to act where J is singular: its filtered projection

@@ -79,6 +79,7 @@ from visualization_msgs.msg import MarkerArray
 from .controller import (CONTROLLER_PARAMETERS, ControllerConfig, ControllerOutput,
                          ControllerStatus, goal_from_pose, GoalStatus, NODE_NAME,
                          SetpointController)
+from .kernels import warm_up
 
 _LEVEL = {
     ControllerStatus.CONVERGING: DiagnosticStatus.OK,
@@ -133,6 +134,7 @@ class ControllerNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         self.config = declare_robot_parameters(self)
         self.model = self.config.model()
+        warm_up()  # load the compiled kernels now, not in the first callbacks
         self.names = self.model.joint_names()
         # q_r's default is the robot's reference pose, of the robot's size
         self.table = CONTROLLER_NODE_PARAMETERS.replace(
