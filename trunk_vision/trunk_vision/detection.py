@@ -38,6 +38,8 @@ from typing import Dict, Iterable, List, Mapping, Optional, Tuple
 import cv2
 import numpy as np
 
+from . import kernels as _kernels
+
 
 DICTIONARY_NAMES = tuple(sorted(n for n in dir(cv2.aruco) if n.startswith('DICT_')))
 """The dictionary names of cv2.aruco that MarkerDetector accepts."""
@@ -119,32 +121,16 @@ class CornerRefinement:
         return np.array([s is RefineStatus.OK for s in self.status], bool)
 
 
-def _row_median(a: np.ndarray) -> np.ndarray:
-    """Return the median of each row of a (M, n) array (np.median's result, faster)."""
-    n = a.shape[1]
-    s = np.sort(a, axis=1)
-    return 0.5 * (s[:, (n - 1) // 2] + s[:, n // 2])
-
-
-_NEXT = np.array([1, 2, 3, 0])
-_PREV = np.array([3, 0, 1, 2])
+_QUAD_PROBLEMS = (None, 'malformed quad', 'quad too small', 'quad not convex',
+                  'quad off the image')
 
 
 def _quad_ok(c: np.ndarray, width: int, height: int, min_side: float) -> Optional[str]:
     """Return why a quad is malformed, or None."""
-    if c.shape != (4, 2) or not np.all(np.isfinite(c)):
+    if c.shape != (4, 2):
         return 'malformed quad'
-    e1 = c[_NEXT] - c
-    if (e1 * e1).sum(axis=1).min() < min_side * min_side:
-        return 'quad too small'
-    e2 = e1[_NEXT]
-    cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    if not ((cross > 0).all() or (cross < 0).all()):
-        return 'quad not convex'
-    lo, hi = c.min(axis=0), c.max(axis=0)
-    if lo[0] < 0 or lo[1] < 0 or hi[0] > width - 1 or hi[1] > height - 1:
-        return 'quad off the image'
-    return None
+    return _QUAD_PROBLEMS[_kernels.quad_problem(np.ascontiguousarray(c, dtype=float),
+                                                int(width), int(height), float(min_side))]
 
 
 def sample_bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -164,22 +150,12 @@ def sample_bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray
     values : float32 array of the shape of ``x``
 
     """
-    h, w = img.shape
-    flat = img.reshape(-1) if img.flags.c_contiguous else np.ascontiguousarray(img).reshape(-1)
-    xc = np.clip(x, 0.0, w - 1.0)
-    yc = np.clip(y, 0.0, h - 1.0)
-    # the top-left pixel of the 2 x 2 neighbourhood, kept one short of the last row and
-    # column so that its right and lower neighbours exist
-    x0 = np.minimum(xc.astype(np.intp), w - 2)
-    y0 = np.minimum(yc.astype(np.intp), h - 2)
-    fx = (xc - x0).astype(np.float32)
-    fy = (yc - y0).astype(np.float32)
-    i = y0 * w + x0
-    a = flat[i]
-    c = flat[i + w]
-    # float32 arithmetic: the gathered values are promoted by the float32 weights
-    top = a + fx * (flat[i + 1].astype(np.float32) - a)
-    return top + fy * (c + fx * (flat[i + w + 1].astype(np.float32) - c) - top)
+    x = np.asarray(x, dtype=float)
+    y = np.broadcast_to(np.asarray(y, dtype=float), x.shape)
+    values = _kernels.sample_bilinear(np.ascontiguousarray(img),
+                                      np.ascontiguousarray(x).ravel(),
+                                      np.ascontiguousarray(y).ravel())
+    return values.reshape(x.shape)
 
 
 def _edge_pass(img: np.ndarray, c: np.ndarray, half_width: float, step: float,
@@ -191,48 +167,9 @@ def _edge_pass(img: np.ndarray, c: np.ndarray, half_width: float, step: float,
     the edge points' distances from their lines (M, 4, k) with their weights, the side
     lengths (M, 4) and the line intersections' determinants (M, 4).
     """
-    offsets = np.arange(-half_width, half_width + 1e-9, step)
-    mid = 0.5 * (offsets[1:] + offsets[:-1])
-    u = np.linspace(0.0, 1.0, samples)
-    a = c
-    d = c[:, _NEXT] - a                                             # (M, 4, 2)
-    length = np.sqrt((d * d).sum(axis=2))                           # (M, 4)
-    t = d / np.maximum(length, 1e-9)[..., None]
-    nrm = np.stack([-t[..., 1], t[..., 0]], axis=-1)
-    centre = c.mean(axis=1, keepdims=True)
-    # normals point outwards
-    nrm *= np.where(((centre - a) * nrm).sum(axis=2) > 0, -1.0, 1.0)[..., None]
-    sl = end_margin + u * (length[..., None] - 2 * end_margin)     # (M, 4, k)
-    base = a[:, :, None, :] + sl[..., None] * t[:, :, None, :]     # (M, 4, k, 2)
-    px = base[..., 0, None] + offsets * nrm[:, :, None, None, 0]   # (M, 4, k, m)
-    py = base[..., 1, None] + offsets * nrm[:, :, None, None, 1]
-    prof = sample_bilinear(img, px, py)                             # (M, 4, k, m)
-    wgt = np.maximum(np.diff(prof, axis=-1), 0.0)
-    tot = wgt.sum(axis=-1)                                          # (M, 4, k)
-    # profiles with a step of at least a quarter of the quad's median step carry the fit
-    # (a threshold relative to the quad's contrast, not in absolute grey levels)
-    level = _row_median(tot.reshape(tot.shape[0], -1))[:, None, None]
-    w = np.where((tot > 0.25 * level) & (tot > 0), tot, 0.0)
-    off = (wgt @ mid) / np.maximum(tot, 1e-9)
-    edge = base + off[..., None] * nrm[:, :, None, :]               # (M, 4, k, 2)
-    wsum = np.maximum(w.sum(axis=2), 1e-9)
-    mu = (edge * w[..., None]).sum(axis=2) / wsum[..., None]        # (M, 4, 2)
-    e = edge - mu[:, :, None, :]
-    we = w[..., None] * e
-    sxx, syy = (we * e).sum(axis=2).transpose(2, 0, 1)
-    sxy = (we[..., 0] * e[..., 1]).sum(axis=2)
-    # direction of the fitted line: major axis of the 2x2 scatter
-    ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    n_line = np.stack([-np.sin(ang), np.cos(ang)], axis=-1)         # (M, 4, 2)
-    off_line = (e * n_line[:, :, None, :]).sum(axis=3)              # (M, 4, k)
-    dist = (n_line * mu).sum(axis=2)
-    n1, d1 = n_line[:, _PREV], dist[:, _PREV]                       # side ending at i
-    n2, d2 = n_line, dist                                           # side starting at i
-    det = n1[..., 0] * n2[..., 1] - n1[..., 1] * n2[..., 0]
-    safe = np.where(np.abs(det) > 1e-6, det, 1.0)
-    x = (d1 * n2[..., 1] - n1[..., 1] * d2) / safe
-    y = (n1[..., 0] * d2 - d1 * n2[..., 0]) / safe
-    return np.stack([x, y], axis=-1), prof, off_line, w, length, det
+    return _kernels.edge_pass(np.ascontiguousarray(img),
+                              np.ascontiguousarray(c, dtype=float), float(half_width),
+                              float(step), float(end_margin), int(samples))
 
 
 def refine_quads(img: np.ndarray, corners: np.ndarray, passes: int = 2,
@@ -286,7 +223,6 @@ def refine_quads(img: np.ndarray, corners: np.ndarray, passes: int = 2,
 
     """
     c_in = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
-    m = c_in.shape[0]
     c = c_in.copy()
     fine = (half_width, step)
     # the pull-in pass only has to bring the corners within reach: half the profiles
@@ -294,39 +230,17 @@ def refine_quads(img: np.ndarray, corners: np.ndarray, passes: int = 2,
         [fine + (samples,)] * max(int(passes), 1)
     for hw, st, k in runs:
         c, prof, off_line, w, length, det = _edge_pass(img, c, hw, st, end_margin, k)
-    # the checks, on the last (fine) pass's profiles: side means (M, 4, m), their
-    # derivatives, and the profiles' deviations from them
-    side = prof.mean(axis=2)
-    dside = np.diff(side, axis=-1)
-    step_side = side[..., -1] - side[..., 0]                        # (M, 4)
-    step_prof = prof[..., -1] - prof[..., 0]                        # (M, 4, k)
-    contrast = _row_median(step_prof.reshape(m, -1))
-    dark = _row_median(side[..., 0])
-    bright = _row_median(side[..., -1])
-    scale = np.maximum(contrast, 1e-9)
-    prof_res = np.sqrt(np.mean((prof - side[:, :, None, :]) ** 2, axis=(1, 2, 3))) / scale
-    peak = np.maximum(dside.max(axis=-1), 1e-9)
-    end_slope = np.maximum(dside[..., 0], dside[..., -1]) / peak    # (M, 4)
-    wsum = np.maximum(w.sum(axis=2), 1e-9)
-    line_res = np.sqrt(((w * off_line ** 2).sum(axis=2) / wsum).max(axis=1))
-    shift = np.abs(c - c_in).max(axis=(1, 2))
-    # the first failed check names the outcome
-    checks = [
-        ((length <= 2 * end_margin + 2).any(axis=1), RefineStatus.TOO_SMALL),
-        (~(contrast >= min_contrast), RefineStatus.LOW_CONTRAST),
-        ((step_side < min_side_step * contrast[:, None]).any(axis=1),
-         RefineStatus.WEAK_SIDE),
-        ((end_slope > max_end_slope).any(axis=1), RefineStatus.INCOMPLETE_EDGE),
-        (~(prof_res <= max_profile_residual), RefineStatus.NOISY_PROFILES),
-        (~(line_res <= max_line_residual), RefineStatus.CROOKED_SIDE),
-        ((np.abs(det) <= 1e-6).any(axis=1) | ~np.isfinite(c).all(axis=(1, 2)),
-         RefineStatus.DEGENERATE),
-        (shift > max_shift, RefineStatus.MOVED_TOO_FAR),
-    ]
-    failed = np.zeros(m, np.intp)
-    for k in range(len(checks) - 1, -1, -1):       # backwards: the first failed one wins
-        failed[checks[k][0]] = k + 1
-    outcomes = [RefineStatus.OK] + [s for _, s in checks]
+    # the checks, on the last (fine) pass's profiles (kernels.quad_checks): the first
+    # failed one names the outcome, in this order
+    failed, contrast, dark, bright, prof_res, line_res = _kernels.quad_checks(
+        prof, off_line, w, length, det, c, np.ascontiguousarray(c_in), float(end_margin),
+        float(min_contrast),
+        float(min_side_step), float(max_end_slope), float(max_profile_residual),
+        float(max_line_residual), float(max_shift))
+    checks = [RefineStatus.TOO_SMALL, RefineStatus.LOW_CONTRAST, RefineStatus.WEAK_SIDE,
+              RefineStatus.INCOMPLETE_EDGE, RefineStatus.NOISY_PROFILES,
+              RefineStatus.CROOKED_SIDE, RefineStatus.DEGENERATE, RefineStatus.MOVED_TOO_FAR]
+    outcomes = [RefineStatus.OK] + checks
     status = [outcomes[f] for f in failed]
     ok = failed == 0
     out = np.where(ok[:, None, None], c, c_in)
@@ -523,16 +437,11 @@ class MarkerDetector:
 
         """
         marker_ids = list(marker_ids)
-        corners = np.asarray(corners, np.float32).reshape(-1, 4, 2)
-        square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], np.float32)
-        H = np.stack([cv2.getPerspectiveTransform(square, c) for c in corners])  # (M, 3, 3)
-        uv1 = np.c_[self._cell_uv, np.ones(len(self._cell_uv))]                 # (n, 3)
-        p = uv1 @ H.transpose(0, 2, 1)                                           # (M, n, 3)
-        values = sample_bilinear(img, p[..., 0] / p[..., 2], p[..., 1] / p[..., 2])
+        corners = np.ascontiguousarray(corners, dtype=float).reshape(-1, 4, 2)
         mid = 0.5 * (np.asarray(dark, float) + np.asarray(bright, float))
-        white = values > mid[:, None]
         expected = np.stack([self._expected_bits(i) for i in marker_ids])
-        return np.count_nonzero(white != expected, axis=1)
+        return _kernels.read_errors(np.ascontiguousarray(img), corners, self._cell_uv,
+                                    np.ascontiguousarray(mid), expected)
 
     def track(self, img: np.ndarray, predicted: Mapping[int, np.ndarray]) -> Detection:
         """

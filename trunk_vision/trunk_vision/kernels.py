@@ -238,6 +238,314 @@ def section_stds(q, lengths, cov, n_active):
     return pos_std, chord_std
 
 
+# ------------------------------------------------------------------ detection
+_NEXT = (1, 2, 3, 0)
+_PREV = (3, 0, 1, 2)
+
+
+@njit(cache=True)
+def sample_bilinear(img, x, y):
+    """
+    Sample an image bilinearly at points ``x, y`` (1-D, pixel centres at integers).
+
+    Points outside the image take the nearest border value; returns float32 (P,).
+    """
+    h, w = img.shape
+    out = np.empty(x.shape[0], np.float32)
+    for i in range(x.shape[0]):
+        xc = min(max(x[i], 0.0), w - 1.0)
+        yc = min(max(y[i], 0.0), h - 1.0)
+        # the top-left pixel of the 2 x 2 neighbourhood, one short of the last row and
+        # column so that its right and lower neighbours exist
+        x0 = min(int(xc), w - 2)
+        y0 = min(int(yc), h - 2)
+        fx = xc - x0
+        fy = yc - y0
+        a = float(img[y0, x0])
+        b = float(img[y0, x0 + 1])
+        c = float(img[y0 + 1, x0])
+        d = float(img[y0 + 1, x0 + 1])
+        top = a + fx * (b - a)
+        out[i] = top + fy * (c + fx * (d - c) - top)
+    return out
+
+
+@njit(cache=True)
+def _median(a):
+    """Return the median of a 1-D array (the mean of the two middle values)."""
+    s = np.sort(a)
+    n = s.shape[0]
+    return 0.5 * (s[(n - 1) // 2] + s[n // 2])
+
+
+@njit(cache=True)
+def edge_pass(img, c, half_width, step, end_margin, samples):
+    """
+    Sample edge profiles around quads and fit lines: one sample-fit-intersect pass.
+
+    ``c (M, 4, 2)`` corners in order around each quad. Along each side, ``samples``
+    profiles of +- ``half_width`` px every ``step`` px across the edge (outwards),
+    ``end_margin`` px clear of the corners; each profile's edge point is the centroid
+    of its positive steps; the profiles whose step is at least a quarter of the quad's
+    median step carry a weighted line fit per side (major axis of the scatter); the
+    new corners are the intersections of adjacent lines.
+
+    Returns the new corners (M, 4, 2), the profiles (M, 4, k, m) (inside to outside,
+    float32), the edge points' distances from their lines (M, 4, k) with their weights
+    (M, 4, k), the side lengths (M, 4) and the line intersections' determinants (M, 4).
+    """
+    offsets = np.arange(-half_width, half_width + 1e-9, step)
+    n_off = offsets.shape[0]
+    mid = 0.5 * (offsets[1:] + offsets[:-1])
+    k = samples
+    M = c.shape[0]
+    prof = np.empty((M, 4, k, n_off), np.float32)
+    off_line = np.zeros((M, 4, k))
+    wts = np.zeros((M, 4, k))
+    length = np.empty((M, 4))
+    det = np.empty((M, 4))
+    out = np.empty((M, 4, 2))
+    px = np.empty(n_off)
+    py = np.empty(n_off)
+    tot = np.empty((4, k))
+    base = np.empty((4, k, 2))
+    nrm = np.empty((4, 2))
+    edge_off = np.empty((4, k))
+    n_line = np.empty((4, 2))
+    dist = np.empty(4)
+    for q in range(M):
+        cx = 0.25 * (c[q, 0, 0] + c[q, 1, 0] + c[q, 2, 0] + c[q, 3, 0])
+        cy = 0.25 * (c[q, 0, 1] + c[q, 1, 1] + c[q, 2, 1] + c[q, 3, 1])
+        for i in range(4):
+            ax, ay = c[q, i, 0], c[q, i, 1]
+            dx, dy = c[q, _NEXT[i], 0] - ax, c[q, _NEXT[i], 1] - ay
+            ln = math.sqrt(dx * dx + dy * dy)
+            length[q, i] = ln
+            tx, ty = dx / max(ln, 1e-9), dy / max(ln, 1e-9)
+            nx, ny = -ty, tx
+            # normals point outwards
+            if (cx - ax) * nx + (cy - ay) * ny > 0.0:
+                nx, ny = -nx, -ny
+            nrm[i, 0], nrm[i, 1] = nx, ny
+            for j in range(k):
+                u = j / (k - 1) if k > 1 else 0.0
+                sl = end_margin + u * (ln - 2.0 * end_margin)
+                bx, by = ax + sl * tx, ay + sl * ty
+                base[i, j, 0], base[i, j, 1] = bx, by
+                for o in range(n_off):
+                    px[o] = bx + offsets[o] * nx
+                    py[o] = by + offsets[o] * ny
+                vals = sample_bilinear(img, px, py)
+                acc = 0.0
+                acc_mid = 0.0
+                for o in range(n_off):
+                    prof[q, i, j, o] = vals[o]
+                    if o > 0:
+                        step_up = max(float(vals[o]) - float(vals[o - 1]), 0.0)
+                        acc += step_up
+                        acc_mid += step_up * mid[o - 1]
+                tot[i, j] = acc
+                edge_off[i, j] = acc_mid / max(acc, 1e-9)
+        # profiles with a step of at least a quarter of the quad's median step carry
+        # the fit (a threshold relative to the quad's contrast)
+        level = _median(tot.reshape(4 * k))
+        for i in range(4):
+            wsum = 0.0
+            mx = 0.0
+            my = 0.0
+            for j in range(k):
+                t = tot[i, j]
+                wj = t if (t > 0.25 * level and t > 0.0) else 0.0
+                wts[q, i, j] = wj
+                ex = base[i, j, 0] + edge_off[i, j] * nrm[i, 0]
+                ey = base[i, j, 1] + edge_off[i, j] * nrm[i, 1]
+                wsum += wj
+                mx += wj * ex
+                my += wj * ey
+            wsum = max(wsum, 1e-9)
+            mx /= wsum
+            my /= wsum
+            sxx = 0.0
+            syy = 0.0
+            sxy = 0.0
+            for j in range(k):
+                ex = base[i, j, 0] + edge_off[i, j] * nrm[i, 0] - mx
+                ey = base[i, j, 1] + edge_off[i, j] * nrm[i, 1] - my
+                wj = wts[q, i, j]
+                sxx += wj * ex * ex
+                syy += wj * ey * ey
+                sxy += wj * ex * ey
+            # direction of the fitted line: major axis of the 2 x 2 scatter
+            ang = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+            lx, ly = -math.sin(ang), math.cos(ang)
+            n_line[i, 0], n_line[i, 1] = lx, ly
+            for j in range(k):
+                ex = base[i, j, 0] + edge_off[i, j] * nrm[i, 0] - mx
+                ey = base[i, j, 1] + edge_off[i, j] * nrm[i, 1] - my
+                off_line[q, i, j] = ex * lx + ey * ly
+            dist[i] = lx * mx + ly * my
+        for i in range(4):
+            p = _PREV[i]                      # the side ending at corner i, and its own
+            n1x, n1y, d1 = n_line[p, 0], n_line[p, 1], dist[p]
+            n2x, n2y, d2 = n_line[i, 0], n_line[i, 1], dist[i]
+            dt = n1x * n2y - n1y * n2x
+            det[q, i] = dt
+            safe = dt if abs(dt) > 1e-6 else 1.0
+            out[q, i, 0] = (d1 * n2y - n1y * d2) / safe
+            out[q, i, 1] = (n1x * d2 - d1 * n2x) / safe
+    return out, prof, off_line, wts, length, det
+
+
+@njit(cache=True)
+def quad_checks(prof, off_line, w, length, det, c, c_in, end_margin, min_contrast,
+                min_side_step, max_end_slope, max_profile_residual, max_line_residual,
+                max_shift):
+    """
+    Check the last edge pass of M quads (see detection.refine_quads for the limits).
+
+    Per quad, from the profiles ``prof (M, 4, k, m)``: its contrast (median step of
+    the profiles), dark and bright (medians of the side means' ends), the RMS of the
+    profiles about their side's mean over the contrast, and the RMS distance of the
+    edge points from their lines (worst side). Returns ``failed (M,)``: the first
+    failed check, 1-based in refine_quads' order (0: passed), and those figures.
+    """
+    M, _, k, m = prof.shape
+    failed = np.zeros(M, np.int64)
+    contrast = np.empty(M)
+    dark = np.empty(M)
+    bright = np.empty(M)
+    prof_res = np.empty(M)
+    line_res = np.empty(M)
+    side = np.empty((4, m))
+    steps = np.empty(4 * k)
+    ends = np.empty((2, 4))
+    for q in range(M):
+        for i in range(4):
+            for o in range(m):
+                acc = 0.0
+                for j in range(k):
+                    acc += prof[q, i, j, o]
+                side[i, o] = acc / k
+            for j in range(k):
+                steps[i * k + j] = float(prof[q, i, j, m - 1]) - float(prof[q, i, j, 0])
+            ends[0, i], ends[1, i] = side[i, 0], side[i, m - 1]
+        contrast[q] = _median(steps)
+        dark[q] = _median(ends[0])
+        bright[q] = _median(ends[1])
+        scale = max(contrast[q], 1e-9)
+        acc = 0.0
+        for i in range(4):
+            for j in range(k):
+                for o in range(m):
+                    d = prof[q, i, j, o] - side[i, o]
+                    acc += d * d
+        prof_res[q] = math.sqrt(acc / (4 * k * m)) / scale
+        worst = 0.0
+        for i in range(4):
+            wsum = 0.0
+            acc = 0.0
+            for j in range(k):
+                wsum += w[q, i, j]
+                acc += w[q, i, j] * off_line[q, i, j] ** 2
+            worst = max(worst, acc / max(wsum, 1e-9))
+        line_res[q] = math.sqrt(worst)
+        too_small = weak = incomplete = degenerate = False
+        for i in range(4):
+            too_small |= length[q, i] <= 2.0 * end_margin + 2.0
+            weak |= side[i, m - 1] - side[i, 0] < min_side_step * contrast[q]
+            peak = -math.inf
+            for o in range(m - 1):
+                peak = max(peak, side[i, o + 1] - side[i, o])
+            peak = max(peak, 1e-9)
+            end_slope = max(side[i, 1] - side[i, 0], side[i, m - 1] - side[i, m - 2]) / peak
+            incomplete |= end_slope > max_end_slope
+            degenerate |= abs(det[q, i]) <= 1e-6
+            degenerate |= not (math.isfinite(c[q, i, 0]) and math.isfinite(c[q, i, 1]))
+        shift = 0.0
+        for i in range(4):
+            for a in range(2):
+                shift = max(shift, abs(c[q, i, a] - c_in[q, i, a]))
+        checks = (too_small, not contrast[q] >= min_contrast, weak, incomplete,
+                  not prof_res[q] <= max_profile_residual,
+                  not line_res[q] <= max_line_residual, degenerate, shift > max_shift)
+        for n_check in range(8):
+            if checks[n_check]:
+                failed[q] = n_check + 1
+                break
+    return failed, contrast, dark, bright, prof_res, line_res
+
+
+@njit(cache=True)
+def read_errors(img, corners, cell_uv, mid, expected):
+    """
+    Count, for each of M markers, the cells that do not read as expected.
+
+    ``corners (M, 4, 2)`` map the unit square's (0, 0), (1, 0), (1, 1), (0, 1) (the
+    projective square-to-quad map); ``cell_uv (n, 2)`` are the cell centres in the
+    unit square, ``mid (M,)`` the grey level between black and white, ``expected
+    (M, n)`` bool the white cells. Returns (M,) counts.
+    """
+    M = corners.shape[0]
+    n = cell_uv.shape[0]
+    errors = np.zeros(M, np.int64)
+    px = np.empty(n)
+    py = np.empty(n)
+    for q in range(M):
+        x0, y0 = corners[q, 0, 0], corners[q, 0, 1]
+        x1, y1 = corners[q, 1, 0], corners[q, 1, 1]
+        x2, y2 = corners[q, 2, 0], corners[q, 2, 1]
+        x3, y3 = corners[q, 3, 0], corners[q, 3, 1]
+        dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
+        dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
+        den = dx1 * dy2 - dx2 * dy1
+        g = (dx3 * dy2 - dx2 * dy3) / den if den != 0.0 else 0.0
+        h = (dx1 * dy3 - dx3 * dy1) / den if den != 0.0 else 0.0
+        a, b, c = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
+        d, e, f = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
+        for i in range(n):
+            u, v = cell_uv[i, 0], cell_uv[i, 1]
+            wz = g * u + h * v + 1.0
+            px[i] = (a * u + b * v + c) / wz
+            py[i] = (d * u + e * v + f) / wz
+        values = sample_bilinear(img, px, py)
+        for i in range(n):
+            if (values[i] > mid[q]) != expected[q, i]:
+                errors[q] += 1
+    return errors
+
+
+@njit(cache=True)
+def quad_problem(c, width, height, min_side):
+    """
+    Return why a (4, 2) quad is malformed as a code, 0 when it is not.
+
+    1: not finite, 2: a side shorter than min_side, 3: not convex, 4: off the image.
+    """
+    for i in range(4):
+        if not (math.isfinite(c[i, 0]) and math.isfinite(c[i, 1])):
+            return 1
+    sign = 0
+    for i in range(4):
+        j = _NEXT[i]
+        ex, ey = c[j, 0] - c[i, 0], c[j, 1] - c[i, 1]
+        if ex * ex + ey * ey < min_side * min_side:
+            return 2
+    for i in range(4):
+        j = _NEXT[i]
+        kk = _NEXT[j]
+        e1x, e1y = c[j, 0] - c[i, 0], c[j, 1] - c[i, 1]
+        e2x, e2y = c[kk, 0] - c[j, 0], c[kk, 1] - c[j, 1]
+        cross = e1x * e2y - e1y * e2x
+        s = 1 if cross > 0 else (-1 if cross < 0 else 0)
+        if s == 0 or (sign != 0 and s != sign):
+            return 3
+        sign = s
+    for i in range(4):
+        if c[i, 0] < 0 or c[i, 1] < 0 or c[i, 0] > width - 1 or c[i, 1] > height - 1:
+            return 4
+    return 0
+
+
 def warm_up() -> None:
     """Run every kernel of this module (and trunk_kinematics') once."""
     _kin.warm_up()
@@ -253,6 +561,13 @@ def warm_up() -> None:
     weight = np.ones(2)
     residuals_jacobian(q, lengths, sections, local, meas, KR, Kx, weight, 4, False)
     section_stds(q, lengths, np.eye(4), 2)
+    img = np.zeros((32, 32), np.uint8)
+    img[8:24, 8:24] = 200
+    quad = np.array([[[8.0, 8.0], [23.0, 8.0], [23.0, 23.0], [8.0, 23.0]]])
+    c, prof, off_line, w, length, det = edge_pass(img, quad, 1.75, 0.25, 1.5, 12)
+    quad_checks(prof, off_line, w, length, det, c, quad, 1.5, 10.0, 0.5, 0.6, 0.15, 0.5, 3.0)
+    quad_problem(quad[0], 32, 32, 6.0)
+    read_errors(img, quad, np.full((4, 2), 0.5), np.array([100.0]), np.ones((1, 4), np.bool_))
     x0 = q.copy()
     levenberg_marquardt(x0, q.copy(), lengths, sections, local, meas, KR, Kx, weight,
                         np.full(4, -np.inf), np.full(4, np.inf), np.full(4, 1e-3), x0, 1.0, 3)

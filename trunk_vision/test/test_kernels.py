@@ -1,0 +1,47 @@
+"""The compiled detection kernels against direct computations."""
+
+import cv2
+import numpy as np
+from numpy.testing import assert_allclose
+from trunk_vision import kernels, warm_up
+from trunk_vision.detection import MarkerDetector, refine_quads
+
+
+def test_bilinear_sampling_at_pixels_between_them_and_beyond_the_border():
+    warm_up()
+    img = np.arange(20, dtype=np.uint8).reshape(4, 5) * 10
+    x = np.array([0.0, 4.0, 1.5, 2.0, -3.0, 9.0])
+    y = np.array([0.0, 3.0, 0.0, 1.5, 1.0, 3.0])
+    expected = [0.0, 190.0, 15.0, 95.0, 50.0, 190.0]
+    assert_allclose(kernels.sample_bilinear(img, x, y), expected, atol=1e-4)
+
+
+def _marker_image(marker_id=3, side=60, pad=40):
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    marker = cv2.aruco.generateImageMarker(dictionary, marker_id, side, borderBits=1)
+    img = np.full((side + 2 * pad, side + 2 * pad), 255, np.uint8)
+    img[pad:pad + side, pad:pad + side] = marker
+    # the marker's outer corners (pixel edges at +-0.5 of the centres), OpenCV's order
+    lo, hi = pad - 0.5, pad + side - 0.5
+    return img, np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]])
+
+
+def test_refinement_finds_the_corners_of_a_sharp_marker_and_cells_read_its_id():
+    img, corners = _marker_image()
+    r = refine_quads(img, corners[None] + np.array([0.6, -0.4]), pull_in=4.0, max_shift=4.0)
+    assert r.ok[0]
+    assert_allclose(r.corners[0], corners, atol=0.05)
+    assert r.dark[0] < 5 and r.bright[0] > 250
+    det = MarkerDetector(ids=[3, 7])
+    errors = det.read_errors(img, [3, 7], np.stack([r.corners[0]] * 2), r.dark.repeat(2),
+                             r.bright.repeat(2))
+    assert errors[0] == 0 and errors[1] >= 3
+
+
+def test_quad_problems_are_named_in_order():
+    good = np.array([[10.0, 10.0], [30.0, 10.0], [30.0, 30.0], [10.0, 30.0]])
+    assert kernels.quad_problem(good, 64, 64, 6.0) == 0
+    assert kernels.quad_problem(np.where(good == 30.0, np.nan, good), 64, 64, 6.0) == 1
+    assert kernels.quad_problem(good * 0.2 + 10.0, 64, 64, 6.0) == 2
+    assert kernels.quad_problem(good[[0, 2, 1, 3]], 64, 64, 6.0) == 3
+    assert kernels.quad_problem(good + 40.0, 64, 64, 6.0) == 4
