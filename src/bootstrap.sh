@@ -77,6 +77,13 @@ _trunk_bootstrap() {
             --event-handlers console_cohesion- summary+ > "$root/log/colcon_build.out" 2>&1) \
             || { tail -n 40 "$root/log/colcon_build.out" >&2; flock -u "$lock_fd";
                  echo "[bootstrap] colcon build failed (log: log/colcon_build.out)" >&2; return 1; }
+        # compile numba's kernels now, into the cache (NUMBA_CACHE_DIR below), so that
+        # no node compiles at start-up after a build: they only load the machine code
+        (cd "$root" && _trunk_source "$root/install/setup.bash" && \
+            NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$root/build/numba_cache}" python -c \
+            'import trunk_controller, trunk_vision; trunk_vision.warm_up(); trunk_controller.warm_up()' \
+            >> "$root/log/colcon_build.out" 2>&1) \
+            || echo "[bootstrap] compiling the numba kernels failed (log: log/colcon_build.out)" >&2
         echo "$hash" > "$stamp"
     fi
     flock -u "$lock_fd"

@@ -141,6 +141,7 @@ class TrunkModel:
         if not np.all(np.isfinite(bend)) or np.any(bend <= 0.0) or np.any(bend > np.pi):
             raise ValueError(f'max_bend must lie in (0, pi] rad per section, got {bend}')
         self.max_bend = bend
+        self._arc_cache: dict = {}
 
     # ------------------------------------------------------------------ basics
     @property
@@ -287,15 +288,21 @@ class TrunkModel:
 
         Returns ``section (M,)``, the 0-based section index of each sample (the base
         point counts as section 0 at arc 0), and ``arc (M,)``, its arc length from that
-        section's start (m); M = 1 + N * points_per_section.
+        section's start (m); M = 1 + N * points_per_section. Both are computed once per
+        ``points_per_section`` (the controller asks every step) and shared: do not
+        modify them.
         """
         k = int(points_per_section)
+        cached = self._arc_cache.get(k)
+        if cached is not None:
+            return cached
         if k < 1:
             raise ValueError('points_per_section must be >= 1')
         n = self.n_sections
-        section = np.concatenate([[0], np.repeat(np.arange(n), k)])
+        section = np.concatenate([[0], np.repeat(np.arange(n), k)]).astype(np.int64)
         frac = np.tile(np.arange(1, k + 1) / k, n)
         arc = np.concatenate([[0.0], frac * np.repeat(self.section_lengths, k)])
+        self._arc_cache[k] = (section, arc)
         return section, arc
 
     def backbone(self, q: ArrayLike, points_per_section: int = 10,
