@@ -8,14 +8,20 @@ and the recorder; publishes a goal pose and obstacles; shows progress; stops
 everything cleanly when the tip has converged (or at the time limit); writes the run
 report (plots and summary.json) from the bag; prints a summary.
 
-Exit status: 0 when the tip converged, 1 when it did not within the time limit, 2 when
-a node died or the set-up failed, 130 on Ctrl-C.
+The goals come one after another: the next when the true tip has converged (1 mm and
+0.5 deg held 0.2 s of the loop's clock) or that goal's time limit has passed. The run
+stops early when the controller reports GOAL_UNREACHABLE, or when the cameras lose the
+robot (no valid estimate, the controller HALTED_STALE_INPUT, for longer than a bound);
+the summary says why.
+
+Exit status: 0 when every goal converged, 1 when one did not (time limit, unreachable,
+robot lost; summary.json's 'why' says which), 2 when a node died or the set-up failed,
+130 on Ctrl-C.
 
 Run it as ``src/run_demo [options]`` (which sets the workspace up first).
 """
 
 import argparse
-import json
 import math
 import os
 import random
@@ -30,15 +36,22 @@ from trunk_system.workspace import workspace_root
 from trunk_tools.dds import apply_dds_environment
 from trunk_tools.launch import Launcher, NodeSet, Reason
 
-# The default scenario: reach the tip pose of DEFAULT_GOAL_Q from the straight home
-# pose (87 mm and 12 deg away) with a sphere beside the way. Chosen so that the one
-# camera sees all four plates along the whole path, the obstacle drawn (model-only
-# check): a path that hides a plate stalls the loop, since the estimator then
-# withholds its estimate. The sphere stays 56 mm from the body, just outside the
-# obstacle subtask's reach (margin 20 mm + influence 30 mm); the subtask's effect is
-# shown by the controller's tests and src/eval_controller.py.
-DEFAULT_GOAL_Q = [-0.747, 0.738, 0.551, -0.201, 0.068, -0.487, -0.18, -0.357]
-DEFAULT_OBSTACLE = [-0.165, 0.056, 0.449, 0.04]
+# The default scenario: three goals across the workspace, from the straight home pose,
+# with a sphere beside the way. Each goal is the tip pose of a shape with |kappa l| <=
+# 0.5 rad; consecutive tip positions are 0.25 m or more apart. Chosen by a model-only
+# search (trunk_system.scenario.search_scenario(None, np.random.default_rng(1),
+# tries=30): the controller core with the node's parameters from the default YAML,
+# RK4 at 0.01 s, each goal run as the main job runs it): the sphere sits 5 mm from the
+# body's path under the law without a subtask during the first goal, across the body's
+# motion; there the free body comes within the clearance margin (20 mm), while with the
+# obstacle subtask the clearance stays above the margin and every goal converges. The
+# report checks both again (scenario.subtask_comparison) on every run.
+DEFAULT_GOALS_Q = [
+    [-1.424, -1.734, -0.985, -0.84, 3.101, 1.098, 2.865, -2.582],
+    [-2.916, -0.755, -2.86, 1.333, 2.315, -0.907, -1.045, 1.325],
+    [-0.821, -1.771, -1.272, 1.687, -0.709, 1.842, -2.086, -0.218],
+]
+DEFAULT_OBSTACLE = [0.094, -0.1815, 0.4143, 0.04]
 
 
 def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
@@ -47,10 +60,14 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
         prog='src/run_demo', description=__doc__.split('\n\n')[1].replace('\n', ' '),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument('--goal', type=float, nargs='+', metavar='V',
-                   help='goal p_d = X Y Z [THETA_X THETA_Y] (m, rad) in trunk_base; '
-                        'default: the tip pose of q = %s' % DEFAULT_GOAL_Q)
+                   help='one goal p_d = X Y Z [THETA_X THETA_Y] (m, rad) in trunk_base; '
+                        'default: the sequence of the tip poses of DEFAULT_GOALS_Q')
     p.add_argument('--goal-q', type=float, nargs='+', metavar='Q',
-                   help='goal as the tip pose of this joint vector (2N values)')
+                   help='one goal: the tip pose of this joint vector (2N values)')
+    p.add_argument('--goals-random', type=int, default=None, metavar='N',
+                   help='N goals, each the tip pose of a random shape of the workspace '
+                        '(model.sample_q with the YAML\'s workspace_bend)')
+    p.add_argument('--seed', type=int, default=0, help='random seed of --goals-random')
     p.add_argument('--obstacle', type=float, nargs=4, action='append',
                    metavar=('X', 'Y', 'Z', 'R'),
                    help='an obstacle sphere (m), repeatable; default: %s' % DEFAULT_OBSTACLE)
@@ -63,8 +80,18 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     p.add_argument('--rate', type=float, default=955.0, help='camera frame rate (Hz)')
     p.add_argument('--method', choices=['refined', 'homography'], default='refined',
                    help='shape estimation method')
-    p.add_argument('--duration', type=float, default=20.0,
-                   help="time limit (s of the loop's clock: sim time in lockstep)")
+    p.add_argument('--duration', type=float, default=10.0,
+                   help="time limit of each goal (s of the loop's clock: sim time in "
+                        'lockstep); then the next goal follows')
+    p.add_argument('--stale-limit', type=float, default=2.0,
+                   help="stop when the controller has had no valid estimate (it reports "
+                        "HALTED_STALE_INPUT) for this long (s of the loop's clock) ...")
+    p.add_argument('--stale-wall-limit', type=float, default=20.0,
+                   help='... or for this long of the wall clock (s): in lockstep the '
+                        "loop's clock slows down when nothing answers the frames")
+    p.add_argument('--controller-param', action='append', default=[], metavar='NAME:=VALUE',
+                   help="override a controller parameter (repeatable), e.g. "
+                        "subtask:=none; the model-only comparison keeps the YAML's")
     p.add_argument('--wall-limit', type=float, default=600.0,
                    help="wall-clock limit (s) whatever the loop's clock says")
     p.add_argument('--position-tol', type=float, default=1e-3,
@@ -85,20 +112,46 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def resolve_goal(args, model) -> np.ndarray:
-    """Return p_d (5,) from the options."""
-    if args.goal is not None and args.goal_q is not None:
-        raise SystemExit('give --goal or --goal-q, not both')
+def resolve_goals(args, config) -> np.ndarray:
+    """Return the goal sequence p_d (G, 5) from the options."""
+    from trunk_system.scenario import random_reachable_goals
+
+    model = config.model()
+    given = [name for name, value in (('--goal', args.goal), ('--goal-q', args.goal_q),
+                                      ('--goals-random', args.goals_random))
+             if value is not None]
+    if len(given) > 1:
+        raise SystemExit(f'give one of --goal, --goal-q, --goals-random, not {given}')
     if args.goal is not None:
         if len(args.goal) not in (3, 5):
             raise SystemExit('--goal takes X Y Z or X Y Z THETA_X THETA_Y')
         if len(args.goal) == 3:
-            return np.array([*args.goal, 0.0, 0.0])
-        return np.array(args.goal, dtype=float)
-    q = np.array(args.goal_q if args.goal_q is not None else DEFAULT_GOAL_Q, dtype=float)
-    if q.size != model.n_joints:
-        raise SystemExit(f'--goal-q needs {model.n_joints} values')
-    return model.task_pose(q)
+            return np.array([[*args.goal, 0.0, 0.0]])
+        return np.array([args.goal], dtype=float)
+    if args.goals_random is not None:
+        if args.goals_random < 1:
+            raise SystemExit('--goals-random needs N >= 1')
+        _, goals = random_reachable_goals(model, np.random.default_rng(args.seed),
+                                          args.goals_random, config.workspace_bend)
+        return goals
+    qs = [args.goal_q] if args.goal_q is not None else DEFAULT_GOALS_Q
+    for q in qs:
+        if len(q) != model.n_joints:
+            raise SystemExit(f'--goal-q needs {model.n_joints} values')
+    return np.array([model.task_pose(np.asarray(q, dtype=float)) for q in qs])
+
+
+def controller_overrides(items: List[str]) -> dict:
+    """Parse ``NAME:=VALUE`` items (VALUE in YAML, as ``-p`` takes it)."""
+    import yaml
+
+    out = {}
+    for item in items:
+        name, sep, value = item.partition(':=')
+        if not sep or not name:
+            raise SystemExit(f'--controller-param takes NAME:=VALUE, got {item!r}')
+        out[name] = yaml.safe_load(value)
+    return out
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -108,13 +161,13 @@ def main(argv: Optional[List[str]] = None) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from trunk_kinematics import default_config_path, RobotConfig
 
-    from trunk_system.monitor import LoopMonitor
+    from trunk_system.monitor import GoalSequencer, LoopMonitor
     from trunk_system.report import write_report
 
     params = os.path.abspath(args.params or default_config_path())
     cfg = RobotConfig.from_yaml(params)
-    model = cfg.model()
-    p_d = resolve_goal(args, model)
+    goals = resolve_goals(args, cfg)
+    overrides = controller_overrides(args.controller_param)
     obstacles = [] if args.no_obstacles else [
         (o[:3], o[3]) for o in (args.obstacle or [DEFAULT_OBSTACLE])]
     out = os.path.abspath(args.out or os.path.join(
@@ -135,8 +188,9 @@ def main(argv: Optional[List[str]] = None) -> int:
                    parameters=sim_params)
     nodes.add_node('shape_estimator', 'trunk_vision', 'shape_estimator', params_file=params,
                    parameters={**common, 'method': args.method, 'diagnostics_period': 0.01})
+    # frequent controller diagnostics: the sequencer watches its status
     nodes.add_node('controller', 'trunk_controller', 'controller', params_file=params,
-                   parameters=common)
+                   parameters={**common, 'diagnostics_period': 0.05, **overrides})
     topics = ['/camera/image_raw', '/camera/camera_info', '/trunk/joint_states',
               '/trunk/joint_states_true', '/trunk/velocity_command', '/trunk/goal_pose',
               '/trunk/obstacles', '/trunk/tip_pose', '/trunk/section_poses', '/diagnostics']
@@ -145,52 +199,59 @@ def main(argv: Optional[List[str]] = None) -> int:
     nodes.add('recorder', [sys.executable, '-m', 'trunk_tools.recorder', '-o', bag] + topics)
 
     rclpy.init(domain_id=domain)
-    monitor = LoopMonitor(cfg, p_d, obstacles)
+    monitor = LoopMonitor(cfg, goals[0], obstacles)
     executor = SingleThreadedExecutor()
     executor.add_node(monitor)
     spin = threading.Thread(target=executor.spin, daemon=True)
     spin.start()
     wall_start = time.monotonic()
+    angle_tol = math.radians(args.angle_tol)
+    sequencer = GoalSequencer(goals, args.duration, args.hold, args.stale_limit,
+                              args.stale_wall_limit, args.wall_limit)
     print(f'[run_demo] output: {out}  (ROS_DOMAIN_ID={domain}, {args.mode}, '
           f'{args.rate:g} Hz, noise {args.noise:g}, method {args.method})', flush=True)
-    print(f'[run_demo] goal p_d = {np.array2string(p_d, precision=4)}; obstacles: '
-          f'{[[*c, r] for c, r in obstacles] or "none"}', flush=True)
+    for k, p_d in enumerate(goals):
+        print(f'[run_demo] goal {k}: p_d = {np.array2string(p_d, precision=4)}', flush=True)
+    print(f'[run_demo] obstacles: {[[*c, r] for c, r in obstacles] or "none"}'
+          + (f'; controller overrides {overrides}' if overrides else ''), flush=True)
 
-    angle_tol = math.radians(args.angle_tol)
-    state = {'t0': None}
-
-    def sim_elapsed() -> Optional[float]:
-        err = monitor.true_error()
-        if err is None:
-            return None
-        if state['t0'] is None:
-            state['t0'] = err[0]
-        return err[0] - state['t0']
+    seen = {'statuses': 0}
 
     def done() -> bool:
         now = time.monotonic()
+        err = monitor.true_error()
+        t = None if err is None else err[0]
+        if not sequencer.records:
+            if t is None:
+                return now - wall_start > args.wall_limit
+            sequencer.start(t, now)
         held = monitor.converged_since(args.position_tol, angle_tol)
-        if held is not None and held >= args.hold:
-            return True
-        t = sim_elapsed()
-        if t is not None and t >= args.duration:
-            state['timed_out'] = True
-            return True
-        return now - wall_start > args.wall_limit
+        with monitor.lock:
+            statuses = monitor.controller_status[seen['statuses']:]
+            seen['statuses'] += len(statuses)
+            last_estimate = monitor.estimate_times[-1] if monitor.estimate_times else None
+        before = sequencer.current
+        nxt = sequencer.update(t, held, statuses, last_estimate, now)
+        if before is not None and before.outcome is not None and not args.quiet:
+            print(f'[run_demo] goal {before.index}: {before.outcome.value} at t = '
+                  f'{before.end - sequencer.records[0].start:.3f} s', flush=True)
+        if nxt is not None:
+            monitor.set_goal(nxt)
+        return sequencer.finished
 
     def progress(elapsed: float) -> None:
         if args.quiet:
             return
         err = monitor.true_error()
         c = monitor.counts()
-        t = sim_elapsed()
-        if err is None:
+        goal = sequencer.current
+        if err is None or goal is None:
             print(f'[run_demo] {elapsed:5.1f} s wall: waiting for the simulator '
                   f'(images {c["images"]})', flush=True)
             return
-        print(f'[run_demo] t = {t:6.3f} s ({elapsed:5.1f} s wall)  tip error '
-              f'{err[1] * 1e3:7.2f} mm {math.degrees(err[2]):6.2f} deg  frames '
-              f'{c["images"]}  estimates {c["estimates"]}  commands {c["commands"]}',
+        print(f'[run_demo] goal {goal.index} t = {err[0] - goal.start:6.3f} s ({elapsed:5.1f}'
+              f' s wall)  tip error {err[1] * 1e3:7.2f} mm {math.degrees(err[2]):6.2f} deg  '
+              f'frames {c["images"]}  estimates {c["estimates"]}  commands {c["commands"]}',
               flush=True)
 
     try:
@@ -213,43 +274,98 @@ def main(argv: Optional[List[str]] = None) -> int:
         print('[run_demo] the recorder left no bag; see ' + nodes.log_path('recorder'),
               file=sys.stderr)
         return 2
-    t = sim_elapsed() or 0.0
+    records = sequencer.records
+    t = (records[-1].end - records[0].start) if records and sequencer.finished else 0.0
+    stop = sequencer.stop_reason()
+    converged = sequencer.all_converged()
     extra = {'mode': args.mode, 'frame_rate_set_hz': args.rate, 'pixel_noise': args.noise,
              'method': args.method, 'wall_time_s': wall,
              'loop_time_s': t, 'loop_rate_hz': monitor_counts['images'] / max(wall, 1e-9),
-             'monitor': {**monitor_latency, **monitor_counts}}
+             'monitor': {**monitor_latency, **monitor_counts},
+             'controller_overrides': overrides,
+             'all_goals_converged': converged,
+             'stop_reason': None if stop is None else stop.value,
+             'why': goal_sequence_account(sequencer, len(goals))}
+    if not args.quiet:
+        print('[run_demo] model-only check of the scenario, with and without the obstacle '
+              'subtask ...', flush=True)
     beta = _controller_lambda(params)
     summary = write_report(bag, out, params, beta=beta,
                            margin=_controller_margin(params), extra=extra,
-                           position_tol=args.position_tol, angle_tol=angle_tol)
-    converged = bool(summary.get('converged')) and not state.get('timed_out')
-    print('[run_demo] summary:')
+                           position_tol=args.position_tol, angle_tol=angle_tol,
+                           goal_records=records, hold=args.hold,
+                           model_check=(goals, obstacles, args.duration))
+    print_summary(summary, monitor_counts, monitor_latency, extra, out)
+    return 0 if converged else 1
+
+
+def goal_sequence_account(sequencer, n_goals: int) -> str:
+    """Return one sentence on how the goal sequence ended (the summary's 'why')."""
+    from trunk_system.monitor import GoalOutcome
+
+    records = sequencer.records
+    if not records:
+        return 'no ground truth arrived: the loop never ran'
+    stop = sequencer.stop_reason()
+    done = sum(r.outcome is GoalOutcome.CONVERGED for r in records)
+    if stop is GoalOutcome.UNREACHABLE:
+        return (f'goal {records[-1].index} was reported GOAL_UNREACHABLE by the controller '
+                '(its error stopped falling): stopped early')
+    if stop is GoalOutcome.ROBOT_LOST:
+        return (f'during goal {records[-1].index} the cameras lost the robot: no valid '
+                'estimate and the controller HALTED_STALE_INPUT for longer than the bound')
+    if stop is GoalOutcome.WALL_LIMIT:
+        return f'the wall-clock limit passed during goal {records[-1].index}'
+    late = [r.index for r in records if r.outcome is GoalOutcome.TIME_LIMIT]
+    if late:
+        return f'goal(s) {late} did not converge within the time limit'
+    return f'all {n_goals} goals converged' if done == n_goals else 'the run was cut short'
+
+
+def print_summary(summary: dict, counts: dict, latency: dict, extra: dict, out: str) -> None:
+    """Print the run's summary: the whole run, then one line per goal."""
+    without = summary.get('model_only', {}).get('without_subtask', {})
     rows = [
-        ('converged', converged),
-        ('time to converge (s)', summary.get('time_to_converge_s')),
+        ('converged (every goal)', extra['all_goals_converged']),
+        ('why', extra['why']),
         ('final tip error (mm)', summary.get('final_position_error_mm')),
         ('final direction error (deg)', summary.get('final_direction_error_deg')),
-        ('log ||e|| slope / -lambda', summary.get('log_error_slope_over_minus_lambda')),
+        ('log ||e|| slope / -lambda (goal 0)',
+         summary.get('log_error_slope_over_minus_lambda')),
         ('estimation tip error median (mm)', summary.get('estimation_tip_error_mm_median')),
         ('estimation tip error median (% length)',
          summary.get('estimation_tip_error_percent_length_median')),
         ('minimum clearance (mm)', None if 'min_clearance_m' not in summary
          else summary['min_clearance_m'] * 1e3),
-        ('frames / estimates / commands', f'{monitor_counts["images"]} / '
-         f'{monitor_counts["estimates"]} / {monitor_counts["commands"]}'),
+        ('model-only clearance without subtask (mm)',
+         None if 'min_clearance_m' not in without else without['min_clearance_m'] * 1e3),
+        ('clearance margin (mm)', summary.get('clearance_margin_m', 0.0) * 1e3),
+        ('frames without a valid estimate', summary.get('frames_without_estimate')),
+        ('frames / estimates / commands', f'{counts["images"]} / '
+         f'{counts["estimates"]} / {counts["commands"]}'),
         ('frame rate achieved (Hz, wall)', extra['loop_rate_hz']),
         ('latency image -> command (ms, median / p99)',
-         f'{monitor_latency.get("latency_ms_median", float("nan")):.2f} / '
-         f'{monitor_latency.get("latency_ms_p99", float("nan")):.2f}'),
+         f'{latency.get("latency_ms_median", float("nan")):.2f} / '
+         f'{latency.get("latency_ms_p99", float("nan")):.2f}'),
         ('report', out),
     ]
+    print('[run_demo] summary:')
     for name, value in rows:
         if isinstance(value, float):
             value = f'{value:.4g}'
         print(f'  {name:44s} {value}')
-    with open(os.path.join(out, 'summary.json'), 'r', encoding='utf-8') as f:
-        json.load(f)  # written and readable
-    return 0 if converged else 1
+    print('  goal  outcome           t conv (s)  final (mm / deg)  est. (mm)  '
+          'clear. (mm)  no-est. frames')
+    for g in summary.get('goals', []):
+        def f(v, scale=1.0, fmt='.3f'):
+            return '-' if v is None else format(v * scale, fmt)
+        print(f'  {g["index"]:4d}  {g.get("outcome") or "-":16s}  '
+              f'{f(g.get("time_to_converge_s")):>10s}  '
+              f'{f(g.get("final_position_error_mm"), fmt=".3f"):>7s} / '
+              f'{f(g.get("final_direction_error_deg"), fmt=".3f"):<6s}  '
+              f'{f(g.get("estimation_tip_error_mm_median"), fmt=".3f"):>9s}  '
+              f'{f(g.get("min_clearance_m"), 1e3, ".2f"):>11s}  '
+              f'{g.get("frames_without_estimate", "-"):>14}')
 
 
 def _controller_parameters(params: str) -> dict:

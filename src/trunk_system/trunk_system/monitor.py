@@ -9,8 +9,17 @@ commands and the simulator's ground truth (for evaluation only; nothing it compu
 is fed back). Per image stamp it keeps the wall time at which the image, the estimate
 and the command answering it arrived here, which gives the end-to-end latency and the
 drops at each stage.
+
+For a sequence of goals, ``set_goal`` publishes the next one, stamped with the loop's
+clock (the last ground-truth stamp: sim time in lockstep), and ``GoalSequencer``
+(ROS-free) decides from what the monitor saw when to move on and when to stop: the
+tip converged (tolerance held for a while), the goal's time limit, the controller's
+GOAL_UNREACHABLE on /diagnostics, or the cameras lost the robot (no estimate and the
+controller HALTED_STALE_INPUT for longer than a bound).
 """
 
+from dataclasses import dataclass
+import enum
 import math
 import struct
 import threading
@@ -90,15 +99,41 @@ class LoopMonitor(Node):
         self.create_subscription(JointState, 'trunk/velocity_command', self._on_command, deep)
         self.create_subscription(JointState, 'trunk/joint_states_true', self._on_truth, deep)
         self.diagnostics: Dict[str, Dict[str, str]] = {}
+        self.controller_status: List[Tuple[float, str]] = []
+        """(stamp (s, the controller's clock), status name) of each controller report."""
+        self.estimate_times: List[float] = []
+        """Stamps (s) of the estimates received, in arrival order."""
         self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
                                  RELIABLE_QOS)
         self.publish_setpoint()
 
+    def loop_stamp(self):
+        """Return the loop clock's now as a Time message: the last true state's stamp.
+
+        Before any true state has arrived it is zero, so that a goal published at the
+        start applies from the first state on, whatever clock the loop runs on.
+        """
+        from builtin_interfaces.msg import Time as TimeMsg
+
+        with self.lock:
+            t = self.truth[-1][0] if self.truth else 0.0
+        sec = int(math.floor(t))
+        return TimeMsg(sec=sec, nanosec=min(int(round((t - sec) * 1e9)), 999999999))
+
     def publish_setpoint(self) -> None:
-        """(Re)publish the goal and the obstacles."""
-        stamp = self.get_clock().now().to_msg()
+        """(Re)publish the goal and the obstacles, stamped with the loop clock."""
+        stamp = self.loop_stamp()
         self.goal_pub.publish(goal_pose_msg(self.p_d, stamp))
         self.obstacle_pub.publish(sphere_markers(self.obstacles, stamp, replace=True))
+
+    def set_goal(self, p_d: Sequence[float]) -> None:
+        """Publish a new goal (the obstacles stay); convergence is watched afresh."""
+        with self.lock:
+            self.p_d = np.asarray(p_d, dtype=float)
+            # watch convergence from the states that arrive from now on
+            self._goal_index = len(self.truth)
+            self._conv_tol = None
+        self.goal_pub.publish(goal_pose_msg(self.p_d, self.loop_stamp()))
 
     # -- callbacks: cheap, they only note what arrived when
     def _on_image(self, raw: bytes) -> None:
@@ -115,6 +150,7 @@ class LoopMonitor(Node):
             self.estimate_wall.setdefault(key, now)
             if problem is None:
                 self.last_estimate = q
+                self.estimate_times.append(stamp_to_seconds(msg.header.stamp))
 
     def _on_command(self, msg: JointState) -> None:
         now = time.monotonic()
@@ -128,8 +164,11 @@ class LoopMonitor(Node):
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         with self.lock:
             for status in msg.status:
-                self.diagnostics[status.name] = {
-                    'message': status.message, **{kv.key: kv.value for kv in status.values}}
+                values = {kv.key: kv.value for kv in status.values}
+                self.diagnostics[status.name] = {'message': status.message, **values}
+                if status.name.startswith('trunk_controller') and 'status' in values:
+                    self.controller_status.append(
+                        (stamp_to_seconds(msg.header.stamp), values['status']))
 
     def _on_truth(self, msg: JointState) -> None:
         q, problem = joint_state_vector(msg, self.names)
@@ -159,7 +198,8 @@ class LoopMonitor(Node):
         tol = (position_tol, angle_tol)
         with self.lock:
             if getattr(self, '_conv_tol', None) != tol:
-                self._conv_tol, self._conv_index, self._conv_start = tol, 0, None
+                self._conv_tol, self._conv_start = tol, None
+                self._conv_index = getattr(self, '_goal_index', 0)
             new = self.truth[self._conv_index:]
             self._conv_index = len(self.truth)
         for t, q in new:
@@ -210,3 +250,150 @@ class LoopMonitor(Node):
             span = images[keys[-1]] - images[keys[0]]
             out['image_rate_hz'] = (len(keys) - 1) / span if span > 0 else math.nan
         return out
+
+
+class GoalOutcome(enum.Enum):
+    """How one goal of the main job's sequence ended."""
+
+    CONVERGED = 'converged'
+    """The true tip held the tolerance for the hold time."""
+    TIME_LIMIT = 'time limit'
+    """The goal's time limit passed first (the sequence goes on)."""
+    UNREACHABLE = 'goal unreachable'
+    """The controller reported GOAL_UNREACHABLE (the sequence stops)."""
+    ROBOT_LOST = 'robot lost'
+    """No valid estimate and the controller halted on stale input for longer than the
+    bound: the cameras lost the robot (the sequence stops)."""
+    WALL_LIMIT = 'wall-clock limit'
+    """The run's wall-clock limit passed (the sequence stops)."""
+
+
+@dataclass
+class GoalRecord:
+    """One goal of the sequence: what it was and how it ended (loop clock, s)."""
+
+    index: int
+    p_d: np.ndarray
+    start: float
+    end: float = math.nan
+    outcome: Optional[GoalOutcome] = None
+    held: float = 0.0
+    """How long the tolerance had held when the goal ended (s)."""
+
+
+class GoalSequencer:
+    """
+    Decide, from what the loop monitor saw, when to move to the next goal or stop.
+
+    ROS-free: ``update`` is given the loop clock's now (the last true state's stamp),
+    how long the true tip has been within tolerance, the controller statuses reported
+    since the last call (stamped with the controller's clock), the stamp of the last
+    valid estimate and the wall clock. The current goal ends when the tolerance has
+    held for ``hold`` (CONVERGED), when ``goal_time`` has passed since it started
+    (TIME_LIMIT; the next goal follows), when the controller reports
+    GOAL_UNREACHABLE for it while the tip is not within tolerance (UNREACHABLE), or
+    when there has been no valid estimate, with the controller reporting
+    HALTED_STALE_INPUT, for ``stale_limit`` s of the loop clock or ``stale_wall``
+    s of the wall clock (ROBOT_LOST; in lockstep the loop clock itself slows down
+    when nothing answers the frames, hence the wall bound). The last two stop the
+    sequence, as does ``wall_limit``.
+    """
+
+    def __init__(self, goals: Sequence[np.ndarray], goal_time: float, hold: float,
+                 stale_limit: float = 2.0, stale_wall: float = 20.0,
+                 wall_limit: float = math.inf) -> None:
+        """Start before the first goal; ``start`` begins it."""
+        if len(goals) == 0:
+            raise ValueError('a goal sequence needs at least one goal')
+        self.goals = [np.asarray(g, dtype=float) for g in goals]
+        self.goal_time, self.hold = float(goal_time), float(hold)
+        self.stale_limit, self.stale_wall = float(stale_limit), float(stale_wall)
+        self.wall_limit = float(wall_limit)
+        self.records: List[GoalRecord] = []
+        self.finished = False
+        self._wall_start = math.nan
+        self._stale_since: Optional[Tuple[float, float]] = None
+
+    @property
+    def current(self) -> Optional[GoalRecord]:
+        """Return the goal being regulated to (None before start and once finished)."""
+        return None if self.finished or not self.records else self.records[-1]
+
+    def start(self, t: float, wall: float) -> np.ndarray:
+        """Begin the first goal at loop time ``t``; return it."""
+        self._wall_start = wall
+        self.records = [GoalRecord(0, self.goals[0], t)]
+        return self.goals[0]
+
+    def stop_reason(self) -> Optional[GoalOutcome]:
+        """Return why the sequence stopped early (None when every goal was run)."""
+        if not self.records:
+            return None
+        last = self.records[-1].outcome
+        return last if last in (GoalOutcome.UNREACHABLE, GoalOutcome.ROBOT_LOST,
+                                GoalOutcome.WALL_LIMIT) else None
+
+    def all_converged(self) -> bool:
+        """Tell whether every goal of the sequence converged."""
+        return len(self.records) == len(self.goals) and all(
+            r.outcome is GoalOutcome.CONVERGED for r in self.records)
+
+    def update(self, t: Optional[float], held: Optional[float],
+               statuses: Sequence[Tuple[float, str]], last_estimate: Optional[float],
+               wall: float) -> Optional[np.ndarray]:
+        """
+        Look at the loop; return the next goal to publish when one starts, else None.
+
+        Parameters
+        ----------
+        t : float or None
+            Loop clock now (s): the last true state's stamp; None before any.
+        held : float or None
+            How long the true tip has been within tolerance of the current goal (s).
+        statuses : sequence of (stamp (s), status name)
+            Controller reports received since the last call.
+        last_estimate : float or None
+            Stamp of the last valid estimate (s).
+        wall : float
+            Wall clock now (s, monotonic).
+
+        """
+        goal = self.current
+        if goal is None:
+            return None
+        if wall - self._wall_start > self.wall_limit:
+            return self._end(goal, t, held, GoalOutcome.WALL_LIMIT, stop=True)
+        if t is None:
+            return None
+        if held is not None and held >= self.hold:
+            return self._end(goal, t, held, GoalOutcome.CONVERGED)
+        within = held is not None
+        # statuses stamped after the goal started speak of this goal
+        mine = [s for stamp, s in statuses if stamp > goal.start]
+        if 'GOAL_UNREACHABLE' in mine and not within:
+            return self._end(goal, t, held, GoalOutcome.UNREACHABLE, stop=True)
+        if mine:
+            stale = mine[-1] == 'HALTED_STALE_INPUT'
+            if stale and self._stale_since is None:
+                self._stale_since = (t, wall)
+            elif not stale:
+                self._stale_since = None
+        if self._stale_since is not None:
+            since = max(self._stale_since[0],
+                        -math.inf if last_estimate is None else last_estimate)
+            if t - since >= self.stale_limit or wall - self._stale_since[1] >= self.stale_wall:
+                return self._end(goal, t, held, GoalOutcome.ROBOT_LOST, stop=True)
+        if t - goal.start >= self.goal_time:
+            return self._end(goal, t, held, GoalOutcome.TIME_LIMIT)
+        return None
+
+    def _end(self, goal: GoalRecord, t: Optional[float], held: Optional[float],
+             outcome: GoalOutcome, stop: bool = False) -> Optional[np.ndarray]:
+        goal.end = goal.start if t is None else t
+        goal.outcome, goal.held = outcome, held or 0.0
+        self._stale_since = None
+        if stop or goal.index + 1 == len(self.goals):
+            self.finished = True
+            return None
+        self.records.append(GoalRecord(goal.index + 1, self.goals[goal.index + 1], goal.end))
+        return self.goals[goal.index + 1]

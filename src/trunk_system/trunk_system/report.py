@@ -362,10 +362,154 @@ def make_plots(run: RunData, cfg, lam: float, summary: dict, out_dir: str,
     return paths
 
 
+def goal_windows(run: RunData, records: Optional[Sequence] = None) -> List[dict]:
+    """
+    Return each goal's time window in the run: index, p_d, start, end (s), outcome.
+
+    From the main job's goal records (``trunk_system.monitor.GoalRecord``) when given;
+    else from the goals in the bag, each lasting until the next one (the first from
+    the run's first true state, the last to its end).
+    """
+    if len(run.t_true) == 0:
+        return []
+    t_first, t_last = float(run.t_true[0]), float(run.t_true[-1])
+    if records:
+        return [{'index': r.index, 'p_d': np.asarray(r.p_d, float), 'start': float(r.start),
+                 'end': t_last if not math.isfinite(r.end) else float(r.end),
+                 'outcome': None if r.outcome is None else r.outcome.value}
+                for r in records]
+    out = []
+    for k, (t, p_d) in enumerate(run.goals):
+        if k + 1 < len(run.goals) and np.array_equal(run.goals[k + 1][1], p_d):
+            continue  # a republished goal
+        out.append({'index': len(out), 'p_d': np.asarray(p_d, float),
+                    'start': max(float(t), t_first) if out else t_first, 'outcome': None})
+    for k, w in enumerate(out):
+        w['end'] = out[k + 1]['start'] if k + 1 < len(out) else t_last
+    return out
+
+
+def frames_without_estimate(run: RunData, start: float = -math.inf,
+                            end: float = math.inf) -> int:
+    """Count the frames (true states) in [start, end) whose stamp got no estimate."""
+    t = run.t_true[(run.t_true >= start) & (run.t_true < end)]
+    if len(run.t_est) == 0:
+        return int(len(t))
+    idx = np.clip(np.searchsorted(run.t_est, t), 0, len(run.t_est) - 1)
+    idx_lo = np.clip(idx - 1, 0, len(run.t_est) - 1)
+    matched = (np.abs(run.t_est[idx] - t) < 1e-6) | (np.abs(run.t_est[idx_lo] - t) < 1e-6)
+    return int((~matched).sum())
+
+
+def estimation_errors(model, run: RunData, start: float = -math.inf,
+                      end: float = math.inf) -> np.ndarray:
+    """
+    Return the tip position error (m) of each estimate in [start, end) against the truth.
+
+    Each estimate is compared with the true state of the same stamp; estimates without
+    one are left out. Shape (E,).
+    """
+    keep = (run.t_est >= start) & (run.t_est < end)
+    t_est, q_est = run.t_est[keep], run.q_est[keep]
+    if len(t_est) == 0 or len(run.t_true) == 0:
+        return np.zeros(0)
+    idx = np.clip(np.searchsorted(run.t_true, t_est), 0, len(run.t_true) - 1)
+    same = np.abs(run.t_true[idx] - t_est) < 1e-6
+    return np.array([np.linalg.norm(model.tip_frame(qe)[:3, 3] - model.tip_frame(qt)[:3, 3])
+                     for qe, qt in zip(q_est[same], run.q_true[idx[same]])])
+
+
+def analyse_goals(run: RunData, cfg, windows: List[dict], lam: float,
+                  position_tol: float = 1e-3, angle_tol: float = math.radians(0.5),
+                  hold: float = 0.2) -> List[dict]:
+    """
+    Compute the figures of each goal of a run (JSON-ready dicts, one per window).
+
+    Per goal: the time to converge (from the goal's start to the first instant after
+    which the true tip stays within tolerance for ``hold`` s, to the window's end),
+    the final error (the last true state of the window), the estimation error (median
+    and p95 of the tip position error, estimate against the truth of the same stamp),
+    the minimum clearance, the frames without a valid estimate, the log-error slope.
+    """
+    model = cfg.model()
+    out = []
+    for k, w in enumerate(windows):
+        # a window holds its start, not its end (the next goal's start), but the last
+        # one holds the run's last state
+        last = k + 1 == len(windows)
+        sel = (run.t_true >= w['start']) & (
+            (run.t_true <= w['end']) if last else (run.t_true < w['end']))
+        t, q = run.t_true[sel], run.q_true[sel]
+        row = {'index': w['index'], 'goal': w['p_d'].tolist(), 'outcome': w['outcome'],
+               'start_s': w['start'], 'duration_s': w['end'] - w['start'],
+               'frames': int(sel.sum()),
+               'frames_without_estimate': frames_without_estimate(
+                   run, w['start'], w['end'] + (1e-9 if last else 0.0))}
+        if len(t) == 0:
+            out.append(row)
+            continue
+        e = task_error(np.array([model.task_pose(x) for x in q]), w['p_d'])
+        pos, ang = np.linalg.norm(e[:, :3], axis=1), np.linalg.norm(e[:, 3:], axis=1)
+        ok = (pos < position_tol) & (ang < angle_tol)
+        tc = converge_time(t, ok)
+        held = tc is not None and t[-1] - tc >= hold - 1e-9
+        slope = fit_log_slope(t - t[0], np.linalg.norm(e, axis=1))
+        row.update({
+            'converged': bool(held),
+            'time_to_converge_s': float(tc - w['start']) if held else None,
+            'time_to_converge_over_lambda': float((tc - w['start']) * lam) if held else None,
+            'final_position_error_mm': float(pos[-1] * 1e3),
+            'final_direction_error_deg': float(math.degrees(ang[-1])),
+            'log_error_slope_over_minus_lambda': None if slope is None else -slope / lam,
+        })
+        est = estimation_errors(model, run, w['start'],
+                                w['end'] + (1e-9 if last else 0.0))
+        if est.size:
+            row.update({'estimation_tip_error_mm_median': float(np.median(est) * 1e3),
+                        'estimation_tip_error_mm_p95': float(np.percentile(est, 95) * 1e3)})
+        if run.obstacles:
+            row['min_clearance_m'] = float(min(
+                clearance(model, x, run.obstacles, cfg.body_radius) for x in q))
+        out.append(row)
+    return out
+
+
+def goal_summary(run: RunData, cfg, lam: float, windows: List[dict], position_tol: float,
+                 angle_tol: float, hold: float) -> dict:
+    """
+    Return the per-goal part of the summary, and the whole run's figures it implies.
+
+    'goals' holds analyse_goals' rows; 'converged' is true when every goal converged;
+    'time_to_converge_s' is the first goal's and the log-error slope is fitted on the
+    first goal's window (the later goals start where the earlier ones ended).
+    """
+    rows = analyse_goals(run, cfg, windows, lam, position_tol, angle_tol, hold)
+    if not rows:
+        return {'goals': []}
+    out = {'goals': rows, 'goal_count': len(rows),
+           'converged': all(r.get('converged', False) for r in rows),
+           'goals_converged': int(sum(bool(r.get('converged')) for r in rows)),
+           'time_to_converge_s': rows[0].get('time_to_converge_s'),
+           'log_error_slope_over_minus_lambda':
+               rows[0].get('log_error_slope_over_minus_lambda'),
+           'frames_without_estimate': frames_without_estimate(run)}
+    return out
+
+
 def write_report(bag_path: str, out_dir: Optional[str] = None, params: Optional[str] = None,
                  beta: float = 1.0, margin: float = 0.0, extra: Optional[dict] = None,
-                 position_tol: float = 1e-3, angle_tol: float = math.radians(0.5)) -> dict:
-    """Analyse a bag, write the plots and summary.json; return the summary."""
+                 position_tol: float = 1e-3, angle_tol: float = math.radians(0.5),
+                 goal_records: Optional[Sequence] = None, hold: float = 0.2,
+                 model_check: Optional[Tuple[Sequence[np.ndarray], Sequence, float]] = None
+                 ) -> dict:
+    """
+    Analyse a bag, write the plots and summary.json; return the summary.
+
+    ``goal_records`` (the main job's sequence) set the goals' windows; without them
+    the bag's goals do. ``model_check`` = (goals, obstacles, time limit per goal)
+    also runs the scenario on the model alone with and without the obstacle subtask
+    (``trunk_system.scenario.subtask_comparison``) into ``model_only``.
+    """
     from trunk_kinematics import RobotConfig
 
     cfg = RobotConfig.from_yaml(params)
@@ -373,6 +517,15 @@ def write_report(bag_path: str, out_dir: Optional[str] = None, params: Optional[
     run = load_run(bag_path, cfg.model().joint_names())
     summary = analyse(run, cfg, beta, position_tol=position_tol, angle_tol=angle_tol,
                       margin=margin)
+    summary.update(goal_summary(run, cfg, beta, goal_windows(run, goal_records),
+                                position_tol, angle_tol, hold))
+    if model_check is not None:
+        from trunk_system.scenario import subtask_comparison
+
+        goals, obstacles, time_limit = model_check
+        summary['model_only'] = subtask_comparison(
+            params, goals, obstacles, time_limit, position_tol=position_tol,
+            angle_tol=angle_tol, hold=hold)
     if extra:
         summary.update(extra)
     summary['plots'] = [os.path.basename(p)
