@@ -31,6 +31,7 @@ setup(
             'bench_sim = trunk_system.bench_sim:main',
             'bench_vision = trunk_system.bench_vision:main',
             'eval_controller = trunk_system.eval_controller:main',
+            'eval_loop = trunk_system.eval_loop:main',
             'eval_vision = trunk_system.eval_vision:main',
         ],
     },

@@ -101,6 +101,8 @@ class VisionPipeline:
                                            max_position_std=max_position_std,
                                            command_timeout=command_timeout)
         self.q_last: Optional[np.ndarray] = None
+        self.reacquired: Dict[str, Dict[int, np.ndarray]] = {}
+        """Camera -> markers the search found after tracking lost them (tracked next)."""
 
     def reset(self) -> None:
         """Forget everything (a new run: the next frame is searched and cold-started)."""
@@ -108,6 +110,7 @@ class VisionPipeline:
         if self.filter is not None:
             self.filter.reset()
         self.q_last = None
+        self.reacquired = {}
 
     def add_command(self, t: float, qdot: np.ndarray) -> None:
         """Give the filter the command sent at t (the node's trunk/velocity_command)."""
@@ -130,20 +133,25 @@ class VisionPipeline:
 
     def corners_from_images(self, images: Dict[str, np.ndarray], prior: Optional[np.ndarray]
                             ) -> Dict[str, Dict[int, np.ndarray]]:
-        """Return per camera the markers found (distorted px): tracked, or searched."""
+        """
+        Return per camera the markers found (distorted px), as the node finds them.
+
+        With a prior, each camera's markers are tracked from their predicted corners;
+        markers lost are searched for in the same image (the node searches off the
+        tracking path, within search_period), and those found are tracked from where
+        they were found in the next frame. Without a prior, a full search.
+        """
         if prior is None:
             return {n: self.detectors[n].detect(img).corners for n, img in images.items()}
         wanted = self.wanted(prior)
         out = {}
         for name, img in images.items():
+            wanted[name].update(self.reacquired.pop(name, {}))
             det = self.detectors[name].track(img, wanted[name])
-            corners = dict(det.corners)
+            out[name] = dict(det.corners)
             if det.lost:
-                # the node searches the image for lost markers off the tracking path;
-                # in lockstep the search runs here, on the same frame
                 found = self.detectors[name].detect(img).corners
-                corners.update({m: c for m, c in found.items() if m not in corners})
-            out[name] = corners
+                self.reacquired[name] = {m: c for m, c in found.items() if m in det.lost}
         return out
 
     def estimate(self, t: float, raw: Dict[str, Dict[int, np.ndarray]],

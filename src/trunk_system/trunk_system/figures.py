@@ -37,6 +37,8 @@ BENCHMARKS = {
     'controller_timing': (['src/bench_controller.py'], 'velocity() per call'),
     'record': (['src/bench_record.py'], 'recorder at 955 Hz'),
     'loop': (['src/bench_loop.py', '--duration', '10'], 'the closed loop in real time'),
+    'eval_loop': (['src/eval_loop.py'],
+                  'the lockstep closed loop from images, in-process, 50 random goals'),
     'demo': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag'],
              'the main job, lockstep, default scenario'),
 }
