@@ -4,9 +4,13 @@ from .estimator import (EstimateStatus, Method, MultiCameraEstimator, plate_poin
                         points_jacobian, ShapeEstimate, ShapeEstimator)
 from .homography import (decompose_homography, homography_dlt, plane_rotation,
                          plane_rotation_full, PlaneRotation, PlaneStatus)
+from .state_filter import (CorrectionResult, CorrectionStatus, FilteredState, FilterStatus,
+                           StateFilter, wrap_to_pi)
 
 __all__ = [
-    'decompose_homography', 'EstimateStatus', 'homography_dlt', 'Method',
-    'MultiCameraEstimator', 'plane_rotation', 'plane_rotation_full', 'plate_points_jacobian',
-    'PlaneRotation', 'PlaneStatus', 'points_jacobian', 'ShapeEstimate', 'ShapeEstimator',
+    'CorrectionResult', 'CorrectionStatus', 'decompose_homography', 'EstimateStatus',
+    'FilteredState', 'FilterStatus', 'homography_dlt', 'Method', 'MultiCameraEstimator',
+    'plane_rotation', 'plane_rotation_full', 'plate_points_jacobian', 'PlaneRotation',
+    'PlaneStatus', 'points_jacobian', 'ShapeEstimate', 'ShapeEstimator', 'StateFilter',
+    'wrap_to_pi',
 ]
