@@ -66,7 +66,7 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                    help='one goal: the tip pose of this joint vector (2N values)')
     p.add_argument('--goals-random', type=int, default=None, metavar='N',
                    help='N goals, each the tip pose of a random shape of the workspace '
-                        '(model.sample_q with the YAML\'s workspace_bend)')
+                        "(model.sample_q with the YAML's workspace_bend)")
     p.add_argument('--seed', type=int, default=0, help='random seed of --goals-random')
     p.add_argument('--obstacle', type=float, nargs=4, action='append',
                    metavar=('X', 'Y', 'Z', 'R'),
@@ -84,13 +84,13 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                    help="time limit of each goal (s of the loop's clock: sim time in "
                         'lockstep); then the next goal follows')
     p.add_argument('--stale-limit', type=float, default=2.0,
-                   help="stop when the controller has had no valid estimate (it reports "
+                   help='stop when the controller has had no valid estimate (it reports '
                         "HALTED_STALE_INPUT) for this long (s of the loop's clock) ...")
     p.add_argument('--stale-wall-limit', type=float, default=20.0,
                    help='... or for this long of the wall clock (s): in lockstep the '
                         "loop's clock slows down when nothing answers the frames")
     p.add_argument('--controller-param', action='append', default=[], metavar='NAME:=VALUE',
-                   help="override a controller parameter (repeatable), e.g. "
+                   help='override a controller parameter (repeatable), e.g. '
                         "subtask:=none; the model-only comparison keeps the YAML's")
     p.add_argument('--wall-limit', type=float, default=600.0,
                    help="wall-clock limit (s) whatever the loop's clock says")

@@ -16,8 +16,9 @@ robot's q renders every camera of the default YAML
 pipeline does what the shape estimator node does (``MarkerDetector.track`` at the
 corners predicted from the state filter's prior, ``detect`` when there is none,
 undistortion through each camera's model, ``MultiCameraEstimator.estimate_full``
-warm from the prior, a cold start when the warm fit does not converge, the state
-filter ``trunk_vision.state_filter.JointStateFilter`` fed with every command); the
+warm from the prior with each marker's corner noise, a cold start when the warm fit
+does not converge, the state filter ``trunk_vision.state_filter.StateFilter`` fed
+with every command); the
 controller core (``SetpointController.step``, the node's parameters from the YAML)
 answers each valid estimate; without one the robot keeps the last command for the
 simulator's command timeout (0.1 s), then stops. ``--corners exact`` replaces
@@ -65,63 +66,72 @@ class VisionPipeline:
     """
     The shape estimator node's per-frame work, without ROS: track, undistort, fit, filter.
 
+    It follows ``trunk_vision.shape_estimator_node`` step by step; where the node
+    works in other threads (the cold start, the search for lost markers), the lockstep
+    loop does that work at once, on the same frame.
+
     Parameters
     ----------
     config : RobotConfig
     use_filter : bool
         Publish the state filter's estimate (the node's use_filter); else the fit's,
         when every section is valid.
-    process_noise, max_position_std, command_timeout : float
+    process_std, max_position_std, command_timeout : float
         The filter's settings (the node's parameters of the same names).
-    restart_px : float
-        The estimator's restart_px (the node's parameter of the same name).
+    restart_px, corner_sigma : float
+        The estimator's settings (the node's parameters of the same names).
 
     """
 
     def __init__(self, config: RobotConfig, use_filter: bool = True,
-                 process_noise: float = 0.05, max_position_std: float = 0.005,
-                 command_timeout: float = COMMAND_TIMEOUT, restart_px: float = 0.3) -> None:
+                 process_std: Tuple[float, float] = (0.02, 0.05),
+                 max_position_std: float = 0.005, command_timeout: float = COMMAND_TIMEOUT,
+                 restart_px: float = 0.3, corner_sigma: float = 0.1) -> None:
         from trunk_vision.detection import MarkerDetector
-        from trunk_vision.estimator import MultiCameraEstimator
+        from trunk_vision.state_filter import StateFilter
 
         self.config = config
         self.model = config.model()
         self.cameras = {c.name: c for c in config.cameras}
-        self.estimator = MultiCameraEstimator(self.model, list(config.cameras),
-                                              config.markers, q_ref=config.q_ref,
-                                              restart_px=restart_px)
+        self.restart_px, self.corner_sigma = float(restart_px), float(corner_sigma)
+        self.estimator = self._make_estimator()
         self.detectors = {name: MarkerDetector(config.markers.dictionary, config.markers.ids)
                           for name in self.cameras}
         self.use_filter = use_filter
-        self.filter = None
-        if use_filter:
-            from trunk_vision.state_filter import JointStateFilter
-
-            self.filter = JointStateFilter(self.model, process_noise=process_noise,
-                                           max_position_std=max_position_std,
-                                           command_timeout=command_timeout)
-        self.q_last: Optional[np.ndarray] = None
+        self.filter = StateFilter(self.model, process_std=process_std,
+                                  max_position_std=max_position_std,
+                                  command_timeout=command_timeout)
         self.reacquired: Dict[str, Dict[int, np.ndarray]] = {}
         """Camera -> markers the search found after tracking lost them (tracked next)."""
+
+    def _make_estimator(self):
+        from trunk_vision.estimator import MultiCameraEstimator
+
+        return MultiCameraEstimator(self.model, list(self.config.cameras),
+                                    self.config.markers, q_ref=self.config.q_ref,
+                                    corner_sigma=self.corner_sigma,
+                                    restart_px=self.restart_px)
 
     def reset(self) -> None:
         """Forget everything (a new run: the next frame is searched and cold-started)."""
         self.estimator.reset()
-        if self.filter is not None:
-            self.filter.reset()
-        self.q_last = None
+        self.filter.reset()
         self.reacquired = {}
 
     def add_command(self, t: float, qdot: np.ndarray) -> None:
         """Give the filter the command sent at t (the node's trunk/velocity_command)."""
-        if self.filter is not None:
-            self.filter.add_command(t, qdot)
+        self.filter.add_command(t, qdot)
 
     def prior(self, t: float) -> Optional[np.ndarray]:
-        """Return the predicted q at t (the filter's, else the last estimate), or None."""
-        if self.filter is not None:
-            return self.filter.predict_q(t)
-        return self.q_last
+        """Return q predicted at t for tracking: the filter's, or the last fit's."""
+        if not self.use_filter:
+            q = self.estimator.q_prev
+            return None if q is None else q.copy()
+        if not self.filter.initialised:
+            return None
+        if self.filter.time is not None and t < self.filter.time:
+            return self.filter.current().q
+        return self.filter.predict(t).q
 
     def wanted(self, q: np.ndarray) -> Dict[str, Dict[int, np.ndarray]]:
         """Return per camera the markers to track at q: their predicted (distorted) px."""
@@ -132,30 +142,37 @@ class VisionPipeline:
                 for name, cam in self.cameras.items()}
 
     def corners_from_images(self, images: Dict[str, np.ndarray], prior: Optional[np.ndarray]
-                            ) -> Dict[str, Dict[int, np.ndarray]]:
+                            ) -> Tuple[Dict[str, Dict[int, np.ndarray]],
+                                       Dict[str, Dict[int, float]]]:
         """
-        Return per camera the markers found (distorted px), as the node finds them.
+        Return per camera the markers found (distorted px) and their corner noise (px).
 
         With a prior, each camera's markers are tracked from their predicted corners;
         markers lost are searched for in the same image (the node searches off the
-        tracking path, within search_period), and those found are tracked from where
-        they were found in the next frame. Without a prior, a full search.
+        tracking path), and those found are tracked from where they were found in the
+        next frame. Without a prior, a full search.
         """
-        if prior is None:
-            return {n: self.detectors[n].detect(img).corners for n, img in images.items()}
-        wanted = self.wanted(prior)
-        out = {}
+        from trunk_vision.detection import corner_sigmas
+
+        wanted = None if prior is None else self.wanted(prior)
+        raw, sigmas = {}, {}
         for name, img in images.items():
-            wanted[name].update(self.reacquired.pop(name, {}))
-            det = self.detectors[name].track(img, wanted[name])
-            out[name] = dict(det.corners)
-            if det.lost:
-                found = self.detectors[name].detect(img).corners
-                self.reacquired[name] = {m: c for m, c in found.items() if m in det.lost}
-        return out
+            detector = self.detectors[name]
+            if wanted is None:
+                det = detector.detect(img)
+            else:
+                wanted[name].update(self.reacquired.pop(name, {}))
+                det = detector.track(img, wanted[name])
+                if det.lost:
+                    found = detector.detect(img).corners
+                    self.reacquired[name] = {m: c for m, c in found.items() if m in det.lost}
+            raw[name] = dict(det.corners)
+            sigmas[name] = corner_sigmas(det, self.corner_sigma)
+        return raw, sigmas
 
     def estimate(self, t: float, raw: Dict[str, Dict[int, np.ndarray]],
-                 prior: Optional[np.ndarray]) -> FrameEstimate:
+                 prior: Optional[np.ndarray],
+                 sigmas: Optional[Dict[str, Dict[int, float]]] = None) -> FrameEstimate:
         """Undistort, fit (warm, else cold), filter; return the estimate to publish."""
         from trunk_vision.estimator import EstimateStatus
 
@@ -167,30 +184,42 @@ class VisionPipeline:
                 u = cam.undistort_pixels(c)
                 if np.all(np.isfinite(u)):
                     observations[name][m] = u
-        fit = self.estimator.estimate_full(observations, q_init=prior,
-                                           allow_cold=prior is None)
-        cold = prior is None
+        if prior is None:
+            # the node withholds this frame while a cold start runs in its own thread
+            self._cold(t, observations, sigmas)
+            return FrameEstimate(None, 'cold start running', True)
+        fit = self.estimator.estimate_full(observations, q_init=prior, allow_cold=False,
+                                           sigmas=sigmas)
+        cold = False
         if fit.status is EstimateStatus.NOT_CONVERGED:
-            # the node retries such a frame from a cold start (in a worker)
-            fit = self.estimator.estimate_full(observations, q_init=None, allow_cold=True)
+            # the node retries such a frame from a cold start in its cold thread and
+            # publishes this frame's (filtered) estimate meanwhile
+            self._cold(t, observations, sigmas)
             cold = True
-            if self.filter is not None and fit.valid.any():
-                self.filter.reset()
-        usable = fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any()
-        if self.filter is not None:
-            from trunk_vision.state_filter import FilterStatus
-
-            if usable:
+        if self.use_filter:
+            if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any():
                 self.filter.correct(t, fit)
-            out = self.filter.estimate(t)
-            if out.status != FilterStatus.VALID:
-                return FrameEstimate(None, out.status.value, cold)
-            self.q_last = out.q.copy()
-            return FrameEstimate(out.q.copy(), out.status.value, cold)
+            if not self.filter.initialised:
+                return FrameEstimate(None, 'filter not initialised', cold)
+            out = self.filter.predict(t) if self.filter.time is None or \
+                t >= self.filter.time else self.filter.current()
+            return FrameEstimate(out.q.copy() if out.valid else None, out.status.value, cold)
         if fit.status is not EstimateStatus.OK:
             return FrameEstimate(None, fit.status.value, cold)
-        self.q_last = fit.q.copy()
         return FrameEstimate(fit.q.copy(), fit.status.value, cold)
+
+    def _cold(self, t: float, observations, sigmas) -> None:
+        """Cold-start on these observations; on success restart the filter from the fit."""
+        from trunk_vision.estimator import EstimateStatus
+
+        if not any(observations.values()):
+            return
+        fit = self._make_estimator().estimate_full(observations, allow_cold=True,
+                                                   sigmas=sigmas)
+        if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any():
+            self.filter.reset()
+            self.filter.correct(t, fit)
+            self.estimator.q_prev = fit.q.copy()
 
 
 class ExactCorners:
@@ -203,6 +232,22 @@ class ExactCorners:
     def __call__(self, q: np.ndarray, obstacles) -> Dict[str, Dict[int, np.ndarray]]:
         """Return per camera the distorted px of the markers facing it at q, in view."""
         return self.pipeline.wanted(q)
+
+
+class RigImages:
+    """Images of every camera of the default set: the simulator's renderer."""
+
+    def __init__(self, config: RobotConfig, seed: int, noise: float) -> None:
+        """Build the camera set of the config (``trunk_sim.camera.CameraRig``)."""
+        from trunk_sim.camera import CameraRig
+
+        self.rig = CameraRig.from_config(config, seed=seed)
+        self.rig.set_effects(noise_sigma=noise)
+
+    def __call__(self, q: np.ndarray, obstacles) -> Dict[str, np.ndarray]:
+        """Return camera name -> (H, W) uint8 image of the trunk at q and the obstacles."""
+        return {name: r.image
+                for name, r in self.rig.render_all(q, obstacles, labels=False).items()}
 
 
 @dataclass
@@ -283,11 +328,12 @@ def run_goal(config: RobotConfig, controller, pipeline: VisionPipeline, observe,
         else:
             ok_since = None
         prior = pipeline.prior(t)
+        sigmas = None
         if render is not None:
-            raw = pipeline.corners_from_images(render(q_true, obstacles), prior)
+            raw, sigmas = pipeline.corners_from_images(render(q_true, obstacles), prior)
         else:
             raw = observe(q_true, obstacles)
-        frame = pipeline.estimate(t, raw, prior)
+        frame = pipeline.estimate(t, raw, prior, sigmas)
         if frame.q is None:
             missing += 1
         else:
@@ -323,8 +369,8 @@ def table(results: Sequence[GoalResult], lam: float, margin: float) -> List[str]
     def stats(a: np.ndarray, fmt: str = '.3f') -> str:
         if a.size == 0:
             return '- | - | -'
-        return ' | '.join(format(v, fmt) for v in (np.median(a), np.percentile(a, 90),
-                                                    a.max()))
+        values = (np.median(a), np.percentile(a, 90), a.max())
+        return ' | '.join(format(v, fmt) for v in values)
     lines = [
         '| figure | median | p90 | max |',
         '| --- | --- | --- | --- |',
@@ -385,13 +431,7 @@ def main(argv=None) -> int:
     if args.corners == 'exact':
         observe = ExactCorners(pipeline)
     else:
-        from trunk_sim.camera import CameraRig
-
-        rig = CameraRig.from_config(config, seed=args.seed)
-        rig.set_effects(noise_sigma=args.noise)
-
-        def render(q, obs):
-            return {name: r.image for name, r in rig.render_all(q, obs, labels=False).items()}
+        render = RigImages(config, args.seed, args.noise)
     print(f'# closed loop from {args.corners} ({len(config.cameras)} cameras), lockstep '
           f'{args.rate:g} Hz, {args.goals} random goals from home (seed {args.seed}, '
           f'|kappa l| <= {config.workspace_bend} rad), lambda = {lam:g} 1/s, filter '

@@ -108,7 +108,8 @@ class LoopMonitor(Node):
         self.publish_setpoint()
 
     def loop_stamp(self):
-        """Return the loop clock's now as a Time message: the last true state's stamp.
+        """
+        Return the loop clock's now as a Time message: the last true state's stamp.
 
         Before any true state has arrived it is zero, so that a goal published at the
         start applies from the first state on, whatever clock the loop runs on.

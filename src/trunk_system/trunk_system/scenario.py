@@ -4,7 +4,7 @@ Goal sequences run on the model alone (ROS-free): the main job's scenario, check
 The main job regulates the tip to several goals one after another, with obstacles
 beside the way. This module runs the same sequence with the controller core
 (``SetpointController.step``, the node's parameters: the YAML's controller section
-over the node's declared defaults) integrated on the model
+over the parameter table's defaults) integrated on the model
 (``trunk_controller.simulation.simulate``, q taken to do exactly what it is told),
 with the obstacle subtask and without it (``subtask='none'``), so that the run
 report can state what the subtask buys: the body's clearance without it, next to
@@ -16,12 +16,13 @@ job's default was chosen).
 from dataclasses import dataclass
 import enum
 import math
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
-from trunk_controller.controller import ControllerStatus, SetpointController, task_error
+from trunk_controller.controller import (ControllerConfig, ControllerStatus,
+                                         SetpointController, task_error)
 from trunk_controller.simulation import simulate
-from trunk_kinematics import load_parameters, RobotConfig, TrunkModel
+from trunk_kinematics import RobotConfig, TrunkModel
 
 Obstacles = Sequence[Tuple[Sequence[float], float]]
 
@@ -41,43 +42,21 @@ class GoalOutcome(enum.Enum):
     """The controller reported GOAL_UNREACHABLE (its stall watch)."""
 
 
-def controller_parameters(params: Optional[str] = None) -> Dict[str, object]:
-    """
-    Return the controller node's effective core parameters: the YAML over the defaults.
-
-    The defaults are the node's declared ones (``trunk_controller.controller_node``'s
-    table), so that a model-only run uses exactly what the node would.
-    """
-    from trunk_controller.controller_node import _GAINS
-
-    values = {name: default for name, (default, _) in _GAINS.items()}
-    values.update({k: v for k, v in load_parameters(params, 'trunk_controller').items()
-                   if k in values})
-    return values
-
-
 def make_controller(params: Optional[str] = None, **changes) -> SetpointController:
     """
     Return the core controller the node builds from ``params``, with ``changes`` applied.
 
-    ``changes`` are node parameter names (e.g. ``subtask='none'``).
+    The node's way: the YAML's trunk_controller section over the parameter table's
+    defaults (``ControllerConfig.from_yaml``), q_r defaulting to the robot's q_ref,
+    the robot's body radius. ``changes`` are parameter names (e.g. ``subtask='none'``).
     """
     config = RobotConfig.from_yaml(params)
-    v = controller_parameters(params)
-    v.update(changes)
-    beta = list(np.atleast_1d(np.asarray(v['beta'], dtype=float)))
-    q_r = v.get('q_r', list(config.q_ref))
-    return SetpointController(
-        config.model(), beta=beta[0] if len(beta) == 1 else beta, gamma=float(v['gamma']),
-        q_r=q_r, subtask=str(v['subtask']), body_radius=config.body_radius,
-        clearance_margin=float(v['clearance_margin']),
-        obstacle_influence=float(v['obstacle_influence']),
-        obstacle_gain=float(v['obstacle_gain']),
-        velocity_limits=list(v['velocity_limits']), bend_margin=float(v['bend_margin']),
-        limit_gain=float(v['limit_gain']),
-        singular_threshold=float(v['singular_threshold']), damping=float(v['damping']),
-        escape_gain=float(v['escape_gain']), tolerance=float(v['tolerance']),
-        stall_time=float(v['stall_time']))
+    core = ControllerConfig.from_yaml(params)
+    if core.q_r is None:
+        core = core.replaced(q_r=tuple(float(v) for v in config.q_ref))
+    if changes:
+        core = core.replaced(**changes)
+    return SetpointController.from_config(config.model(), core, config.body_radius)
 
 
 @dataclass
@@ -106,8 +85,16 @@ def within_tolerance(model: TrunkModel, q: np.ndarray, p_d: np.ndarray,
 
     Parameters
     ----------
+    model : TrunkModel
+        The robot.
     q : (K, 2N)
+        Joint vectors.
     p_d : (5,)
+        The goal.
+    position_tol : float
+        Tip position tolerance (m).
+    angle_tol : float
+        Tip direction tolerance (rad).
 
     Returns
     -------
