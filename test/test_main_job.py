@@ -3,10 +3,17 @@ The README's main-job command, run as a newcomer runs it: exit 0, a bag, plots, 
 
 ``src/run_demo`` from the repository root, with only an output folder, a domain of the
 test's own and, to keep CI short, ``--no-images-in-bag`` (every other option at its
-default). It must exit 0 and leave a rosbag2 bag (metadata.yaml + an .mcap file), the
-run report's PNG plots and a summary.json that says the tip converged (final position
-error below 1 mm), kept at least the controller's clearance margin from the obstacle,
-and that log ||e|| fell at the rate lambda = min(beta) (slope / -lambda in [0.8, 1.2]).
+default: the default sequence of goals and the obstacle). It must exit 0 and leave a
+rosbag2 bag (metadata.yaml + an .mcap file), the run report's PNG plots and a
+summary.json that says every goal converged (final position error below 1 mm), and
+that log ||e|| fell at the rate lambda = min(beta) on the first goal (slope / -lambda
+in [0.8, 1.2]).
+
+The clearance check can fail: the summary's model-only run of the same scenario
+without the obstacle subtask must come within the controller's clearance margin (the
+obstacle is in the way), while the live run, with the subtask, keeps at least the
+margin. A live run with the subtask off (``MAIN_JOB_EXTRA_ARGS='--controller-param
+subtask:=none'``, for checking that this test fails) comes within the margin too.
 The controller's clearance margin and beta are read from the node itself, built
 in-process with the default YAML's parameters (the YAML's value or the declared
 default).
@@ -15,6 +22,7 @@ default).
 import glob
 import json
 import os
+import shlex
 import subprocess
 
 from conftest import dds_domain, ROOT
@@ -23,7 +31,7 @@ from trunk_controller.controller_node import ControllerNode
 from trunk_kinematics import default_config_path, load_parameters
 from trunk_kinematics.testing import RosHarness
 
-TIMEOUT = 400.0  # s; a default run takes ~30-60 s here
+TIMEOUT = 900.0  # s; the bound of a stuck run, not a timing assertion
 PLOTS = ['error_norm.png', 'task_pose.png', 'joints.png', 'estimation_error.png',
          'backbone_3d.png', 'clearance.png']
 PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
@@ -45,7 +53,7 @@ def test_readme_main_job_exits_0_and_leaves_bag_plots_summary(tmp_path, measure)
     domain = int(env['ROS_DOMAIN_ID'])
     out = tmp_path / 'run'
     command = ['src/run_demo', '--out', str(out), '--domain-id', str(domain),
-               '--no-images-in-bag']
+               '--no-images-in-bag'] + shlex.split(os.environ.get('MAIN_JOB_EXTRA_ARGS', ''))
     proc = subprocess.run(command, cwd=ROOT, env=env, stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT, text=True, timeout=TIMEOUT)
     tail = '\n'.join(proc.stdout.splitlines()[-30:])
@@ -64,13 +72,25 @@ def test_readme_main_job_exits_0_and_leaves_bag_plots_summary(tmp_path, measure)
 
     with open(out / 'summary.json', encoding='utf-8') as f:
         summary = json.load(f)
+    without = summary['model_only']['without_subtask']
     for key in ('time_to_converge_s', 'final_position_error_mm', 'min_clearance_m',
-                'log_error_slope_over_minus_lambda', 'wall_time_s'):
+                'log_error_slope_over_minus_lambda', 'wall_time_s',
+                'frames_without_estimate'):
         measure(key, summary.get(key))
+    measure('model_only_clearance_without_subtask_m', without['min_clearance_m'])
     params = _controller_parameters(domain, ['clearance_margin', 'beta'])
     lam = float(np.min(params['beta']))
-    assert summary['converged'] is True
+    margin = params['clearance_margin']
+    goals = summary['goals']
+    assert len(goals) >= 3, summary['why']
+    assert summary['converged'] is True and summary['all_goals_converged'] is True, \
+        summary['why']
+    assert all(g['converged'] and g['final_position_error_mm'] < 1.0 for g in goals), goals
     assert summary['final_position_error_mm'] < 1.0
-    assert summary['min_clearance_m'] >= params['clearance_margin']
+    # the obstacle matters: without the subtask the body comes within the margin ...
+    assert without['subtask'] == 'none'
+    assert without['min_clearance_m'] < margin, without
+    # ... and the live run, with it, keeps the margin (fails with subtask:=none)
+    assert summary['min_clearance_m'] >= margin, (summary['min_clearance_m'], margin)
     assert summary['lambda'] == lam
     assert 0.8 <= summary['log_error_slope_over_minus_lambda'] <= 1.2

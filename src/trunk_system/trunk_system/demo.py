@@ -105,7 +105,7 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     p.add_argument('--params', default=None,
                    help='parameters YAML (default: the simulated Elephant Trunk)')
     p.add_argument('--no-images-in-bag', action='store_true',
-                   help='do not record camera/image_raw (a much smaller bag)')
+                   help="do not record the cameras' image_raw (a much smaller bag)")
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS_DOMAIN_ID for the run (default: a random one in 1..100)')
     p.add_argument('--quiet', action='store_true', help='no progress lines')
@@ -191,11 +191,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     # frequent controller diagnostics: the sequencer watches its status
     nodes.add_node('controller', 'trunk_controller', 'controller', params_file=params,
                    parameters={**common, 'diagnostics_period': 0.05, **overrides})
-    topics = ['/camera/image_raw', '/camera/camera_info', '/trunk/joint_states',
-              '/trunk/joint_states_true', '/trunk/velocity_command', '/trunk/goal_pose',
-              '/trunk/obstacles', '/trunk/tip_pose', '/trunk/section_poses', '/diagnostics']
-    if args.no_images_in_bag:
-        topics.remove('/camera/image_raw')
+    topics = [f'/{c}/camera_info' for c in cfg.camera_names] + [
+        '/trunk/joint_states', '/trunk/joint_states_true', '/trunk/velocity_command',
+        '/trunk/goal_pose', '/trunk/obstacles', '/trunk/tip_pose', '/trunk/section_poses',
+        '/diagnostics']
+    if not args.no_images_in_bag:
+        topics += [f'/{c}/image_raw' for c in cfg.camera_names]
     nodes.add('recorder', [sys.executable, '-m', 'trunk_tools.recorder', '-o', bag] + topics)
 
     rclpy.init(domain_id=domain)

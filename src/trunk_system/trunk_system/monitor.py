@@ -92,8 +92,9 @@ class LoopMonitor(Node):
         self.goal_pub = self.create_publisher(PoseStamped, 'trunk/goal_pose', LATCHED_QOS)
         self.obstacle_pub = self.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
         if watch_images:
-            self.create_subscription(Image, 'camera/image_raw', self._on_image, SENSOR_QOS,
-                                     raw=True)
+            # the first camera's images: every camera's frame of a set has its stamp
+            self.create_subscription(Image, f'{config.camera_names[0]}/image_raw',
+                                     self._on_image, SENSOR_QOS, raw=True)
         deep = WATCH_QOS
         self.create_subscription(JointState, 'trunk/joint_states', self._on_estimate, deep)
         self.create_subscription(JointState, 'trunk/velocity_command', self._on_command, deep)

@@ -35,7 +35,7 @@ TOPICS = {
     'goal': '/trunk/goal_pose',
     'obstacles': '/trunk/obstacles',
     'command': '/trunk/velocity_command',
-    'image': '/camera/image_raw',
+    'image': '<camera>/image_raw',
 }
 
 
@@ -76,7 +76,7 @@ def load_run(bag_path: str, names: Sequence[str]) -> RunData:
         for conn, _, raw in reader.messages():
             topic = conn.topic if conn.topic.startswith('/') else '/' + conn.topic
             counts[topic] = counts.get(topic, 0) + 1
-            if topic == TOPICS['image']:
+            if topic.endswith('/image_raw'):  # every camera's
                 image_count += 1
             elif topic in (TOPICS['estimate'], TOPICS['truth']):
                 msg = deserialize_message(bytes(raw), JointState)
