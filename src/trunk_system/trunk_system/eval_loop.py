@@ -3,8 +3,8 @@ Evaluate the closed loop from images, in-process and in lockstep: random goals f
 
 Usage (in the workspace environment: ``source src/bootstrap.sh`` first)::
 
-    python src/eval_loop.py [--goals 50] [--seed 0] [--rate 120] [--noise 1]
-                            [--corners images|exact] [--no-filter] [--goal-time 10]
+    python src/eval_loop.py [--goals 50] [--seed 0] [--rate 60] [--noise 1]
+                            [--corners images|exact] [--no-filter] [--goal-time 20]
 
 For each of ``--goals`` random reachable goals (the tip pose of
 ``model.sample_q(rng, workspace_bend)``, redrawn while the goal shape comes within
@@ -80,13 +80,17 @@ class VisionPipeline:
         The filter's settings (the node's parameters of the same names).
     restart_px, corner_sigma : float
         The estimator's settings (the node's parameters of the same names).
+    search_period : float
+        A camera's image is searched for its lost markers at most this often (s of
+        the loop's clock; the node's search_period, there of the wall clock).
 
     """
 
     def __init__(self, config: RobotConfig, use_filter: bool = True,
                  process_std: Tuple[float, float] = (0.02, 0.05),
                  max_position_std: float = 0.005, command_timeout: float = COMMAND_TIMEOUT,
-                 restart_px: float = 0.3, corner_sigma: float = 0.1) -> None:
+                 restart_px: float = 0.3, corner_sigma: float = 0.1,
+                 search_period: float = 0.05) -> None:
         from trunk_vision.detection import MarkerDetector
         from trunk_vision.state_filter import StateFilter
 
@@ -103,6 +107,8 @@ class VisionPipeline:
                                   command_timeout=command_timeout)
         self.reacquired: Dict[str, Dict[int, np.ndarray]] = {}
         """Camera -> markers the search found after tracking lost them (tracked next)."""
+        self.search_period = float(search_period)
+        self.last_search: Dict[str, float] = {}
 
     def _make_estimator(self):
         from trunk_vision.estimator import MultiCameraEstimator
@@ -117,6 +123,7 @@ class VisionPipeline:
         self.estimator.reset()
         self.filter.reset()
         self.reacquired = {}
+        self.last_search = {}
 
     def add_command(self, t: float, qdot: np.ndarray) -> None:
         """Give the filter the command sent at t (the node's trunk/velocity_command)."""
@@ -141,16 +148,16 @@ class VisionPipeline:
                        if facing[name][m] and cam.in_image(c, BORDER_PX).all()}
                 for name, cam in self.cameras.items()}
 
-    def corners_from_images(self, images: Dict[str, np.ndarray], prior: Optional[np.ndarray]
-                            ) -> Tuple[Dict[str, Dict[int, np.ndarray]],
+    def corners_from_images(self, t: float, images: Dict[str, np.ndarray],
+                            prior: Optional[np.ndarray]) -> Tuple[Dict[str, Dict[int, np.ndarray]],
                                        Dict[str, Dict[int, float]]]:
         """
         Return per camera the markers found (distorted px) and their corner noise (px).
 
         With a prior, each camera's markers are tracked from their predicted corners;
-        markers lost are searched for in the same image (the node searches off the
-        tracking path), and those found are tracked from where they were found in the
-        next frame. Without a prior, a full search.
+        markers lost are searched for in the same image, at most every search_period
+        (the node searches off the tracking path), and those found are tracked from
+        where they were found in the next frame. Without a prior, a full search.
         """
         from trunk_vision.detection import corner_sigmas
 
@@ -163,7 +170,9 @@ class VisionPipeline:
             else:
                 wanted[name].update(self.reacquired.pop(name, {}))
                 det = detector.track(img, wanted[name])
-                if det.lost:
+                if det.lost and t - self.last_search.get(name, -math.inf) >= \
+                        self.search_period - 1e-9:
+                    self.last_search[name] = t
                     found = detector.detect(img).corners
                     self.reacquired[name] = {m: c for m, c in found.items() if m in det.lost}
             raw[name] = dict(det.corners)
@@ -330,7 +339,7 @@ def run_goal(config: RobotConfig, controller, pipeline: VisionPipeline, observe,
         prior = pipeline.prior(t)
         sigmas = None
         if render is not None:
-            raw, sigmas = pipeline.corners_from_images(render(q_true, obstacles), prior)
+            raw, sigmas = pipeline.corners_from_images(t, render(q_true, obstacles), prior)
         else:
             raw = observe(q_true, obstacles)
         frame = pipeline.estimate(t, raw, prior, sigmas)
@@ -396,10 +405,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
     p.add_argument('--goals', type=int, default=50, help='number of random goals')
     p.add_argument('--seed', type=int, default=0, help='seed of the goals and the noise')
-    p.add_argument('--rate', type=float, default=120.0,
+    p.add_argument('--rate', type=float, default=60.0,
                    help='frames per second of simulated time (lockstep)')
     p.add_argument('--noise', type=float, default=1.0, help='pixel noise sigma (grey levels)')
-    p.add_argument('--goal-time', type=float, default=10.0,
+    p.add_argument('--goal-time', type=float, default=20.0,
                    help='time limit of each goal (s of simulated time)')
     p.add_argument('--corners', choices=['images', 'exact'], default='images',
                    help='images: render and detect; exact: projected corners, no images')
