@@ -149,7 +149,8 @@ class VisionPipeline:
                 for name, cam in self.cameras.items()}
 
     def corners_from_images(self, t: float, images: Dict[str, np.ndarray],
-                            prior: Optional[np.ndarray]) -> Tuple[Dict[str, Dict[int, np.ndarray]],
+                            prior: Optional[np.ndarray]
+                            ) -> Tuple[Dict[str, Dict[int, np.ndarray]],
                                        Dict[str, Dict[int, float]]]:
         """
         Return per camera the markers found (distorted px) and their corner noise (px).
