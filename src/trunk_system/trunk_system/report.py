@@ -452,7 +452,9 @@ def analyse_goals(run: RunData, cfg, windows: List[dict], lam: float,
         pos, ang = np.linalg.norm(e[:, :3], axis=1), np.linalg.norm(e[:, 3:], axis=1)
         ok = (pos < position_tol) & (ang < angle_tol)
         tc = converge_time(t, ok)
-        held = tc is not None and t[-1] - tc >= hold - 1e-9
+        # held until the window's end (the next goal's start: the sequencer moved on
+        # once the hold time was reached there)
+        held = tc is not None and max(t[-1], w['end']) - tc >= hold - 1e-9
         slope = fit_log_slope(t - t[0], np.linalg.norm(e, axis=1))
         row.update({
             'converged': bool(held),
