@@ -52,6 +52,9 @@ DEFAULT_GOALS_Q = [
     [-0.821, -1.771, -1.272, 1.687, -0.709, 1.842, -2.086, -0.218],
 ]
 DEFAULT_OBSTACLE = [0.094, -0.1815, 0.4143, 0.04]
+DEFAULT_GOAL_Q = DEFAULT_GOALS_Q[0]
+"""One goal for the single-goal runs (bench_loop, the workspace tests): the first of the
+sequence, 0.41 m from home with |kappa l| up to 0.46 rad, the obstacle beside its way."""
 
 
 def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
