@@ -405,28 +405,50 @@ class ShapeEstimatorNode(Node):
                 return self.filter.current().q
             return self.filter.predict(t).q
 
-    def _track(self, name: str, frame: _Frame, q: Optional[np.ndarray]):
+    def _track(self, name: str, frame: _Frame, expected: Optional[Dict[int, np.ndarray]]):
         """Return (raw corners id -> (4, 2), detection) of one camera's frame."""
         slot = self.slots[name]
-        if q is None:
+        if expected is None:
             det = slot.detector.detect(frame.image)
             return det.corners, det
-        est = self.estimator
-        cam = slot.model
-        predicted = est.predict_all(q, undistorted=False)[name]
-        facing = est.facing(q, _FACING_COS)[name]
-        wanted = {m: c for m, c in predicted.items()
-                  if facing[m] and cam.in_image(c, _BORDER_PX).all()}
+        wanted = dict(expected)
         for m, c in list(slot.reacquired.items()):
             wanted[m] = c            # found by the search where tracking lost it
         slot.reacquired.clear()
         det = slot.detector.track(frame.image, wanted)
+        if det.lost:
+            self._recover(slot, frame.image, det, wanted)
         slot.tracked += len(det.corners)
         slot.lost += len(det.lost)
         slot.lost_ids = set(det.lost)
         if det.lost:
             slot.search_image = frame.image
         return det.corners, det
+
+    @staticmethod
+    def _recover(slot: _CameraSlot, image: np.ndarray, det, wanted) -> None:
+        """
+        Search a small window around each lost marker's prediction (ArUco, same frame).
+
+        Tracking needs a marker's quiet border; one partly covered (by a neighbouring
+        plate, say) is lost by track() but still read by ArUco. The window costs a
+        fraction of a full-frame search and keeps that marker in this frame's fit.
+        """
+        h, w = image.shape
+        for m in list(det.lost):
+            c = wanted[m]
+            margin = max(6.0, 0.5 * float(np.ptp(c[:, 0]) + np.ptp(c[:, 1])) / 2.0)
+            x0 = int(max(0, np.floor(c[:, 0].min() - margin)))
+            y0 = int(max(0, np.floor(c[:, 1].min() - margin)))
+            x1 = int(min(w, np.ceil(c[:, 0].max() + margin) + 1))
+            y1 = int(min(h, np.ceil(c[:, 1].max() + margin) + 1))
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                continue
+            found = slot.detector.detect(np.ascontiguousarray(image[y0:y1, x0:x1]))
+            if m in found.corners:
+                det.corners[m] = found.corners[m] + [x0, y0]
+                det.refined[m] = found.refined.get(m, False)
+                det.lost = tuple(i for i in det.lost if i != m)
 
     def _estimate_set(self, frames: Dict[str, _Frame]) -> None:
         t_start = time.perf_counter()
@@ -435,7 +457,11 @@ class ShapeEstimatorNode(Node):
         t = stamp_ns * 1e-9
         self.counts['frame sets'] += 1
         prior = self._predicted_q(t)
-        jobs = {n: self._pool.submit(self._track, n, f, prior) for n, f in frames.items()}
+        expected = None if prior is None else \
+            self.estimator.expected_markers(prior, _FACING_COS, _BORDER_PX)
+        jobs = {n: self._pool.submit(self._track, n, f,
+                                     None if expected is None else expected.get(n, {}))
+                for n, f in frames.items()}
         raw, dets = {}, {}
         for n, job in jobs.items():
             raw[n], dets[n] = job.result()
@@ -558,10 +584,10 @@ class ShapeEstimatorNode(Node):
         self.no_estimate[reason] = self.no_estimate.get(reason, 0) + 1
 
     def _capture(self, observations) -> None:
-        self.capture_pending = False
         seen = {n: dict(c) for n, c in observations.items() if c}
         if not seen:
             self.get_logger().error('capture_reference: no marker seen; reference kept')
+            self.capture_pending = False
             return
         with self._lock:
             self.references = seen
@@ -569,6 +595,7 @@ class ShapeEstimatorNode(Node):
         path = self.get_parameter('reference_file').value
         if path:
             save_reference(path, seen, self.q_ref)
+        self.capture_pending = False        # done: the file (if any) is complete
         self.get_logger().info(
             f"reference captured{' and saved to ' + path if path else ''}: "
             + ', '.join(f'{n}: {len(c)} markers' for n, c in seen.items())
