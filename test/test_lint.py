@@ -6,6 +6,7 @@ package does (their test/test_flake8.py and test/test_pep257.py).
 """
 
 import glob
+import multiprocessing
 import os
 
 from ament_flake8.main import main_with_errors
@@ -19,7 +20,14 @@ PATHS = sorted(glob.glob(os.path.join(ROOT, 'src', '*.py'))) + [os.path.join(ROO
 @pytest.mark.flake8
 @pytest.mark.linter
 def test_flake8():
-    rc, errors = main_with_errors(argv=PATHS)
+    # a process pool started afresh: forked from a process with numba loaded, a worker
+    # can crash
+    method = multiprocessing.get_start_method(allow_none=True)
+    multiprocessing.set_start_method('spawn', force=True)
+    try:
+        rc, errors = main_with_errors(argv=PATHS)
+    finally:
+        multiprocessing.set_start_method(method, force=True)
     assert rc == 0, 'Found %d code style errors / warnings:\n' % len(errors) + \
         '\n'.join(errors)
 
