@@ -11,6 +11,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trunk_controller import SetpointController
+from trunk_controller.controller import CONTROLLER_PARAMETERS
 from trunk_controller.controller_node import ControllerNode
 from trunk_kinematics import load_parameters, quaternion_from_matrix
 from trunk_kinematics.ros_interface import (LATCHED_QOS, make_joint_state, pose_stamped,
@@ -471,7 +472,9 @@ def test_bad_or_unknown_start_values_stop_the_node_naming_them(ros):
     # no controller section at all (an empty file): the table's values
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=base +
                                   [Parameter('gamma', value=1)]))
-    assert node.controller.lam == 2.0 and node.controller.singular_threshold == 0.02
+    assert node.controller.lam == 2.0
+    assert node.controller.singular_threshold == \
+        CONTROLLER_PARAMETERS['singular_threshold'].default
     assert node.controller.gamma == 1.0
     assert list(node.get_parameter('q_r').value) == [0.0] * 8
 

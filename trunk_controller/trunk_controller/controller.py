@@ -337,12 +337,13 @@ CONTROLLER_PARAMETERS = ParamTable([
     ParamSpec('limit_gain', ParamType.FLOAT, 5.0,
               'Outward curvature rate near a limit <= this times the room left (1/s).',
               range=(1e-6, 1e6)),
-    ParamSpec('singular_threshold', ParamType.FLOAT, 0.02,
-              'Singular values of J below this are filtered; above, J# = J^+. 0.02 keeps '
-              'the noise of vision estimates near the straight pose (phi columns of J '
-              '~1e-3) from being inverted into saturating twist rates.',
+    ParamSpec('singular_threshold', ParamType.FLOAT, 0.005,
+              'Singular values of J below this are filtered; above, J# = J^+. It keeps the '
+              "estimate's noise near the straight pose from being inverted into large twist "
+              'rates; with the fused, filtered estimate of several cameras 0.005 suffices '
+              '(0.02 made goals near a singular shape converge 2-5 times slower).',
               range=(1e-12, 1e3)),
-    ParamSpec('damping', ParamType.FLOAT, 0.02,
+    ParamSpec('damping', ParamType.FLOAT, 0.005,
               'Damping of the filtered singular values.', range=(1e-12, 1e3)),
     ParamSpec('escape_gain', ParamType.FLOAT, 1.0,
               'Rate of the straight-pose singularity escape (1/s).', range=(0.0, 1e3)),
