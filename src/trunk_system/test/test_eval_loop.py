@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 from trunk_kinematics import RobotConfig
-from trunk_system.eval_loop import (draw_goals, ExactCorners, RigImages, run_goal, table,
-                                    VisionPipeline)
+from trunk_system.eval_loop import draw_goals, ExactCorners, run_goal, table
+from trunk_vision.pipeline import VisionPipeline
 from trunk_system.report import clearance
 from trunk_system.scenario import make_controller
 
@@ -30,35 +30,10 @@ def test_goals_keep_room_from_the_obstacle(config):
     np.testing.assert_allclose(goals, [model.task_pose(q) for q in kept])
 
 
-def test_tracked_corners_of_a_rendered_frame_match_the_truth(config):
-    """One frame set rendered at a bent shape, tracked from the true q: < 0.5 px."""
-    model = config.model()
-    q = model.sample_q(np.random.default_rng(5), bend=0.4)
-    pipeline = VisionPipeline(config)
-    images = RigImages(config, seed=0, noise=1.0)(q, [])
-    raw, sigmas = pipeline.corners_from_images(0.0, images, q)
-    truth = pipeline.wanted(q)
-    tracked = [(n, m) for n in raw for m in raw[n]]
-    assert len(tracked) >= 8
-    for n, m in tracked:
-        assert np.abs(raw[n][m] - truth[n][m]).max() < 0.5, (n, m)
-        assert sigmas[n][m] > 0.0
-    # the first frame of a run: no prior, a cold start, withheld; then estimates
-    pipeline.reset()
-    first = pipeline.estimate(0.0, raw, None, sigmas)
-    assert first.q is None and first.cold_start
-    prior = pipeline.prior(1.0 / 60)
-    assert prior is not None
-    second = pipeline.estimate(1.0 / 60, raw, prior, sigmas)
-    assert second.q is not None
-    tip_error = np.linalg.norm(model.tip_frame(second.q)[:3, 3] - model.tip_frame(q)[:3, 3])
-    assert tip_error < 2e-3
-
-
 def test_one_goal_from_home_converges_on_exact_corners(config):
     model = config.model()
     controller = make_controller(None)
-    pipeline = VisionPipeline(config)
+    pipeline = VisionPipeline.from_config(config)
     q_goal = model.sample_q(np.random.default_rng(12), bend=config.workspace_bend)
     p_d = model.task_pose(q_goal)
     result = run_goal(config, controller, pipeline, ExactCorners(pipeline), p_d, [],

@@ -3,14 +3,24 @@ End-to-end benchmark: the closed loop in real time, as separate processes over D
 
 Usage (after `source src/bootstrap.sh`)::
 
-    python src/bench_loop.py [--rate 955] [--duration 10] [--executor events]
+    python src/bench_loop.py [--duration 10] [--cases one timer default]
 
-Starts the simulator (real-time clock at --rate, 256 x 256), the shape estimator and
-the controller, lets them run for --duration seconds after a warm-up, and prints:
-frames published, estimated and commanded (the drops at each stage), the latency from
-an image's arrival to the arrival of the command that answers it (median, p99; both
-seen by one watching process, so they share a clock), and the CPU each process used
-(from /proc, user + system, as % of one core). Figures only; no asserts.
+Starts the simulator (a real-time clock), the shape estimator and the controller as
+processes, with a light watcher (raw subscriptions: only header stamps are read), and
+after a warm-up measures, per case: the images published (the first camera's), the
+share estimated and commanded, the latency from an image's arrival to the arrival of
+the command answering it (median, p99; one watching process, one clock), whether the
+true tip reached the goal (1 mm, 0.5 deg) by the end, and the CPU of every process
+(user + system from /proc, % of one core). Cases:
+
+- ``one``: the first design's single camera (one_camera.yaml) at --rate (955 Hz, the
+  paper's camera), the controller answering each estimate at once;
+- ``timer``: the same with the controller's command timer at the camera rate
+  (``command_mode: timer``), which answers the newest estimate on each tick;
+- ``default``: the default four cameras, at rates from --rate down until >= 99 % of
+  the frame sets are fused and commanded: the highest such rate.
+
+Figures only; no asserts.
 """
 
 import argparse
@@ -19,10 +29,17 @@ import random
 import sys
 import threading
 import time
+from typing import Dict, Optional
 
 from trunk_system.workspace import workspace_root
 from trunk_tools.dds import apply_dds_environment
 from trunk_tools.launch import NodeSet
+
+# A goal the single camera follows the whole way (its four plates seen): the tip pose
+# of this q, 87 mm and 12 deg from home's (as in the link benchmark).
+GOAL_Q = [-0.747, 0.738, 0.551, -0.201, 0.068, -0.487, -0.18, -0.357]
+SEARCH_RATES = (955.0, 700.0, 500.0, 400.0, 300.0, 200.0, 100.0)
+TARGET = 0.99
 
 
 def cpu_seconds(pid: int) -> float:
@@ -33,109 +50,157 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / ticks
 
 
-def main() -> int:
-    """Run the benchmark and print its figures."""
-    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    p.add_argument('--rate', type=float, default=955.0, help='camera frame rate (Hz)')
-    p.add_argument('--duration', type=float, default=10.0, help='measured seconds')
-    p.add_argument('--warmup', type=float, default=3.0, help='seconds before measuring')
-    p.add_argument('--noise', type=float, default=1.0, help='pixel noise (grey levels)')
-    p.add_argument('--method', default='refined', choices=['refined', 'homography'])
-    p.add_argument('--out', default=None, help='folder for the logs')
-    args = p.parse_args()
+def run_case(params: str, rate: float, duration: float, warmup: float, noise: float,
+             command_mode: str = 'estimate', out: Optional[str] = None) -> Dict[str, object]:
+    """Run the loop in real time at ``rate`` and return its figures (see the module doc)."""
+    import math
 
+    import numpy as np
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from trunk_kinematics import default_config_path, RobotConfig
-    from trunk_system.demo import DEFAULT_GOAL_Q
+    from trunk_kinematics import RobotConfig
     from trunk_system.monitor import LoopMonitor
 
-    params = default_config_path()
     cfg = RobotConfig.from_yaml(params)
+    model = cfg.model()
+    p_d = model.task_pose(np.array(GOAL_Q))
     domain = random.randint(1, 100)
     apply_dds_environment(domain)
-    out = args.out or os.path.join(workspace_root(), 'log', 'bench_loop')
+    out = out or os.path.join(workspace_root(), 'log', 'bench_loop')
     nodes = NodeSet(out, domain_id=domain)
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params,
-                   parameters={'frame_rate': args.rate, 'clock_mode': 'realtime',
-                               'pixel_noise': args.noise})
+                   parameters={'frame_rate': rate, 'clock_mode': 'realtime',
+                               'pixel_noise': noise})
     nodes.add_node('shape_estimator', 'trunk_vision', 'shape_estimator', params_file=params,
-                   parameters={'method': args.method})
-    nodes.add_node('controller', 'trunk_controller', 'controller', params_file=params)
-    rclpy.init(domain_id=domain)
-    monitor = LoopMonitor(cfg, cfg.model().task_pose(DEFAULT_GOAL_Q))
-    executor = SingleThreadedExecutor()
+                   parameters={'debug_period': 0.0})
+    nodes.add_node('controller', 'trunk_controller', 'controller', params_file=params,
+                   parameters={'command_mode': command_mode, 'command_rate': rate})
+    context = rclpy.Context()
+    rclpy.init(domain_id=domain, context=context)
+    monitor = LoopMonitor(cfg, p_d, light=True, context=context)
+    executor = SingleThreadedExecutor(context=context)
     executor.add_node(monitor)
     spin = threading.Thread(target=executor.spin, daemon=True)
     spin.start()
+    result: Dict[str, object] = {'rate': rate, 'cameras': len(cfg.cameras),
+                                 'command_mode': command_mode}
     try:
         nodes.start()
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + 60.0
         while monitor.counts()['commands'] == 0 and time.monotonic() < deadline:
             dead = nodes.poll()
             if dead is not None:
-                print(dead.describe(), file=sys.stderr)
-                return 2
+                result['error'] = dead.describe()
+                return result
             time.sleep(0.1)
         if monitor.counts()['commands'] == 0:
-            print('no command within 30 s; logs in ' + out, file=sys.stderr)
-            return 2
-        time.sleep(args.warmup)
+            result['error'] = 'no command within 60 s; logs in ' + out
+            return result
+        time.sleep(warmup)
         with monitor.lock:
             skip = len(monitor.image_wall)
         pids = {name: c.pid for name, c in nodes.children.items()}
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
-        cpu0['monitor'] = cpu_seconds(os.getpid())
+        cpu0['watcher'] = cpu_seconds(os.getpid())
         t0 = time.monotonic()
-        time.sleep(args.duration)
+        time.sleep(duration)
         span = time.monotonic() - t0
         cpu1 = {name: cpu_seconds(pid) for name, pid in pids.items()}
-        cpu1['monitor'] = cpu_seconds(os.getpid())
-        with monitor.lock:
-            total = len(monitor.image_wall)
+        cpu1['watcher'] = cpu_seconds(os.getpid())
+        time.sleep(0.2)          # the last images' estimates and commands in flight
         stats = monitor.latency_stats(skip_first=skip)
         with monitor.lock:
+            measured = len(monitor.image_wall) - skip
             diagnostics = dict(monitor.diagnostics)
-        # the last few images may still be in flight: do not count them as drops
-        in_flight = 5
+        err = monitor.true_error()
+        result.update(stats)
+        result.update({
+            'span': span, 'images_measured': measured,
+            'cpu': {n: 100.0 * (cpu1[n] - cpu0[n]) / span for n in cpu1},
+            'tip_error_mm': math.nan if err is None else err[1] * 1e3,
+            'direction_error_deg': math.nan if err is None else math.degrees(err[2]),
+            'estimator': diagnostics.get('trunk_vision: shape_estimator', {}),
+            'simulator': diagnostics.get('trunk_sim: simulator', {}),
+        })
+        n = max(1, stats.get('images', 0))
+        result['estimated_share'] = stats.get('estimated', 0) / n
+        result['commanded_share'] = stats.get('commanded', 0) / n
+        return result
     finally:
         nodes.stop()
         executor.shutdown(timeout_sec=1.0)
         spin.join(timeout=2.0)
         monitor.destroy_node()
-        rclpy.try_shutdown()
-    measured = total - skip
-    print(f'closed loop in real time at {args.rate:g} Hz, 256 x 256, noise {args.noise:g}, '
-          f'method {args.method}, {span:.1f} s measured after {args.warmup:g} s warm-up')
-    print('| stage | count | per second | dropped vs images |')
-    print('|---|---|---|---|')
-    print(f'| images seen | {measured} | {measured / span:.1f} | - |')
-    for key in ('estimated', 'commanded'):
-        n = stats.get(key, 0)
-        print(f'| {key} | {n} | {n / span:.1f} | {max(0, measured - n - in_flight)} |')
-    print()
-    print('| latency image -> command (ms) | median | p99 | max |')
-    print('|---|---|---|---|')
-    print(f'| measured in one process | {stats.get("latency_ms_median", float("nan")):.2f} | '
-          f'{stats.get("latency_ms_p99", float("nan")):.2f} | '
-          f'{stats.get("latency_ms_max", float("nan")):.2f} |')
-    print(f'| image -> estimate | {stats.get("image_to_estimate_ms_median", float("nan")):.2f}'
-          f' | {stats.get("image_to_estimate_ms_p99", float("nan")):.2f} | |')
-    print()
-    print('| node | what its /diagnostics said last |')
+        rclpy.try_shutdown(context=context)
+
+
+def _row(label: str, r: Dict[str, object]) -> str:
+    nan = float('nan')
+    if 'error' in r:
+        return f'| {label} | {r["rate"]:g} | failed: {r["error"]} | | | | | |'
+    converged = r['tip_error_mm'] < 1.0 and r['direction_error_deg'] < 0.5
+    return (f"| {label} | {r['rate']:g} | {r.get('image_rate_hz', nan):.0f} "
+            f"| {100 * r['estimated_share']:.1f} % | {100 * r['commanded_share']:.1f} % "
+            f"| {r.get('latency_ms_median', nan):.2f} / {r.get('latency_ms_p99', nan):.2f} "
+            f"| {r['tip_error_mm']:.2f} mm{' (converged)' if converged else ''} "
+            f"| {', '.join(f'{k} {v:.0f}' for k, v in r['cpu'].items())} |")
+
+
+def main(argv=None) -> int:
+    """Run the cases and print their figures."""
+    from trunk_kinematics import default_config_path
+
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--rate', type=float, default=955.0, help='camera frame rate (Hz)')
+    p.add_argument('--duration', type=float, default=10.0, help='measured seconds')
+    p.add_argument('--search-duration', type=float, default=6.0,
+                   help='measured seconds per rate of the default set search')
+    p.add_argument('--warmup', type=float, default=3.0, help='seconds before measuring')
+    p.add_argument('--noise', type=float, default=1.0, help='pixel noise (grey levels)')
+    p.add_argument('--cases', nargs='+', default=['one', 'timer', 'default'],
+                   choices=['one', 'timer', 'default'])
+    p.add_argument('--out', default=None, help='folder for the logs')
+    args = p.parse_args(argv)
+    default = default_config_path()
+    one = default.replace('elephant_trunk.yaml', 'one_camera.yaml')
+    rows = []
+    print(f'closed loop in real time, 256 x 256, noise {args.noise:g}; figures after '
+          f'{args.warmup:g} s of warm-up; the goal 87 mm from home (converged: 1 mm, 0.5 deg '
+          'by the end)\n', flush=True)
+    if 'one' in args.cases:
+        rows.append(('one camera, a command per estimate',
+                     run_case(one, args.rate, args.duration, args.warmup, args.noise,
+                              'estimate', args.out)))
+    if 'timer' in args.cases:
+        rows.append(('one camera, command timer at the camera rate',
+                     run_case(one, args.rate, args.duration, args.warmup, args.noise,
+                              'timer', args.out)))
+    best = None
+    if 'default' in args.cases:
+        for rate in [r for r in SEARCH_RATES if r <= args.rate]:
+            r = run_case(default, rate, args.search_duration, args.warmup, args.noise,
+                         'estimate', args.out)
+            rows.append((f'default set (4 cameras) at {rate:g} Hz', r))
+            if 'error' not in r and min(r['estimated_share'], r['commanded_share']) >= TARGET:
+                best = rate
+                break
+    print('| case | rate set (Hz) | images/s | estimated | commanded '
+          '| latency image -> command median / p99 (ms) | tip error at the end '
+          '| CPU (% of one core) |')
+    print('|---|---|---|---|---|---|---|---|')
+    for label, r in rows:
+        print(_row(label, r))
+    if 'default' in args.cases:
+        print(f'\nthe default set: highest rate with >= {100 * TARGET:.0f} % of frame sets '
+              'fused and commanded: ' + (f'{best:g} Hz' if best else 'none of '
+                                         + ', '.join(f'{r:g}' for r in SEARCH_RATES)))
+    print('\n| case | what the estimator\'s /diagnostics said last |')
     print('|---|---|')
-    keys = ('message', 'frame rate achieved (Hz)', 'render time median (ms)', 'received',
-            'published', 'time per frame median (ms)', 'time per frame p99 (ms)',
-            'lockstep timeouts', 'status')
-    for name, values in sorted(diagnostics.items()):
-        said = '; '.join(f'{k}: {v}' for k, v in values.items()
-                         if k in keys or k.startswith('no estimate'))
-        print(f'| {name} | {said} |')
-    print()
-    print('| process | CPU (% of one core) |')
-    print('|---|---|')
-    for name in cpu1:
-        print(f'| {name} | {100 * (cpu1[name] - cpu0[name]) / span:.0f} |')
+    keys = ('time per frame set median (ms)', 'time per frame set p99 (ms)', 'status',
+            'cold starts', 'sets incomplete')
+    for label, r in rows:
+        said = '; '.join(f'{k}: {v}' for k, v in r.get('estimator', {}).items() if k in keys)
+        print(f'| {label} | {said} |')
     return 0
 
 

@@ -43,193 +43,10 @@ from trunk_controller.controller import ControllerStatus, task_error
 from trunk_kinematics import RobotConfig
 
 from trunk_system.scenario import make_controller
+from trunk_vision.pipeline import VisionPipeline
 
-FACING_COS = 0.2
-"""Markers predicted to face a camera less than this are not tracked (as the node)."""
-BORDER_PX = 2.0
-"""Markers predicted closer than this to the image border are not tracked (px)."""
 COMMAND_TIMEOUT = 0.1
 """The simulator's command timeout: an older command counts as zero (s)."""
-
-
-@dataclass
-class FrameEstimate:
-    """What the vision pipeline made of one frame set."""
-
-    q: Optional[np.ndarray]
-    """The published estimate (2N,), None when withheld."""
-    status: str
-    cold_start: bool = False
-
-
-class VisionPipeline:
-    """
-    The shape estimator node's per-frame work, without ROS: track, undistort, fit, filter.
-
-    It follows ``trunk_vision.shape_estimator_node`` step by step; where the node
-    works in other threads (the cold start, the search for lost markers), the lockstep
-    loop does that work at once, on the same frame.
-
-    Parameters
-    ----------
-    config : RobotConfig
-    use_filter : bool
-        Publish the state filter's estimate (the node's use_filter); else the fit's,
-        when every section is valid.
-    process_std, max_position_std, command_timeout : float
-        The filter's settings (the node's parameters of the same names).
-    restart_px, corner_sigma : float
-        The estimator's settings (the node's parameters of the same names).
-    search_period : float
-        A camera's image is searched for its lost markers at most this often (s of
-        the loop's clock; the node's search_period, there of the wall clock).
-
-    """
-
-    def __init__(self, config: RobotConfig, use_filter: bool = True,
-                 process_std: Tuple[float, float] = (0.02, 0.05),
-                 max_position_std: float = 0.005, command_timeout: float = COMMAND_TIMEOUT,
-                 restart_px: float = 0.3, corner_sigma: float = 0.1,
-                 search_period: float = 0.05) -> None:
-        from trunk_vision.detection import MarkerDetector
-        from trunk_vision.state_filter import StateFilter
-
-        self.config = config
-        self.model = config.model()
-        self.cameras = {c.name: c for c in config.cameras}
-        self.restart_px, self.corner_sigma = float(restart_px), float(corner_sigma)
-        self.estimator = self._make_estimator()
-        self.detectors = {name: MarkerDetector(config.markers.dictionary, config.markers.ids)
-                          for name in self.cameras}
-        self.use_filter = use_filter
-        self.filter = StateFilter(self.model, process_std=process_std,
-                                  max_position_std=max_position_std,
-                                  command_timeout=command_timeout)
-        self.reacquired: Dict[str, Dict[int, np.ndarray]] = {}
-        """Camera -> markers the search found after tracking lost them (tracked next)."""
-        self.search_period = float(search_period)
-        self.last_search: Dict[str, float] = {}
-
-    def _make_estimator(self):
-        from trunk_vision.estimator import MultiCameraEstimator
-
-        return MultiCameraEstimator(self.model, list(self.config.cameras),
-                                    self.config.markers, q_ref=self.config.q_ref,
-                                    corner_sigma=self.corner_sigma,
-                                    restart_px=self.restart_px)
-
-    def reset(self) -> None:
-        """Forget everything (a new run: the next frame is searched and cold-started)."""
-        self.estimator.reset()
-        self.filter.reset()
-        self.reacquired = {}
-        self.last_search = {}
-
-    def add_command(self, t: float, qdot: np.ndarray) -> None:
-        """Give the filter the command sent at t (the node's trunk/velocity_command)."""
-        self.filter.add_command(t, qdot)
-
-    def prior(self, t: float) -> Optional[np.ndarray]:
-        """Return q predicted at t for tracking: the filter's, or the last fit's."""
-        if not self.use_filter:
-            q = self.estimator.q_prev
-            return None if q is None else q.copy()
-        if not self.filter.initialised:
-            return None
-        if self.filter.time is not None and t < self.filter.time:
-            return self.filter.current().q
-        return self.filter.predict(t).q
-
-    def wanted(self, q: np.ndarray) -> Dict[str, Dict[int, np.ndarray]]:
-        """Return per camera the markers to track at q: their predicted (distorted) px."""
-        predicted = self.estimator.predict_all(q, undistorted=False)
-        facing = self.estimator.facing(q, FACING_COS)
-        return {name: {m: c for m, c in predicted[name].items()
-                       if facing[name][m] and cam.in_image(c, BORDER_PX).all()}
-                for name, cam in self.cameras.items()}
-
-    def corners_from_images(self, t: float, images: Dict[str, np.ndarray],
-                            prior: Optional[np.ndarray]
-                            ) -> Tuple[Dict[str, Dict[int, np.ndarray]],
-                                       Dict[str, Dict[int, float]]]:
-        """
-        Return per camera the markers found (distorted px) and their corner noise (px).
-
-        With a prior, each camera's markers are tracked from their predicted corners;
-        markers lost are searched for in the same image, at most every search_period
-        (the node searches off the tracking path), and those found are tracked from
-        where they were found in the next frame. Without a prior, a full search.
-        """
-        from trunk_vision.detection import corner_sigmas
-
-        wanted = None if prior is None else self.wanted(prior)
-        raw, sigmas = {}, {}
-        for name, img in images.items():
-            detector = self.detectors[name]
-            if wanted is None:
-                det = detector.detect(img)
-            else:
-                wanted[name].update(self.reacquired.pop(name, {}))
-                det = detector.track(img, wanted[name])
-                if det.lost and t - self.last_search.get(name, -math.inf) >= \
-                        self.search_period - 1e-9:
-                    self.last_search[name] = t
-                    found = detector.detect(img).corners
-                    self.reacquired[name] = {m: c for m, c in found.items() if m in det.lost}
-            raw[name] = dict(det.corners)
-            sigmas[name] = corner_sigmas(det, self.corner_sigma)
-        return raw, sigmas
-
-    def estimate(self, t: float, raw: Dict[str, Dict[int, np.ndarray]],
-                 prior: Optional[np.ndarray],
-                 sigmas: Optional[Dict[str, Dict[int, float]]] = None) -> FrameEstimate:
-        """Undistort, fit (warm, else cold), filter; return the estimate to publish."""
-        from trunk_vision.estimator import EstimateStatus
-
-        observations = {}
-        for name, corners in raw.items():
-            cam = self.cameras[name]
-            observations[name] = {}
-            for m, c in corners.items():
-                u = cam.undistort_pixels(c)
-                if np.all(np.isfinite(u)):
-                    observations[name][m] = u
-        if prior is None:
-            # the node withholds this frame while a cold start runs in its own thread
-            self._cold(t, observations, sigmas)
-            return FrameEstimate(None, 'cold start running', True)
-        fit = self.estimator.estimate_full(observations, q_init=prior, allow_cold=False,
-                                           sigmas=sigmas)
-        cold = False
-        if fit.status is EstimateStatus.NOT_CONVERGED:
-            # the node retries such a frame from a cold start in its cold thread and
-            # publishes this frame's (filtered) estimate meanwhile
-            self._cold(t, observations, sigmas)
-            cold = True
-        if self.use_filter:
-            if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any():
-                self.filter.correct(t, fit)
-            if not self.filter.initialised:
-                return FrameEstimate(None, 'filter not initialised', cold)
-            out = self.filter.predict(t) if self.filter.time is None or \
-                t >= self.filter.time else self.filter.current()
-            return FrameEstimate(out.q.copy() if out.valid else None, out.status.value, cold)
-        if fit.status is not EstimateStatus.OK:
-            return FrameEstimate(None, fit.status.value, cold)
-        return FrameEstimate(fit.q.copy(), fit.status.value, cold)
-
-    def _cold(self, t: float, observations, sigmas) -> None:
-        """Cold-start on these observations; on success restart the filter from the fit."""
-        from trunk_vision.estimator import EstimateStatus
-
-        if not any(observations.values()):
-            return
-        fit = self._make_estimator().estimate_full(observations, allow_cold=True,
-                                                   sigmas=sigmas)
-        if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any():
-            self.filter.reset()
-            self.filter.correct(t, fit)
-            self.estimator.q_prev = fit.q.copy()
 
 
 class ExactCorners:
@@ -241,7 +58,7 @@ class ExactCorners:
 
     def __call__(self, q: np.ndarray, obstacles) -> Dict[str, Dict[int, np.ndarray]]:
         """Return per camera the distorted px of the markers facing it at q, in view."""
-        return self.pipeline.wanted(q)
+        return self.pipeline.expected(q)
 
 
 class RigImages:
@@ -337,13 +154,10 @@ def run_goal(config: RobotConfig, controller, pipeline: VisionPipeline, observe,
                 break
         else:
             ok_since = None
-        prior = pipeline.prior(t)
-        sigmas = None
         if render is not None:
-            raw, sigmas = pipeline.corners_from_images(t, render(q_true, obstacles), prior)
+            frame = pipeline.step(t, images=render(q_true, obstacles))
         else:
-            raw = observe(q_true, obstacles)
-        frame = pipeline.estimate(t, raw, prior, sigmas)
+            frame = pipeline.step(t, corners=observe(q_true, obstacles))
         if frame.q is None:
             missing += 1
         else:
@@ -437,8 +251,8 @@ def main(argv=None) -> int:
                                               DEFAULT_OBSTACLE[3])]
     rng = np.random.default_rng(args.seed)
     goals = draw_goals(config, rng, args.goals, obstacles, margin + 0.01)
-    pipeline = VisionPipeline(config, use_filter=not args.no_filter,
-                              restart_px=args.restart_px)
+    pipeline = VisionPipeline.from_config(config, use_filter=not args.no_filter,
+                                          restart_px=args.restart_px)
     observe, render = None, None
     if args.corners == 'exact':
         observe = ExactCorners(pipeline)

@@ -74,8 +74,14 @@ class LoopMonitor(Node):
 
     def __init__(self, config: RobotConfig, p_d: Sequence[float],
                  obstacles: Sequence[Tuple[Sequence[float], float]] = (),
-                 watch_images: bool = True, **kwargs) -> None:
-        """Create the publishers (latched) and the watching subscriptions."""
+                 watch_images: bool = True, light: bool = False, **kwargs) -> None:
+        """
+        Create the publishers (latched) and the watching subscriptions.
+
+        ``light``: estimates, commands and true states arrive as raw bytes, of which only
+        the header's stamp is read (the true states are decoded only when asked for),
+        so that watching a 955 Hz loop costs little CPU (the end-to-end benchmark).
+        """
         super().__init__('trunk_monitor', **kwargs)
         self.config = config
         self.model = config.model()
@@ -96,9 +102,22 @@ class LoopMonitor(Node):
             self.create_subscription(Image, f'{config.camera_names[0]}/image_raw',
                                      self._on_image, SENSOR_QOS, raw=True)
         deep = WATCH_QOS
-        self.create_subscription(JointState, 'trunk/joint_states', self._on_estimate, deep)
-        self.create_subscription(JointState, 'trunk/velocity_command', self._on_command, deep)
-        self.create_subscription(JointState, 'trunk/joint_states_true', self._on_truth, deep)
+        self.light = bool(light)
+        self._raw_truth: List[bytes] = []
+        if self.light:
+            self.create_subscription(JointState, 'trunk/joint_states', self._on_raw_estimate,
+                                     deep, raw=True)
+            self.create_subscription(JointState, 'trunk/velocity_command',
+                                     self._on_raw_command, deep, raw=True)
+            self.create_subscription(JointState, 'trunk/joint_states_true',
+                                     self._on_raw_truth, deep, raw=True)
+        else:
+            self.create_subscription(JointState, 'trunk/joint_states', self._on_estimate,
+                                     deep)
+            self.create_subscription(JointState, 'trunk/velocity_command', self._on_command,
+                                     deep)
+            self.create_subscription(JointState, 'trunk/joint_states_true', self._on_truth,
+                                     deep)
         self.diagnostics: Dict[str, Dict[str, str]] = {}
         self.controller_status: List[Tuple[float, str]] = []
         """(stamp (s, the controller's clock), status name) of each controller report."""
@@ -144,6 +163,37 @@ class LoopMonitor(Node):
         with self.lock:
             self.image_wall.setdefault(key, now)
 
+    def _on_raw_estimate(self, raw: bytes) -> None:
+        now = time.monotonic()
+        key = stamp_of_raw_header(raw)
+        with self.lock:
+            self.estimate_wall.setdefault(key, now)
+            self.estimate_times.append(key[0] + 1e-9 * key[1])
+
+    def _on_raw_command(self, raw: bytes) -> None:
+        now = time.monotonic()
+        key = stamp_of_raw_header(raw)
+        with self.lock:
+            self.command_wall.setdefault(key, now)
+
+    def _on_raw_truth(self, raw: bytes) -> None:
+        with self.lock:
+            self._raw_truth.append(raw)
+
+    def _decode_truth(self) -> None:
+        """Decode the true states that came raw (light mode) into ``truth``."""
+        from rclpy.serialization import deserialize_message
+        with self.lock:
+            pending, self._raw_truth = self._raw_truth, []
+        decoded = []
+        for raw in pending:
+            msg = deserialize_message(raw, JointState)
+            q, problem = joint_state_vector(msg, self.names)
+            if problem is None:
+                decoded.append((stamp_to_seconds(msg.header.stamp), q))
+        with self.lock:
+            self.truth.extend(decoded)
+
     def _on_estimate(self, msg: JointState) -> None:
         now = time.monotonic()
         key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
@@ -182,6 +232,8 @@ class LoopMonitor(Node):
     # -- what the main job asks
     def true_error(self) -> Optional[Tuple[float, float, float]]:
         """Return (sim time, tip position error (m), direction error (rad)), or None."""
+        if self.light:
+            self._decode_truth()
         with self.lock:
             if not self.truth:
                 return None
@@ -219,7 +271,8 @@ class LoopMonitor(Node):
         """Return how many images, estimates, commands and true states arrived."""
         with self.lock:
             return {'images': len(self.image_wall), 'estimates': len(self.estimate_wall),
-                    'commands': len(self.command_wall), 'truth': len(self.truth)}
+                    'commands': len(self.command_wall),
+                    'truth': len(self.truth) + len(self._raw_truth)}
 
     def latency_stats(self, skip_first: int = 0) -> Dict[str, float]:
         """

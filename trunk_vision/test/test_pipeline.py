@@ -1,0 +1,58 @@
+"""VisionPipeline: tracking, cold start, filtered estimates on rendered frame sets."""
+
+import numpy as np
+import pytest
+from trunk_kinematics import RobotConfig
+from trunk_sim.camera import CameraRig
+from trunk_vision.pipeline import VisionPipeline
+
+
+@pytest.fixture(scope='module')
+def config():
+    return RobotConfig.from_yaml()
+
+
+def test_tracked_corners_of_a_rendered_frame_match_the_truth(config):
+    model = config.model()
+    q = model.sample_q(np.random.default_rng(5), bend=0.4)
+    pipeline = VisionPipeline.from_config(config)
+    frames = CameraRig.from_config(config, noise_sigma=1.0, seed=0).render_all(q)
+    expected = pipeline.expected(q)
+    tracked = 0
+    for name, frame in frames.items():
+        det = pipeline.track(name, frame.image, expected[name])
+        for m, c in det.corners.items():
+            # refined corners within half a pixel; ArUco's own (refinement refused, a
+            # small or partly covered marker: weighted less in the fit) within two
+            bound = 0.5 if det.refined.get(m) else 2.0
+            assert np.abs(c - frame.corners[m]).max() < bound, (name, m, det.refined.get(m))
+            tracked += 1
+        # every marker the simulator shows whole is confirmed (or recovered)
+        seen = {m for m, v in frame.seen().items() if v and m in expected[name]}
+        assert seen <= set(det.corners), (name, seen - set(det.corners))
+    assert tracked >= 8
+
+
+def test_first_frame_set_cold_starts_then_estimates_follow(config):
+    model = config.model()
+    rng = np.random.default_rng(6)
+    q = model.sample_q(rng, bend=0.5)
+    rig = CameraRig.from_config(config, noise_sigma=1.0, seed=1)
+    pipeline = VisionPipeline.from_config(config)
+    images = {n: r.image for n, r in rig.render_all(q).items()}
+    first = pipeline.step(0.0, images)
+    assert first.q is None and first.status == 'cold start running'
+    assert pipeline.filter.initialised
+    tips = []
+    for k in range(1, 6):
+        out = pipeline.step(k / 60.0, {n: r.image for n, r in rig.render_all(q).items()})
+        assert out.q is not None, out.status
+        assert out.state is not None and out.state.tip_covariance.shape == (6, 6)
+        tips.append(np.linalg.norm(model.tip_frame(out.q)[:3, 3] - model.tip_frame(q)[:3, 3]))
+    # four cameras, noise 1 grey level: a few tenths of a mm at most
+    assert max(tips) < 5e-4
+    # without the filter, the fit itself
+    raw = VisionPipeline.from_config(config, use_filter=False)
+    assert raw.step(0.0, images).q is None
+    out = raw.step(1 / 60.0, images)
+    assert out.q is not None and out.state is None

@@ -1,0 +1,315 @@
+"""
+The vision pipeline of the shape estimator, frame set by frame set; ROS-free.
+
+One implementation for the node (which runs its steps in threads: tracking per camera
+in parallel, the cold start and the full-frame search off the tracking path) and for
+the in-process lockstep evaluation (which runs them one after another, on the same
+frame set). Per frame set at time t:
+
+1. ``prior(t)``: q predicted at t by the state filter from the commanded q dot (or
+   the last fit without the filter); None before the first successful cold start.
+2. ``expected(prior)``: per camera, the raw corners of the markers it should see.
+3. ``track(camera, image, expected)``: the markers refined from their predictions
+   (no search); a lost one is looked for in a small window around its prediction in
+   the same image; those the full-frame ``search`` found are tracked from there.
+   Without a prior, a full-frame detection.
+4. ``observations(detections)``: undistorted corners and each marker's corner noise.
+5. ``fit(...)``: the warm-started joint fit of every camera's markers (no cold start).
+6. ``publishable(t, fit)``: the filter corrected with the fit, and the estimate to
+   publish, or the reason it is withheld.
+7. ``cold(t, observations, sigmas)``: a cold start with an estimator of its own; on
+   success it restarts the filter from that fit.
+
+``step(t, images)`` runs them all at once (the lockstep evaluation).
+"""
+
+from dataclasses import dataclass
+import math
+from typing import Dict, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+from trunk_kinematics import CameraModel, MarkerSet, TrunkModel
+
+from .detection import corner_sigmas, Detection, MarkerDetector
+from .estimator import EstimateStatus, Method, MultiCameraEstimator, ShapeEstimate
+from .state_filter import FilteredState, StateFilter
+
+FACING_COS = 0.2
+"""Markers predicted to face a camera less than this (cosine) are not tracked."""
+BORDER_PX = 2.0
+"""Nor those predicted nearer the image edge than this (px)."""
+
+
+@dataclass
+class FrameEstimate:
+    """What the pipeline made of one frame set."""
+
+    q: Optional[np.ndarray]
+    """The estimate to publish (2N,), None when withheld."""
+    status: str
+    """Why it is withheld, or the filter's / fit's status."""
+    state: Optional[FilteredState] = None
+    """The filter's output (with the tip covariance), when the filter is on."""
+
+
+class VisionPipeline:
+    """
+    Track, undistort, fit and filter the frame sets of several cameras.
+
+    Parameters
+    ----------
+    model : TrunkModel
+    cameras : sequence of CameraModel
+    markers : MarkerSet
+    q_ref : (2N,), optional
+        The reference configuration.
+    references : dict camera -> (id -> (4, 2)), optional
+        Reference corners (the homography method).
+    method : str
+        'refined' or 'homography'.
+    use_filter : bool
+        Publish the state filter's estimate; else the fit's (when every section is
+        valid, or any with ``publish_partial``).
+    publish_partial : bool
+        Without the filter, publish fits in which some section is not valid.
+    process_std, max_position_std, command_timeout
+        The StateFilter's.
+    corner_sigma, restart_px
+        The MultiCameraEstimator's.
+
+    """
+
+    def __init__(self, model: TrunkModel, cameras: Sequence[CameraModel], markers: MarkerSet,
+                 q_ref=None, references=None, method: str = 'refined', use_filter: bool = True,
+                 publish_partial: bool = False, process_std=(0.02, 0.05),
+                 max_position_std: float = 0.005, command_timeout: float = 0.1,
+                 corner_sigma: float = 0.1, restart_px: float = 0.3) -> None:
+        self.model = model
+        self.markers = markers
+        self.cameras: Dict[str, CameraModel] = {c.name: c for c in cameras}
+        self.q_ref = np.zeros(model.n_joints) if q_ref is None else np.asarray(q_ref, float)
+        self.references = references
+        self.method = Method(method)
+        self.use_filter = bool(use_filter)
+        self.publish_partial = bool(publish_partial)
+        self.corner_sigma = float(corner_sigma)
+        self.restart_px = float(restart_px)
+        self.detectors = {name: MarkerDetector(markers.dictionary, markers.ids)
+                          for name in self.cameras}
+        self.filter = StateFilter(model, process_std=process_std,
+                                  max_position_std=max_position_std,
+                                  command_timeout=command_timeout)
+        self.estimator = self.make_estimator()
+        self.reacquired: Dict[str, Dict[int, np.ndarray]] = {n: {} for n in self.cameras}
+        """Camera -> markers the search found after tracking lost them (tracked next)."""
+        self.lost: Dict[str, Tuple[int, ...]] = {n: () for n in self.cameras}
+        """Camera -> the markers its last tracking lost (what the search looks for)."""
+        self._last_search: Dict[str, float] = {}
+
+    @classmethod
+    def from_config(cls, config, **options) -> 'VisionPipeline':
+        """Build the pipeline of a RobotConfig (its cameras, markers and q_ref)."""
+        return cls(config.model(), config.cameras, config.markers, config.q_ref, **options)
+
+    def make_estimator(self) -> MultiCameraEstimator:
+        """Return a new estimator of the pipeline's cameras and settings."""
+        return MultiCameraEstimator(self.model, list(self.cameras.values()), self.markers,
+                                    q_ref=self.q_ref, reference_corners=self.references,
+                                    method=self.method, corner_sigma=self.corner_sigma,
+                                    restart_px=self.restart_px)
+
+    def set_camera(self, camera: CameraModel) -> None:
+        """Replace a camera's model (new intrinsics from camera_info)."""
+        self.cameras[camera.name] = camera
+        q_prev = self.estimator.q_prev
+        self.estimator = self.make_estimator()
+        self.estimator.q_prev = q_prev
+
+    def set_references(self, references) -> None:
+        """Replace the reference corners (capture_reference)."""
+        self.references = references
+        q_prev = self.estimator.q_prev
+        self.estimator = self.make_estimator()
+        self.estimator.q_prev = q_prev
+
+    def reset(self) -> None:
+        """Forget everything: the next frame set is searched and cold-started."""
+        self.estimator.reset()
+        self.filter.reset()
+        self.reacquired = {n: {} for n in self.cameras}
+        self.lost = {n: () for n in self.cameras}
+        self._last_search = {}
+
+    # ------------------------------------------------------------ the steps
+    def add_command(self, t: float, qdot: np.ndarray) -> None:
+        """Give the filter the q dot commanded at t (trunk/velocity_command)."""
+        self.filter.add_command(t, qdot)
+
+    def prior(self, t: float) -> Optional[np.ndarray]:
+        """Return q predicted at t for tracking: the filter's, or the last fit's."""
+        if not self.use_filter:
+            q = self.estimator.q_prev
+            return None if q is None else q.copy()
+        if not self.filter.initialised:
+            return None
+        if self.filter.time is not None and t < self.filter.time:
+            return self.filter.current().q
+        return self.filter.predict(t).q
+
+    def expected(self, q: np.ndarray) -> Dict[str, Dict[int, np.ndarray]]:
+        """Return per camera the raw corners of the markers it should see at q."""
+        return self.estimator.expected_markers(q, FACING_COS, BORDER_PX)
+
+    def track(self, name: str, image: np.ndarray,
+              expected: Optional[Mapping[int, np.ndarray]]) -> Detection:
+        """
+        Return the markers of one camera's image (raw px): tracked, or detected.
+
+        With ``expected`` (that camera's predictions), each marker is refined from its
+        prediction (MarkerDetector.track), or from where the full-frame search found it
+        after tracking lost it; a marker tracking loses is looked for in a small window
+        around its prediction in the same image (tracking needs a marker's quiet
+        border, ArUco does not). Without, a full-frame detection.
+        """
+        detector = self.detectors[name]
+        if expected is None:
+            det = detector.detect(image)
+            self.lost[name] = ()
+            return det
+        wanted = dict(expected)
+        wanted.update(self.reacquired[name])
+        self.reacquired[name] = {}
+        det = detector.track(image, wanted)
+        if det.lost:
+            self._recover(detector, image, det, wanted)
+        self.lost[name] = tuple(det.lost)
+        return det
+
+    @staticmethod
+    def _recover(detector: MarkerDetector, image: np.ndarray, det: Detection,
+                 wanted: Mapping[int, np.ndarray]) -> None:
+        h, w = image.shape
+        for m in list(det.lost):
+            c = wanted[m]
+            margin = max(6.0, 0.25 * float(np.ptp(c[:, 0]) + np.ptp(c[:, 1])))
+            x0 = int(max(0, np.floor(c[:, 0].min() - margin)))
+            y0 = int(max(0, np.floor(c[:, 1].min() - margin)))
+            x1 = int(min(w, np.ceil(c[:, 0].max() + margin) + 1))
+            y1 = int(min(h, np.ceil(c[:, 1].max() + margin) + 1))
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                continue
+            found = detector.detect(np.ascontiguousarray(image[y0:y1, x0:x1]))
+            if m in found.corners:
+                det.corners[m] = found.corners[m] + [x0, y0]
+                det.refined[m] = found.refined.get(m, False)
+                det.lost = tuple(i for i in det.lost if i != m)
+
+    def search(self, name: str, image: np.ndarray) -> int:
+        """
+        Search a camera's whole image for the markers its tracking lost.
+
+        Those found are tracked from where they were found in that camera's next
+        frame set. Returns how many were found.
+        """
+        lost = set(self.lost.get(name, ()))
+        if not lost:
+            return 0
+        found = self.detectors[name].detect(image).corners
+        again = {m: c for m, c in found.items() if m in lost}
+        self.reacquired[name].update(again)
+        return len(again)
+
+    def observations(self, detections: Mapping[str, Detection]
+                     ) -> Tuple[Dict[str, Dict[int, np.ndarray]], Dict[str, Dict[int, float]]]:
+        """Return per camera the undistorted corners and each marker's corner noise (px)."""
+        obs, sigmas = {}, {}
+        for name, det in detections.items():
+            cam = self.cameras[name]
+            obs[name] = {}
+            for m, c in det.corners.items():
+                u = cam.undistort_pixels(c)
+                if np.all(np.isfinite(u)):
+                    obs[name][m] = u
+            sigmas[name] = corner_sigmas(det, self.corner_sigma)
+        return obs, sigmas
+
+    def fit(self, obs, sigmas, prior: Optional[np.ndarray], method=None) -> ShapeEstimate:
+        """Return the warm-started fit of every camera's markers (no cold start)."""
+        return self.estimator.estimate_full(obs, method=method, q_init=prior,
+                                            allow_cold=False, sigmas=sigmas)
+
+    @staticmethod
+    def needs_cold_start(fit: ShapeEstimate) -> bool:
+        """Tell whether a fit should be retried from a cold start."""
+        return fit.method is Method.REFINED and fit.status is EstimateStatus.NOT_CONVERGED
+
+    def publishable(self, t: float, fit: Optional[ShapeEstimate]) -> FrameEstimate:
+        """Correct the filter with the fit; return the estimate to publish at t, or why not."""
+        if self.use_filter:
+            if fit is not None and fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) \
+                    and fit.valid.any():
+                self.filter.correct(t, fit)
+            if not self.filter.initialised:
+                return FrameEstimate(None, 'filter not initialised')
+            out = self.filter.predict(t) if self.filter.time is None or \
+                t >= self.filter.time else self.filter.current()
+            return FrameEstimate(out.q.copy() if out.valid else None, out.status.value, out)
+        if fit is None:
+            return FrameEstimate(None, 'no fit')
+        ok = fit.status is EstimateStatus.OK or (
+            fit.status is EstimateStatus.PARTIAL and self.publish_partial)
+        return FrameEstimate(fit.q.copy() if ok else None, fit.status.value)
+
+    def cold(self, t: float, observations, sigmas) -> bool:
+        """
+        Cold-start on these observations with an estimator of its own.
+
+        On success (some section valid) the filter restarts from that fit and the next
+        warm fit starts from it. Returns whether it succeeded.
+        """
+        if not any(observations.values()):
+            return False
+        fit = self.make_estimator().estimate_full(observations, allow_cold=True,
+                                                  sigmas=sigmas)
+        if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any():
+            self.filter.reset()
+            self.filter.correct(t, fit)
+            self.estimator.q_prev = fit.q.copy()
+            return True
+        return False
+
+    def step(self, t: float, images: Optional[Mapping[str, np.ndarray]] = None,
+             corners: Optional[Mapping[str, Mapping[int, np.ndarray]]] = None,
+             search_every: float = 0.05) -> FrameEstimate:
+        """
+        Run every step on one frame set at once (the lockstep evaluation).
+
+        ``images`` (camera -> (H, W) uint8), or ``corners`` (camera -> id -> raw px:
+        detections given, e.g. exact projections, refined quality). The search for lost
+        markers runs on the same image, at most every ``search_every`` s of t per
+        camera; a cold start runs at once, and that frame set's estimate is withheld
+        (the node withholds it while its cold thread runs).
+        """
+        last = self._last_search
+        prior = self.prior(t)
+        dets = {}
+        if corners is not None:
+            dets = {n: Detection(dict(c), dict(c), {m: True for m in c})
+                    for n, c in corners.items()}
+        else:
+            expected = None if prior is None else self.expected(prior)
+            for name, img in images.items():
+                dets[name] = self.track(name, img, None if expected is None
+                                        else expected.get(name, {}))
+                if self.lost[name] and t - last.get(name, -math.inf) >= search_every - 1e-9:
+                    last[name] = t
+                    self.search(name, img)
+        obs, sigmas = self.observations(dets)
+        if prior is None and self.method is Method.REFINED:
+            self.cold(t, obs, sigmas)
+            return FrameEstimate(None, 'cold start running')
+        fit = self.fit(obs, sigmas, prior)
+        out = self.publishable(t, fit)
+        if self.needs_cold_start(fit):
+            self.cold(t, obs, sigmas)
+        return out
