@@ -55,25 +55,14 @@ dropped, clipped, stale, lockstep time-outs, obstacles kept and ignored.
 Parameters
 ----------
 The shared robot description (read only, from the /** section of the params file),
-and:
-frame_rate (Hz, > 0, default 955, read only): camera frame rate; dt = 1 / frame_rate.
-clock_mode ('realtime' | 'lockstep', read only).
-lockstep_timeout (s, > 0): wall time to wait for the command that answers a frame.
-command_timeout (s, > 0, default 0.1): older commands count as zero.
-initial_q (2N, read only; default q_ref): start configuration.
-max_joint_velocity (> 0; rad/s for phi, 1/(m s) for kappa): per-joint limit.
-actuator_time_constant (s, >= 0): first-order lag of the actuators.
-velocity_noise (>= 0, units/s): Gaussian noise on the applied joint velocity.
-pixel_noise (grey levels, >= 0), blur (px, >= 0), brightness (gain, >= 0): image
-effects.
-seed (int, read only): seed of the image and velocity noise (camera i: seed + i).
-blank_cameras (string list, default empty, settable at run time): these cameras
-publish black images (a camera that failed: its stream goes on, it sees nothing).
-silent_cameras (string list, default empty, settable at run time): these cameras
-publish nothing (neither image nor camera_info). Names not among the cameras are
-refused with the reason.
-max_obstacles (int, >= 0, default 64): obstacle spheres beyond this many are ignored.
-diagnostics_period (s, > 0, read only).
+and the table SIMULATOR_PARAMETERS (names, defaults, ranges and descriptions; the
+README lists them): frame_rate, clock_mode, lockstep_timeout, command_timeout,
+initial_q (default q_ref), max_joint_velocity, actuator_time_constant, velocity_noise,
+pixel_noise, blur, brightness, seed, diagnostics_period, blank_cameras and
+silent_cameras (names among the cameras, settable at run time), max_obstacles. Start
+values are checked at start (a bad or unknown name stops the node with one line naming
+it), changes are validated on set (refused with the reason) and applied after set, in
+place (the robot's state, the noise generators and the frame count stay).
 
 Malformed commands (wrong names or length, NaN, inf) are dropped, counted and warned
 about (throttled); so are refused obstacle markers. No callback raises.
@@ -86,19 +75,20 @@ import time
 import cv2
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
-from rcl_interfaces.msg import IntegerRange
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, JointState
+from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_info_msg, image_msg
-from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters, describe,
-                                            diagnostic_array, DropCounter, joint_state_vector,
-                                            LATCHED_QOS, make_joint_state, non_negative,
-                                            positive, refuse_unless, RELIABLE_QOS,
-                                            spheres_from_markers, spin_node)
+from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
+                                            declare_table, diagnostic_array, DropCounter,
+                                            joint_state_vector, LATCHED_QOS,
+                                            make_joint_state, refuse_unknown_parameters,
+                                            RELIABLE_QOS, spheres_from_markers, spin_node,
+                                            watch_table)
 from visualization_msgs.msg import MarkerArray
 
 from .camera import CameraRig, PlateView, Spheres
@@ -114,9 +104,54 @@ OBSTACLE_WARN_PERIOD = 2.0  # s between warnings about ignored obstacles
 MAX_REALTIME_STEP = 0.1  # s: a longer stall is integrated as this much
 
 
-def _mode(value):
-    return None if value in ('realtime', 'lockstep') else \
-        f"must be 'realtime' or 'lockstep', got {value!r}"
+CLOCK_MODES = ('realtime', 'lockstep')
+
+SIMULATOR_PARAMETERS = ParamTable([
+    ParamSpec('frame_rate', ParamType.FLOAT, 955.0,
+              'Camera frame rate (Hz); lockstep dt = 1 / frame_rate.', read_only=True,
+              range=(0.1, 100000.0)),
+    ParamSpec('clock_mode', ParamType.STR, 'realtime',
+              "'realtime' (timer at frame_rate) or 'lockstep' (publishes /clock, waits for "
+              'the command answering each frame).', read_only=True, choices=CLOCK_MODES),
+    ParamSpec('lockstep_timeout', ParamType.FLOAT, 0.5,
+              'Lockstep: wall time to wait for the command stamped with the frame (s).',
+              range=(1e-4, 3600.0)),
+    ParamSpec('command_timeout', ParamType.FLOAT, 0.1,
+              'A velocity command older than this (s, sim time) counts as zero.',
+              range=(1e-6, 3600.0)),
+    ParamSpec('initial_q', ParamType.FLOAT_LIST, None,
+              "Start configuration q (rad, 1/m), 2N values; the node's default is the "
+              "robot's q_ref.", read_only=True),
+    ParamSpec('max_joint_velocity', ParamType.FLOAT, 4.0,
+              'Per-joint velocity limit (rad/s for phi, 1/(m s) for kappa).',
+              range=(1e-9, 1e9)),
+    ParamSpec('actuator_time_constant', ParamType.FLOAT, 0.0,
+              'First-order actuator lag (s); 0 for none.', range=(0.0, 100.0)),
+    ParamSpec('velocity_noise', ParamType.FLOAT, 0.0,
+              'Std of Gaussian noise on the applied joint velocity (units/s).',
+              range=(0.0, 1e3)),
+    ParamSpec('pixel_noise', ParamType.FLOAT, 0.0,
+              'Std of Gaussian pixel noise (grey levels).', range=(0.0, 255.0)),
+    ParamSpec('blur', ParamType.FLOAT, 0.0, 'Gaussian blur sigma (px); 0 for none.',
+              range=(0.0, 100.0)),
+    ParamSpec('brightness', ParamType.FLOAT, 1.0, 'Gain on the grey levels (1 nominal).',
+              range=(0.0, 10.0)),
+    ParamSpec('seed', ParamType.INT, 0,
+              'Seed of the image and velocity noise (camera i: seed + i).', read_only=True,
+              range=(0, 2 ** 31 - 1)),
+    ParamSpec('diagnostics_period', ParamType.FLOAT, 1.0, 'Period of /diagnostics (s).',
+              read_only=True, range=(0.01, 3600.0)),
+    ParamSpec('blank_cameras', ParamType.STR_LIST, (),
+              'Cameras that publish black images (a camera that failed: its stream goes on, '
+              'it sees nothing); names among the cameras, settable at run time.'),
+    ParamSpec('silent_cameras', ParamType.STR_LIST, (),
+              'Cameras that publish nothing (neither image nor camera_info); names among '
+              'the cameras, settable at run time.'),
+    ParamSpec('max_obstacles', ParamType.INT, 64,
+              'Obstacle spheres beyond this many in one message are ignored (counted, '
+              'warned about).', range=(0, 100000)),
+])
+"""The simulator's parameters (initial_q and the camera names are the robot's)."""
 
 
 class TrunkSimulator(Node):
@@ -129,107 +164,34 @@ class TrunkSimulator(Node):
         self.model = self.config.model()
         self.names = self.model.joint_names()
         n = self.model.n_joints
-        declare = self.declare_parameter
-        declare('frame_rate', 955.0, describe(
-            'Camera frame rate (Hz); lockstep dt = 1 / frame_rate.', read_only=True,
-            range_min=0.1, range_max=100000.0))
-        declare('clock_mode', 'realtime', describe(
-            "'realtime' (timer at frame_rate) or 'lockstep' (publishes /clock, waits for "
-            'the command answering each frame).', read_only=True))
-        declare('lockstep_timeout', 0.5, describe(
-            'Lockstep: wall time to wait for the command stamped with the frame (s).',
-            range_min=1e-4, range_max=3600.0))
-        declare('command_timeout', 0.1, describe(
-            'A velocity command older than this (s, sim time) counts as zero.',
-            range_min=1e-6, range_max=3600.0))
-        declare('initial_q', [float(v) for v in self.config.q_ref], describe(
-            'Start configuration q (rad, 1/m), 2N values; default q_ref.', read_only=True))
-        declare('max_joint_velocity', 4.0, describe(
-            'Per-joint velocity limit (rad/s for phi, 1/(m s) for kappa).',
-            range_min=1e-9, range_max=1e9))
-        declare('actuator_time_constant', 0.0, describe(
-            'First-order actuator lag (s); 0 for none.', range_min=0.0, range_max=100.0))
-        declare('velocity_noise', 0.0, describe(
-            'Std of Gaussian noise on the applied joint velocity (units/s).',
-            range_min=0.0, range_max=1e3))
-        declare('pixel_noise', 0.0, describe(
-            'Std of Gaussian pixel noise (grey levels).', range_min=0.0, range_max=255.0))
-        declare('blur', 0.0, describe('Gaussian blur sigma (px); 0 for none.',
-                                      range_min=0.0, range_max=100.0))
-        declare('brightness', 1.0, describe('Gain on the grey levels (1 nominal).',
-                                            range_min=0.0, range_max=10.0))
-        seed = describe('Seed of the image and velocity noise.', read_only=True)
-        seed.integer_range = [IntegerRange(from_value=0, to_value=2 ** 31 - 1, step=1)]
-        declare('seed', 0, seed)
-        declare('diagnostics_period', 1.0, describe(
-            'Period of /diagnostics (s).', read_only=True, range_min=0.01, range_max=3600.0))
-        camera_names = tuple(self.config.camera_names)
-        for name, what in (('blank_cameras', 'publish black images'),
-                           ('silent_cameras', 'publish nothing')):
-            d = describe(f'Cameras that {what} (names among {list(camera_names)}); '
-                         'settable at run time.')
-            d.dynamic_typing = True   # an empty list has no element type
-            declare(name, [], d)
-        max_obs = describe('Obstacle spheres beyond this many are ignored (warned about).')
-        max_obs.integer_range = [IntegerRange(from_value=0, to_value=100000, step=1)]
-        declare('max_obstacles', 64, max_obs)
+        # the robot-sized defaults and the camera names come from the robot description
+        self.table = SIMULATOR_PARAMETERS.replace(
+            'initial_q', default=tuple(float(v) for v in self.config.q_ref), length=n)
+        cameras = tuple(self.config.camera_names)
+        for name in ('blank_cameras', 'silent_cameras'):
+            self.table = self.table.replace(name, choices=cameras)
+        self.parameter_table = self.table   # the README's rows (trunk_system.param_docs)
+        values = declare_table(self, self.table)
+        watch_table(self, self.table, self._apply)
+        refuse_unknown_parameters(self)
 
-        def names_check(value):
-            if not isinstance(value, (list, tuple)) or any(
-                    not isinstance(v, str) for v in value):
-                return f'must be a list of camera names, got {value!r}'
-            unknown = [v for v in value if v not in camera_names]
-            if unknown:
-                return f'{unknown} not among the cameras {list(camera_names)}'
-            return None
-
-        def count_check(value):
-            ok = isinstance(value, int) and not isinstance(value, bool) and \
-                0 <= value <= 100000
-            return None if ok else f'must be an integer in [0, 100000], got {value!r}'
-
-        def q_check(value):
-            try:
-                ok = len(value) == n and all(math.isfinite(float(v)) for v in value)
-            except TypeError:
-                ok = False
-            return None if ok else f'must be {n} finite numbers'
-
-        checks = {
-            'frame_rate': positive, 'clock_mode': _mode, 'lockstep_timeout': positive,
-            'command_timeout': positive, 'initial_q': q_check,
-            'max_joint_velocity': positive, 'actuator_time_constant': non_negative,
-            'velocity_noise': non_negative, 'pixel_noise': non_negative,
-            'blur': non_negative, 'brightness': non_negative,
-            'seed': lambda v: None if int(v) >= 0 else 'must be >= 0',
-            'diagnostics_period': positive, 'blank_cameras': names_check,
-            'silent_cameras': names_check, 'max_obstacles': count_check,
-        }
-        for name, check in checks.items():  # overrides bypass the on-set callback
-            reason = check(self.get_parameter(name).value)
-            if reason:
-                raise ValueError(f'parameter {name}: {reason}')
-        self.add_on_set_parameters_callback(refuse_unless(checks))
-        self.add_post_set_parameters_callback(self._apply_parameters)
-
-        p = self.get_parameter
-        self.frame_rate = float(p('frame_rate').value)
+        self.frame_rate = values['frame_rate']
         self.dt = 1.0 / self.frame_rate
-        self.mode = p('clock_mode').value
+        self.mode = values['clock_mode']
         self.lockstep = self.mode == 'lockstep'
-        self.command_timeout = float(p('command_timeout').value)
-        seed = int(p('seed').value)
+        self.command_timeout = values['command_timeout']
+        seed = values['seed']
         self.robot = TrunkRobot(
-            self.model, np.array(p('initial_q').value, dtype=float),
-            max_joint_velocity=float(p('max_joint_velocity').value),
-            time_constant=float(p('actuator_time_constant').value),
-            velocity_noise=float(p('velocity_noise').value), seed=seed + 1)
+            self.model, np.array(values['initial_q'], dtype=float),
+            max_joint_velocity=values['max_joint_velocity'],
+            time_constant=values['actuator_time_constant'],
+            velocity_noise=values['velocity_noise'], seed=seed + 1)
         self.rig = CameraRig.from_config(
-            self.config, noise_sigma=float(p('pixel_noise').value),
-            blur=float(p('blur').value), brightness=float(p('brightness').value), seed=seed)
-        self.blank_cameras = frozenset(p('blank_cameras').value or ())
-        self.silent_cameras = frozenset(p('silent_cameras').value or ())
-        self.max_obstacles = int(p('max_obstacles').value)
+            self.config, noise_sigma=values['pixel_noise'],
+            blur=values['blur'], brightness=values['brightness'], seed=seed)
+        self.blank_cameras = frozenset(values['blank_cameras'] or ())
+        self.silent_cameras = frozenset(values['silent_cameras'] or ())
+        self.max_obstacles = values['max_obstacles']
         self.obstacles = []              # the kept spheres, (centre (3,), radius)
         self._spheres = Spheres.of([])
         self._obstacle_warned = -math.inf
@@ -275,12 +237,12 @@ class TrunkSimulator(Node):
             # fires when a frame has waited lockstep_timeout for its command; reset
             # at every frame. The first firing publishes frame 0.
             self.timeout_timer = self.create_timer(
-                float(p('lockstep_timeout').value), self._on_lockstep_timeout,
+                values['lockstep_timeout'], self._on_lockstep_timeout,
                 clock=self._steady)
         else:
             self._last_tick = None
             self.create_timer(self.dt, self._on_realtime_tick, clock=self._steady)
-        self.create_timer(float(p('diagnostics_period').value), self.publish_diagnostics,
+        self.create_timer(values['diagnostics_period'], self.publish_diagnostics,
                           clock=self._steady)
         sizes = ', '.join(f'{c.name} {c.width}x{c.height}' for c in self.rig)
         self.get_logger().info(
@@ -289,31 +251,31 @@ class TrunkSimulator(Node):
             f'{self.frame_rate:g} Hz, {self.mode} clock')
 
     # ---------------------------------------------------------------- parameters
-    def _apply_parameters(self, params) -> None:
-        for param in params:
-            name, value = param.name, param.value
+    def _apply(self, changes: dict) -> None:
+        """After set: apply the accepted (coerced) changes in place; the state stays."""
+        for name, value in changes.items():
             if name == 'command_timeout':
-                self.command_timeout = float(value)
+                self.command_timeout = value
             elif name == 'lockstep_timeout' and self.lockstep:
-                self.timeout_timer.timer_period_ns = int(float(value) * 1e9)
+                self.timeout_timer.timer_period_ns = int(value * 1e9)
             elif name == 'max_joint_velocity':
-                self.robot.max_joint_velocity[:] = float(value)
+                self.robot.max_joint_velocity[:] = value
             elif name == 'actuator_time_constant':
-                self.robot.time_constant = float(value)
+                self.robot.time_constant = value
             elif name == 'velocity_noise':
-                self.robot.velocity_noise[:] = float(value)
+                self.robot.velocity_noise[:] = value
             elif name == 'pixel_noise':
-                self.rig.set_effects(noise_sigma=float(value))
+                self.rig.set_effects(noise_sigma=value)
             elif name == 'blur':
-                self.rig.set_effects(blur=float(value))
+                self.rig.set_effects(blur=value)
             elif name == 'brightness':
-                self.rig.set_effects(brightness=float(value))
+                self.rig.set_effects(brightness=value)
             elif name == 'blank_cameras':
-                self.blank_cameras = frozenset(value or ())
+                self.blank_cameras = frozenset(value)
             elif name == 'silent_cameras':
-                self.silent_cameras = frozenset(value or ())
+                self.silent_cameras = frozenset(value)
             elif name == 'max_obstacles':
-                self.max_obstacles = int(value)
+                self.max_obstacles = value
 
     # ---------------------------------------------------------------- input
     def _now_ns(self) -> int:
@@ -334,15 +296,17 @@ class TrunkSimulator(Node):
             if self.lockstep and self.waiting and stamp == self._stamp_tuple(self.sim_ns):
                 self._lockstep_advance()
         except Exception as err:  # noqa: B902 - a callback must not raise
-            self.drops.drop(f'unusable: {err}')
+            self.drops.drop(f'unusable: {type(err).__name__}: {err}')
 
     def on_obstacles(self, msg: MarkerArray) -> None:
-        """Replace the obstacle spheres drawn in the images."""
+        """Replace the obstacle spheres drawn in the images (never raises)."""
         try:
-            spheres, refused = spheres_from_markers(msg)
+            self._take_obstacles(msg)
         except Exception as err:  # noqa: B902 - a callback must not raise
-            self.marker_drops.drop(f'unusable: {err}')
-            return
+            self.marker_drops.drop(f'unusable: {type(err).__name__}: {err}')
+
+    def _take_obstacles(self, msg: MarkerArray) -> None:
+        spheres, refused = spheres_from_markers(msg)
         for _ in range(refused):
             self.marker_drops.drop('not a finite ADD SPHERE')
         extra = len(spheres) - self.max_obstacles
@@ -355,8 +319,8 @@ class TrunkSimulator(Node):
                     f'{len(spheres)} obstacle spheres: only the first max_obstacles = '
                     f'{self.max_obstacles} are drawn, {extra} ignored')
             spheres = spheres[:self.max_obstacles]
-        self.obstacles = spheres
         self._spheres = Spheres.of(spheres)
+        self.obstacles = spheres
 
     def current_command(self) -> np.ndarray:
         """Return the command to apply now: the latest, or zero once it is stale."""
