@@ -22,11 +22,18 @@ Subscriptions
 -------------
 <camera>/image_raw (sensor_msgs/Image, sensor-data QoS with a queue of one), one per
 camera of ``camera_names`` (``camera/`` for a one-camera file): mono8; rgb8/bgr8
-converted; other encodings, empty images and size != step * height are dropped and
-counted.
+converted; other encodings, empty images, size != step * height, another size than
+the camera's, malformed stamps, stamps later than the node clock by more than
+``future_tolerance`` and stamps before the camera's previous image (unless the node
+clock itself went back: then the filter starts afresh) are dropped and counted.
 <camera>/camera_info (sensor_msgs/CameraInfo, sensor-data QoS): K, plumb_bob D and the
 size, validated (a bad one never replaces a good one); the pose stays the parameters'.
-trunk/velocity_command (sensor_msgs/JointState, velocity = q dot): the filter's input.
+trunk/velocity_command (sensor_msgs/JointState, velocity = q dot): the filter's input;
+wrong names or lengths, non-finite values, malformed or future stamps are dropped and
+counted.
+
+Every refused message is counted in /diagnostics and warned about (rate-limited); no
+callback raises.
 
 Publications
 ------------
@@ -49,10 +56,14 @@ of each camera at q_ref (the homography method); saved to ``reference_file`` whe
 
 Parameters
 ----------
-The shared robot, markers and cameras description (read only), and this node's:
-method, reference_file, debug_period, diagnostics_period, publish_partial, use_filter,
-sync_window, set_timeout, silent_after, search_period, corner_sigma, restart_px,
-process_std, max_position_std, command_timeout (see their descriptions).
+The shared robot, markers and cameras description (read only), and the table
+ESTIMATOR_NODE_PARAMETERS (names, defaults, ranges and descriptions; the README lists
+them): method, reference_file, debug_period, diagnostics_period, publish_partial,
+use_filter, sync_window, set_timeout, silent_after, search_period, corner_sigma,
+restart_px, process_std, max_position_std, command_timeout, future_tolerance. Start
+values are checked at start (a bad or unknown name stops the node with one line naming
+it), changes are validated on set and applied after set (the filter, the estimator's
+warm start and the reference stay).
 
 """
 
@@ -72,13 +83,14 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
+from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_from_info, image_to_mono
-from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters, describe,
-                                            diagnostic_array, DropCounter,
-                                            joint_state_vector, make_joint_state,
-                                            non_negative, pose_array, pose_from_matrix,
-                                            pose_stamped, positive, refuse_unless,
-                                            RELIABLE_QOS, SENSOR_QOS, spin_node)
+from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
+                                            declare_table, diagnostic_array, DropCounter,
+                                            joint_state_vector, make_joint_state, pose_array,
+                                            pose_from_matrix, pose_stamped,
+                                            refuse_unknown_parameters, RELIABLE_QOS,
+                                            SENSOR_QOS, spin_node, watch_table)
 
 from .detection import corner_sigmas, MarkerDetector
 from .estimator import EstimateStatus, Method, MultiCameraEstimator, ShapeEstimate
@@ -94,14 +106,61 @@ _FACING_COS = 0.2       # markers predicted to face a camera less than this are 
 _BORDER_PX = 2.0        # nor those predicted nearer the image edge than this
 
 
-def _two_non_negative(value) -> Optional[str]:
-    """Check for two finite numbers >= 0."""
-    try:
-        ok = len(value) == 2 and all(math.isfinite(float(v)) and float(v) >= 0.0
-                                     for v in value)
-    except (TypeError, ValueError):
-        ok = False
-    return None if ok else f'must be two finite numbers >= 0, got {value}'
+METHODS = tuple(m.value for m in Method)
+
+ESTIMATOR_NODE_PARAMETERS = ParamTable([
+    ParamSpec('method', ParamType.STR, 'refined',
+              "Estimator: 'refined' (joint least squares over every camera) or 'homography' "
+              "(the paper's, per camera and marker).", choices=METHODS),
+    ParamSpec('reference_file', ParamType.STR, '',
+              'YAML of reference corners, loaded at start when it exists, written by '
+              'capture_reference (empty, or no file yet: predicted from the model at q_ref).',
+              read_only=True),
+    ParamSpec('debug_period', ParamType.FLOAT, 0.1,
+              'Minimum time between debug images (s of the node clock); 0 for none.',
+              range=(0.0, 3600.0)),
+    ParamSpec('diagnostics_period', ParamType.FLOAT, 1.0, 'Period of /diagnostics (s).',
+              read_only=True, range=(0.01, 3600.0)),
+    ParamSpec('publish_partial', ParamType.BOOL, False,
+              'Without the filter: also publish fits in which some section was not '
+              'observed (it keeps its previous value; a JointState cannot say so).'),
+    ParamSpec('use_filter', ParamType.BOOL, True,
+              'Predict q from the commanded q dot between fits and publish while every '
+              'section end is within max_position_std (else: publish fits alone).',
+              read_only=True),
+    ParamSpec('sync_window', ParamType.FLOAT, 0.0,
+              'Images whose stamps differ by at most this form one frame set (s); 0: equal '
+              'stamps (synchronised cameras, the simulator).', range=(0.0, 1.0)),
+    ParamSpec('set_timeout', ParamType.FLOAT, 0.05,
+              'Wall time to wait for the rest of a frame set before using what came (s).',
+              range=(1e-4, 10.0)),
+    ParamSpec('silent_after', ParamType.FLOAT, 0.5,
+              'A camera with no image for this long (wall s) is not waited for.',
+              range=(1e-3, 3600.0)),
+    ParamSpec('search_period', ParamType.FLOAT, 0.05,
+              'Full-frame search for lost markers, at most this often per camera (wall s).',
+              range=(1e-3, 3600.0)),
+    ParamSpec('corner_sigma', ParamType.FLOAT, 0.1,
+              'Corner noise (px) assumed for the fit covariance.', read_only=True,
+              range=(1e-4, 100.0)),
+    ParamSpec('restart_px', ParamType.FLOAT, 0.3,
+              "A warm fit any of whose markers' corners stay off by more than this RMS (px) "
+              'is retried from a cold start.', read_only=True, range=(1e-3, 100.0)),
+    ParamSpec('process_std', ParamType.FLOAT_LIST, (0.02, 0.05),
+              'Filter process noise of the twists (rad/sqrt(s)) and curvatures '
+              '(1/(m sqrt(s))): what the commanded q dot does not explain.', read_only=True,
+              range=(0.0, 1e3), length=2),
+    ParamSpec('max_position_std', ParamType.FLOAT, 0.005,
+              'The estimate is valid while every section end position std is below this (m).',
+              read_only=True, range=(1e-6, 10.0)),
+    ParamSpec('command_timeout', ParamType.FLOAT, 0.1,
+              'The filter treats a velocity command older than this as zero (s).',
+              read_only=True, range=(1e-4, 60.0)),
+    ParamSpec('future_tolerance', ParamType.FLOAT, 0.5,
+              'Images and commands stamped later than the node clock by more than this are '
+              'refused (s; not checked before the clock has started).', range=(0.0, 60.0)),
+])
+"""The shape estimator node's parameters (the README lists them)."""
 
 
 @dataclass
@@ -127,7 +186,9 @@ class _CameraSlot:
         self.reacquired: Dict[int, np.ndarray] = {}   # id -> raw corners found by search
         self.lost_ids: set = set()
         self.search_image: Optional[np.ndarray] = None
-        self.drops = None
+        self.last_stamp_ns: Optional[int] = None   # of the newest image accepted
+        self.drops: Optional[DropCounter] = None
+        self.info_drops: Optional[DropCounter] = None
 
 
 class ShapeEstimatorNode(Node):
@@ -139,72 +200,14 @@ class ShapeEstimatorNode(Node):
         self.config = declare_robot_parameters(self)
         self.model = self.config.model()
         self.names = self.model.joint_names()
-        d = self.declare_parameter
-        d('method', 'refined', describe(
-            "Estimator: 'refined' (joint least squares over every camera) or 'homography' "
-            "(the paper's, per camera and marker)."))
-        d('reference_file', '', describe(
-            'YAML of reference corners, loaded at start when it exists, written by '
-            'capture_reference (empty, or no file yet: predicted from the model at q_ref).',
-            read_only=True))
-        d('debug_period', 0.1, describe(
-            'Minimum time between debug images (s of the node clock); 0 for none.',
-            range_min=0.0, range_max=3600.0))
-        d('diagnostics_period', 1.0, describe(
-            'Period of /diagnostics (s).', read_only=True, range_min=0.01,
-            range_max=3600.0))
-        d('publish_partial', False, describe(
-            'Without the filter: also publish fits in which some section was not '
-            'observed (it keeps its previous value; a JointState cannot say so).'))
-        d('use_filter', True, describe(
-            'Predict q from the commanded q dot between fits and publish while every '
-            'section end is within max_position_std (else: publish fits alone).',
-            read_only=True))
-        d('sync_window', 0.0, describe(
-            'Images whose stamps differ by at most this form one frame set (s); 0: equal '
-            'stamps (synchronised cameras, the simulator).', range_min=0.0, range_max=1.0))
-        d('set_timeout', 0.05, describe(
-            'Wall time to wait for the rest of a frame set before using what came (s).',
-            range_min=1e-4, range_max=10.0))
-        d('silent_after', 0.5, describe(
-            'A camera with no image for this long (wall s) is not waited for.',
-            range_min=1e-3, range_max=3600.0))
-        d('search_period', 0.05, describe(
-            'Full-frame search for lost markers, at most this often per camera (wall s).',
-            range_min=1e-3, range_max=3600.0))
-        d('corner_sigma', 0.1, describe(
-            'Corner noise (px) assumed for the fit covariance.', read_only=True,
-            range_min=1e-4, range_max=100.0))
-        d('restart_px', 0.3, describe(
-            "A warm fit any of whose markers' corners stay off by more than this RMS (px) "
-            'is retried from a cold start.', read_only=True, range_min=1e-3,
-            range_max=100.0))
-        d('process_std', [0.02, 0.05], describe(
-            'Filter process noise of the twists (rad/sqrt(s)) and curvatures '
-            '(1/(m sqrt(s))): what the commanded q dot does not explain.', read_only=True))
-        d('max_position_std', 0.005, describe(
-            'The estimate is valid while every section end position std is below this (m).',
-            read_only=True, range_min=1e-6, range_max=10.0))
-        d('command_timeout', 0.1, describe(
-            'The filter treats a velocity command older than this as zero (s).',
-            read_only=True, range_min=1e-4, range_max=60.0))
-        checks = {
-            'method': lambda v: None if v in ('refined', 'homography')
-            else "must be 'refined' or 'homography'",
-            'debug_period': non_negative, 'diagnostics_period': positive,
-            'sync_window': non_negative, 'set_timeout': positive, 'silent_after': positive,
-            'search_period': positive, 'corner_sigma': positive, 'restart_px': positive,
-            'process_std': _two_non_negative, 'max_position_std': positive,
-            'command_timeout': positive,
-        }
-        for name, check in checks.items():  # start values bypass the on-set callback
-            reason = check(self.get_parameter(name).value)
-            if reason:
-                raise ValueError(f'parameter {name}: {reason}')
-        self.add_on_set_parameters_callback(refuse_unless(checks))
-        p = self.get_parameter
+        self.parameter_table = ESTIMATOR_NODE_PARAMETERS   # the README's rows
+        self.values = declare_table(self, ESTIMATOR_NODE_PARAMETERS)
+        """The parameters' current values (coerced), updated after each accepted set."""
+        watch_table(self, ESTIMATOR_NODE_PARAMETERS, self.values.update)
+        refuse_unknown_parameters(self)
+        p = self.values.get
 
-        ref_path = p('reference_file').value
+        ref_path = p('reference_file')
         references, q_ref = None, self.config.q_ref
         if ref_path and os.path.exists(ref_path):
             try:
@@ -221,11 +224,11 @@ class ShapeEstimatorNode(Node):
             slot.drops = DropCounter(self, f'{cam.name} images')
             slot.info_drops = DropCounter(self, f'{cam.name} camera_info')
             self.slots[cam.name] = slot
-        self.use_filter = bool(p('use_filter').value)
+        self.use_filter = p('use_filter')
         self.filter = StateFilter(
-            self.model, process_std=tuple(float(v) for v in p('process_std').value),
-            max_position_std=float(p('max_position_std').value),
-            command_timeout=float(p('command_timeout').value))
+            self.model, process_std=tuple(p('process_std')),
+            max_position_std=p('max_position_std'),
+            command_timeout=p('command_timeout'))
         self.command_drops = DropCounter(self, 'velocity commands')
 
         # state shared by the threads
@@ -261,7 +264,7 @@ class ShapeEstimatorNode(Node):
         self.create_subscription(JointState, 'trunk/velocity_command', self.on_command,
                                  RELIABLE_QOS)
         self.create_service(Trigger, 'capture_reference', self.on_capture_reference)
-        self.create_timer(float(p('diagnostics_period').value), self.publish_diagnostics)
+        self.create_timer(p('diagnostics_period'), self.publish_diagnostics)
 
         self._pool = ThreadPoolExecutor(max_workers=max(1, len(self.slots)),
                                         thread_name_prefix='detect')
@@ -273,16 +276,14 @@ class ShapeEstimatorNode(Node):
         self.get_logger().info(
             f'shape_estimator: {len(self.slots)} camera(s) {list(self.slots)}, '
             f'{len(self.config.markers)} markers ({self.config.rig} rig), method '
-            f"{p('method').value}, filter {'on' if self.use_filter else 'off'}, reference "
+            f"{p('method')}, filter {'on' if self.use_filter else 'off'}, reference "
             f"{ref_path or 'predicted from the model'}")
 
     def _make_estimator(self, cameras) -> MultiCameraEstimator:
-        p = self.get_parameter
         return MultiCameraEstimator(
             self.model, cameras, self.config.markers, q_ref=self.q_ref,
-            reference_corners=self.references, method=p('method').value,
-            corner_sigma=float(p('corner_sigma').value),
-            restart_px=float(p('restart_px').value))
+            reference_corners=self.references, method=self.values['method'],
+            corner_sigma=self.values['corner_sigma'], restart_px=self.values['restart_px'])
 
     def destroy_node(self) -> bool:
         """Stop the worker threads, then destroy the node."""
@@ -300,19 +301,49 @@ class ShapeEstimatorNode(Node):
         """Keep the newest frame of camera ``name`` and wake the worker; nothing else."""
         slot = self.slots[name]
         slot.received += 1
+        try:
+            self._take_image(slot, msg)
+        except Exception as err:  # noqa: B902 - nothing may raise out of a callback
+            slot.drops.drop(f'error {type(err).__name__}: {err}')
+
+    def _stamp_problem(self, stamp, last_ns: Optional[int]) -> Optional[str]:
+        """
+        Return why a stamp is refused (malformed, in the future, before ``last_ns``), or None.
+
+        The future is the node clock's plus future_tolerance, judged once the clock has
+        started; a stamp before the last accepted one (``last_ns``) is refused unless the
+        node clock itself went back before that one (a restarted simulation).
+        """
+        if not (0 <= stamp.sec and 0 <= stamp.nanosec < 1_000_000_000):
+            return 'invalid stamp'
+        stamp_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
+        now_ns = self.get_clock().now().nanoseconds
+        if now_ns > 0 and stamp_ns - now_ns > self.values['future_tolerance'] * 1e9:
+            return 'stamp in the future'
+        if last_ns is not None and stamp_ns < last_ns and now_ns >= last_ns:
+            return 'stamp before the previous one'
+        return None
+
+    def _take_image(self, slot: _CameraSlot, msg: Image) -> None:
         img, problem = image_to_mono(msg)
         if problem is None and (img.shape[1], img.shape[0]) != (slot.model.width,
                                                                 slot.model.height):
             problem = (f"size {img.shape[1]}x{img.shape[0]} is not the camera's "
                        f'{slot.model.width}x{slot.model.height}')
         stamp = msg.header.stamp
-        if problem is None and not (0 <= stamp.sec and 0 <= stamp.nanosec < 1_000_000_000):
-            problem = 'invalid stamp'
+        if problem is None:
+            problem = self._stamp_problem(stamp, slot.last_stamp_ns)
         if problem is not None:
             slot.drops.drop(problem)
             return
         frame = _Frame(stamp.sec * 1_000_000_000 + stamp.nanosec, stamp, img,
                        time.monotonic())
+        if slot.last_stamp_ns is not None and frame.stamp_ns < slot.last_stamp_ns:
+            # the node clock went back (a restarted simulation): start the filter afresh
+            with self._lock:
+                self.filter.reset()
+                self.estimator.q_prev = None
+        slot.last_stamp_ns = frame.stamp_ns
         with self._cond:
             if slot.latest is not None:
                 slot.replaced += 1
@@ -323,28 +354,37 @@ class ShapeEstimatorNode(Node):
     def on_camera_info(self, name: str, msg: CameraInfo) -> None:
         """Take K, D and the size from camera_info; a bad one never replaces a good one."""
         slot = self.slots[name]
-        camera, reason = camera_from_info(msg, slot.model)
-        if camera is None:
-            slot.info_drops.drop(reason)
-            return
-        if np.array_equal(camera.K, slot.model.K) and \
-                np.array_equal(camera.distortion, slot.model.distortion):
-            return
-        with self._lock:
-            slot.model = camera
-            self.estimator = self._make_estimator([s.model for s in self.slots.values()])
+        try:
+            camera, reason = camera_from_info(msg, slot.model)
+            if camera is None:
+                slot.info_drops.drop(reason)
+                return
+            if np.array_equal(camera.K, slot.model.K) and \
+                    np.array_equal(camera.distortion, slot.model.distortion):
+                return
+            with self._lock:
+                estimator = self._make_estimator(
+                    [camera if n == name else s.model for n, s in self.slots.items()])
+                slot.model = camera
+                self.estimator = estimator
+        except Exception as err:  # noqa: B902 - nothing may raise out of a callback
+            slot.info_drops.drop(f'error {type(err).__name__}: {err}')
 
     def on_command(self, msg: JointState) -> None:
         """Give the filter the commanded q dot at its stamp."""
-        qdot, problem = joint_state_vector(msg, self.names, 'velocity')
-        stamp = msg.header.stamp
-        if problem is None and not (0 <= stamp.sec and 0 <= stamp.nanosec < 1_000_000_000):
-            problem = 'invalid stamp'
-        if problem is not None:
-            self.command_drops.drop(str(getattr(problem, 'value', problem)))
-            return
-        with self._lock:
-            self.filter.add_command(stamp.sec + 1e-9 * stamp.nanosec, qdot)
+        try:
+            qdot, problem = joint_state_vector(msg, self.names, 'velocity')
+            reason = None if problem is None else problem.value
+            stamp = msg.header.stamp
+            if reason is None:
+                reason = self._stamp_problem(stamp, None)
+            if reason is not None:
+                self.command_drops.drop(reason)
+                return
+            with self._lock:
+                self.filter.add_command(stamp.sec + 1e-9 * stamp.nanosec, qdot)
+        except Exception as err:  # noqa: B902 - nothing may raise out of a callback
+            self.command_drops.drop(f'error {type(err).__name__}: {err}')
 
     def on_capture_reference(self, request, response):
         """Make the next frame set the reference images (at q_ref)."""
@@ -356,9 +396,9 @@ class ShapeEstimatorNode(Node):
     # ------------------------------------------------------------ frame sets
     def _take_set(self) -> Optional[Dict[str, _Frame]]:
         """Wait for the newest complete frame set (or what came by set_timeout)."""
-        window_ns = int(float(self.get_parameter('sync_window').value) * 1e9)
-        timeout = float(self.get_parameter('set_timeout').value)
-        silent = float(self.get_parameter('silent_after').value)
+        window_ns = int(self.values['sync_window'] * 1e9)
+        timeout = self.values['set_timeout']
+        silent = self.values['silent_after']
         with self._cond:
             while self._running:
                 now = time.monotonic()
@@ -440,11 +480,11 @@ class ShapeEstimatorNode(Node):
         for n, job in jobs.items():
             raw[n], dets[n] = job.result()
         observations = {n: self._undistort(n, c) for n, c in raw.items()}
-        sigma = float(self.get_parameter('corner_sigma').value)
+        sigma = self.values['corner_sigma']
         sigmas = {n: corner_sigmas(d, sigma) for n, d in dets.items()}
         if self.capture_pending:
             self._capture(observations)
-        method = Method(self.get_parameter('method').value)
+        method = Method(self.values['method'])
         if prior is None and method == Method.REFINED:
             self._start_cold(t, observations, sigmas)
             self._no_estimate('cold start running')
@@ -483,7 +523,7 @@ class ShapeEstimatorNode(Node):
             else:
                 ok = fit.status == EstimateStatus.OK or (
                     fit.status == EstimateStatus.PARTIAL
-                    and bool(self.get_parameter('publish_partial').value))
+                    and self.values['publish_partial'])
                 q, why, out = fit.q, fit.status.value, None
         self.last_status = why
         if not ok:
@@ -538,7 +578,7 @@ class ShapeEstimatorNode(Node):
             with self._cond:
                 if not self._running:
                     return
-                self._cond.wait(timeout=float(self.get_parameter('search_period').value))
+                self._cond.wait(timeout=self.values['search_period'])
                 if not self._running:
                     return
             for slot in self.slots.values():
@@ -566,7 +606,7 @@ class ShapeEstimatorNode(Node):
         with self._lock:
             self.references = seen
             self.estimator = self._make_estimator([s.model for s in self.slots.values()])
-        path = self.get_parameter('reference_file').value
+        path = self.values['reference_file']
         if path:
             save_reference(path, seen, self.q_ref)
         self.capture_pending = False        # done: the file (if any) is complete
@@ -576,7 +616,7 @@ class ShapeEstimatorNode(Node):
             + '; markers not seen keep their model-predicted corners')
 
     def _debug(self, stamp, frames, raw, q) -> None:
-        period = float(self.get_parameter('debug_period').value)
+        period = self.values['debug_period']
         now = self.get_clock().now().nanoseconds
         if period <= 0 or self.debug_pub.get_subscription_count() == 0 or (
                 self.last_debug_ns is not None and now - self.last_debug_ns < period * 1e9):
@@ -630,7 +670,7 @@ class ShapeEstimatorNode(Node):
             if times.size else 0.0,
             'reprojection RMS (px)': self.last_rms,
             'sections valid (1..N)': self.last_valid, 'status': self.last_status,
-            'method': self.get_parameter('method').value,
+            'method': self.values['method'],
         })
         for name, slot in self.slots.items():
             values[f'{name} received'] = slot.received
