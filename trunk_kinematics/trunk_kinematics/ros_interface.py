@@ -247,45 +247,6 @@ def refuse_unknown_parameters(node: Node, allowed_prefixes: Sequence[str] = ()) 
         raise ParamError(unknown[0], f'unknown to node {node.get_name()}{more}')
 
 
-def refuse_unless(checks: Dict[str, Callable[[object], Optional[str]]]
-                  ) -> Callable[[List[Parameter]], SetParametersResult]:
-    """
-    Make an on-set-parameters callback from per-parameter checks.
-
-    Each check takes the new value and returns None when it is acceptable, else the
-    reason it is refused.
-    """
-    def callback(params: List[Parameter]) -> SetParametersResult:
-        for p in params:
-            check = checks.get(p.name)
-            if check is None:
-                continue
-            reason = check(p.value)
-            if reason:
-                return SetParametersResult(successful=False, reason=f'{p.name}: {reason}')
-        return SetParametersResult(successful=True)
-    return callback
-
-
-def positive(value) -> Optional[str]:
-    """Check for a finite number > 0 (or a list of them)."""
-    vals = value if isinstance(value, (list, tuple)) else [value]
-    try:
-        ok = all(math.isfinite(float(v)) and float(v) > 0.0 for v in vals) and len(vals) > 0
-    except (TypeError, ValueError):
-        ok = False
-    return None if ok else f'must be finite and > 0, got {value}'
-
-
-def non_negative(value) -> Optional[str]:
-    """Check for a finite number >= 0."""
-    try:
-        ok = math.isfinite(float(value)) and float(value) >= 0.0
-    except (TypeError, ValueError):
-        ok = False
-    return None if ok else f'must be finite and >= 0, got {value}'
-
-
 # ------------------------------------------------------------------ messages
 class JointStateProblem(enum.Enum):
     """Why a JointState was refused (None of these: accepted)."""
