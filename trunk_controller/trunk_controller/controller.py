@@ -46,7 +46,7 @@ from typing import Any, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from trunk_kinematics import (load_parameters, matrix_from_quaternion, tangent_angles,
-                              TrunkModel, unit_quaternion)
+                              TrunkModel, unit_quaternion, wrap_angle)
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 
 ArrayLike = Union[Sequence[float], np.ndarray]
@@ -110,12 +110,6 @@ class ControllerOutput:
 
 
 # ------------------------------------------------------------------ pure functions
-def wrap_angle(angle: ArrayLike) -> np.ndarray:
-    """Return angles wrapped to (-pi, pi]."""
-    a = np.asarray(angle, dtype=float)
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-
-
 def task_error(p: ArrayLike, p_d: ArrayLike) -> np.ndarray:
     """Return e = p - p_d [28] with the angle entries (theta_x, theta_y) wrapped, (..., 5)."""
     e = np.asarray(p, dtype=float) - np.asarray(p_d, dtype=float)

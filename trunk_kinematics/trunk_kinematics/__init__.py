@@ -8,7 +8,7 @@ from .markers import (ARUCO_DICTIONARIES, collar_rig, flag_marker, flag_rig, Mar
 from .model import (JointFit, rot_x, rot_y, rot_z, section_joints_fit, SectionJoints, skew,
                     tangent_angles, tangent_from_angles, task_pose_from_frame, TrunkModel)
 from .transforms import (look_at, matrix_from_quaternion, quaternion_from_matrix,
-                         unit_quaternion)
+                         unit_quaternion, wrap_angle)
 
 __all__ = [
     'ARUCO_DICTIONARIES', 'CameraModel', 'check_camera_name', 'collar_rig', 'ConfigError',
@@ -17,5 +17,5 @@ __all__ = [
     'matrix_from_quaternion', 'quaternion_from_matrix', 'RobotConfig', 'rot_x', 'rot_y',
     'rot_z', 'section_joints_fit', 'SectionJoints', 'skew', 'square_corners',
     'tangent_angles', 'tangent_from_angles', 'task_pose_from_frame', 'TrunkModel',
-    'unit_quaternion',
+    'unit_quaternion', 'wrap_angle',
 ]

@@ -1,8 +1,20 @@
-"""Rotation and quaternion helpers shared by the packages (ROS-free, numpy only)."""
+"""Rotation, quaternion and angle helpers shared by the packages (ROS-free, numpy only)."""
 
-from typing import Sequence, Tuple
+from typing import Sequence, Tuple, Union
 
 import numpy as np
+
+
+def wrap_angle(angle: Union[float, Sequence[float], np.ndarray]) -> np.ndarray:
+    """
+    Return angles wrapped to (-pi, pi], same shape; values in range are returned exactly.
+
+    The one wrap of the workspace: the controller's task error and twist targets and the
+    state filter's twists use it.
+    """
+    a = np.asarray(angle, dtype=float)
+    wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    return np.where((a > -np.pi) & (a <= np.pi), a, wrapped)
 
 
 def quaternion_from_matrix(R: np.ndarray) -> np.ndarray:

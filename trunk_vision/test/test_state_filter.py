@@ -4,9 +4,9 @@ import numpy as np
 from numpy.testing import assert_allclose
 import pytest
 from scipy.spatial.transform import Rotation
-from trunk_kinematics import RobotConfig, TrunkModel
+from trunk_kinematics import RobotConfig, TrunkModel, wrap_angle
 from trunk_vision import (CorrectionStatus, EstimateStatus, FilterStatus, Method,
-                          ShapeEstimate, ShapeEstimator, StateFilter, wrap_to_pi)
+                          ShapeEstimate, ShapeEstimator, StateFilter)
 
 LENGTHS = [0.24, 0.22, 0.20, 0.18]
 Q_BENT = np.array([0.3, 1.0, -0.5, 1.5, 0.2, -1.0, 1.0, 0.5])
@@ -59,7 +59,7 @@ def test_zero_noise_prediction_follows_euler_integration(model):
         if k in checks:
             state = f.predict(k * 1e-3)
             expected = q.copy()
-            expected[0::2] = wrap_to_pi(expected[0::2])
+            expected[0::2] = wrap_angle(expected[0::2])
             assert_allclose(state.q, expected, rtol=0, atol=1e-12)
             assert np.all(state.covariance == 0.0)
         last = [s for s in stamps if s <= k]
@@ -188,7 +188,7 @@ def test_phi_innovation_is_wrapped(model):
     assert_allclose(result.mahalanobis2, 0.02 ** 2 / (4 * var), rtol=1e-9)
     # gain 1/4: the estimate moves 0.005 rad towards +pi and stays in (-pi, pi]
     assert_allclose(f.current().q[0], np.pi - 0.005, atol=1e-12)
-    assert_allclose(wrap_to_pi(np.array([np.pi, -np.pi, 3 * np.pi + 0.1, 0.2])),
+    assert_allclose(wrap_angle(np.array([np.pi, -np.pi, 3 * np.pi + 0.1, 0.2])),
                     [np.pi, np.pi, -np.pi + 0.1, 0.2], atol=1e-12)
 
 

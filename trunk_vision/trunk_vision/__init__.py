@@ -5,12 +5,11 @@ from .estimator import (EstimateStatus, Method, MultiCameraEstimator, plate_poin
 from .homography import (decompose_homography, homography_dlt, plane_rotation,
                          plane_rotation_full, PlaneRotation, PlaneStatus)
 from .state_filter import (CorrectionResult, CorrectionStatus, FilteredState, FilterStatus,
-                           StateFilter, wrap_to_pi)
+                           StateFilter)
 
 __all__ = [
     'CorrectionResult', 'CorrectionStatus', 'decompose_homography', 'EstimateStatus',
     'FilteredState', 'FilterStatus', 'homography_dlt', 'Method', 'MultiCameraEstimator',
     'plane_rotation', 'plane_rotation_full', 'plate_points_jacobian', 'PlaneRotation',
     'PlaneStatus', 'points_jacobian', 'ShapeEstimate', 'ShapeEstimator', 'StateFilter',
-    'wrap_to_pi',
 ]

@@ -52,7 +52,7 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.stats import chi2
-from trunk_kinematics import TrunkModel
+from trunk_kinematics import TrunkModel, wrap_angle
 
 from .estimator import points_jacobian, ShapeEstimate
 
@@ -111,13 +111,6 @@ class CorrectionResult:
     """Number of measured joints."""
     measured_sections: Tuple[int, ...] = ()
     """Sections (1..N) whose joints were measured."""
-
-
-def wrap_to_pi(angle: np.ndarray) -> np.ndarray:
-    """Return angles wrapped to (-pi, pi]; values already in range are returned as they are."""
-    a = np.asarray(angle, dtype=float)
-    wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-    return np.where((a > -np.pi) & (a <= np.pi), a, wrapped)
 
 
 def _per_joint(value, n_sections: int, name: str) -> np.ndarray:
@@ -284,7 +277,7 @@ class StateFilter:
             c = self.command_at(0.5 * (a + b))      # constant over (a, b)
             q = self.model.clip_to_limits(q + c * dt)
             var += (self.process_var + self.slip2 * c * c) * dt
-        q[0::2] = wrap_to_pi(q[0::2])
+        q[0::2] = wrap_angle(q[0::2])
         return q, P + np.diag(var)
 
     # ------------------------------------------------------------ public API
@@ -360,17 +353,17 @@ class StateFilter:
                                     measured_sections=sections)
         R = 0.5 * (R + R.T)
         phi_rows = idx % 2 == 0
-        z[phi_rows] = wrap_to_pi(z[phi_rows])
+        z[phi_rows] = wrap_angle(z[phi_rows])
         if self._anchor is None:
             q0 = self.model.check_q(estimate.q).copy()
             q0[~np.isfinite(q0)] = 0.0
-            q0[0::2] = wrap_to_pi(q0[0::2])
+            q0[0::2] = wrap_angle(q0[0::2])
             return self._initialise(t, q0, np.diag(self.unmeasured_var), idx, z, R,
                                     sections, CorrectionStatus.INITIALISED, t)
         t_later = max(t, self._time)
         q_p, P_p = self._propagate(self._anchor[1], self._anchor[2], self._anchor[0], t)
         innovation = z - q_p[idx]
-        innovation[phi_rows] = wrap_to_pi(innovation[phi_rows])
+        innovation[phi_rows] = wrap_angle(innovation[phi_rows])
         S = P_p[np.ix_(idx, idx)] + R
         try:
             L = np.linalg.cholesky(S)
@@ -393,7 +386,7 @@ class StateFilter:
         PHt = P_p[:, idx]
         K = np.linalg.solve(L.T, np.linalg.solve(L, PHt.T)).T
         q_c = q_p + K @ innovation
-        q_c[0::2] = wrap_to_pi(q_c[0::2])
+        q_c[0::2] = wrap_angle(q_c[0::2])
         A = np.eye(q_p.size)
         A[:, idx] -= K
         P_c = A @ P_p @ A.T + K @ R @ K.T
