@@ -33,6 +33,7 @@ setup(
             'bench_vision = trunk_system.bench_vision:main',
             'eval_controller = trunk_system.eval_controller:main',
             'eval_vision = trunk_system.eval_vision:main',
+            'fuzz_nodes = trunk_system.fuzz_nodes:main',
         ],
     },
 )

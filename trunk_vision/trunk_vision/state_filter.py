@@ -51,7 +51,9 @@ import enum
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
-from scipy.stats import chi2
+# chdtri(m, 1 - p) is chi2.ppf(p, m); scipy.special loads in a fraction of the time
+# scipy.stats takes (about 2 s of a node's start), and a restarted node must be quick
+from scipy.special import chdtri
 from trunk_kinematics import TrunkModel, wrap_angle
 
 from .estimator import points_jacobian, ShapeEstimate
@@ -179,7 +181,7 @@ class StateFilter:
         self.max_outliers = int(max_outliers)
         self.max_lag = float(max_lag)
         # the gate per number of measured joints (two per valid section)
-        self._gate = {m: float(chi2.ppf(self.gate_probability, m))
+        self._gate = {m: float(chdtri(m, 1.0 - self.gate_probability))
                       for m in range(2, 2 * n + 1, 2)}
         if unmeasured_std is None:
             unmeasured = np.empty(2 * n)
