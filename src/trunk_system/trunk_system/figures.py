@@ -37,6 +37,8 @@ BENCHMARKS = {
     'controller_timing': (['src/bench_controller.py'], 'velocity() per call'),
     'record': (['src/bench_record.py'], 'recorder at 955 Hz'),
     'loop': (['src/bench_loop.py', '--duration', '10'], 'the closed loop in real time'),
+    'fuzz': (['src/fuzz_nodes.py', '--per-topic', '10000'],
+             'malformed messages on every subscription of the running nodes'),
     'demo': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag'],
              'the main job, lockstep, default scenario'),
 }
