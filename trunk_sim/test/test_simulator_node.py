@@ -332,3 +332,56 @@ def test_hostile_obstacles_do_not_stop_frames(ros):
     assert ros.spin_until(lambda: len(probe.images['cam0']) >= mark + 10, timeout=20.0)
     assert_array_equal(_pixels(probe.images['cam0'][-1]),
                        node.rig['cam0'].render(node.robot.q))
+
+
+def test_parameter_table_refuses_misspelt_names_and_applies_in_place(ros):
+    from trunk_kinematics.params import ParamError
+    from trunk_sim.simulator_node import SIMULATOR_PARAMETERS
+    with pytest.raises(ParamError) as err:
+        TrunkSimulator(context=ros.context, parameter_overrides=_overrides(frame_rat=30.0))
+    assert err.value.name == 'frame_rat'
+    with pytest.raises(ParamError, match='parameter max_obstacles: must be an integer'):
+        TrunkSimulator(context=ros.context, parameter_overrides=_overrides(max_obstacles=1.5))
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(
+        clock_mode='lockstep', lockstep_timeout=0.005, initial_q=[0.1] * 8)))
+    assert node.parameter_table.names() == SIMULATOR_PARAMETERS.names()
+    assert node.describe_parameter('frame_rate').read_only
+    assert_array_equal(node.robot.q, [0.1] * 8)
+    assert ros.spin_until(lambda: node.frame >= 5, timeout=10.0)
+    robot, frames = node.robot, node.frame
+    # refused on set, with the table's reason; nothing changes
+    result = node.set_parameters([Parameter('blank_cameras', value=['cam9'])])[0]
+    assert not result.successful and "'cam9'" in result.reason
+    result = node.set_parameters([Parameter('brightness', value='high')])[0]
+    assert not result.successful and 'must be a number' in result.reason
+    assert node.blank_cameras == frozenset() and node.rig['camera'].brightness == 1.0
+    # accepted changes are applied after set, in place: the robot and the frames go on
+    assert node.set_parameters([Parameter('brightness', value=2), Parameter(
+        'blank_cameras', value=['camera']), Parameter('command_timeout', value=0.3)])[0] \
+        .successful
+    assert node.rig['camera'].brightness == 2.0 and node.blank_cameras == {'camera'}
+    assert node.command_timeout == 0.3
+    assert node.robot is robot and node.frame >= frames
+
+
+def test_hostile_commands_are_clipped_or_refused_never_raise(ros):
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(
+        clock_mode='lockstep', lockstep_timeout=0.005, max_joint_velocity=0.5)))
+    names = node.model.joint_names()
+    probe = Probe(ros, names)
+    assert ros.wait_for_subscribers(probe.pub)
+    q0 = node.robot.q.copy()
+    for stamp in (Time(sec=0), Time(sec=2 ** 31 - 1, nanosec=999_999_999)):
+        probe.pub.publish(make_joint_state(names, stamp, velocity=np.full(8, 1e308)))
+    big = make_joint_state(names, Time(), velocity=np.full(8, 1e308))
+    big.header.stamp.nanosec = 4294967295     # a malformed stamp: the command is usable
+    probe.pub.publish(big)
+    assert ros.spin_until(lambda: node.counts['commands received'] == 3, timeout=10.0)
+    frames = node.frame
+    assert ros.spin_until(lambda: node.frame >= frames + 20, timeout=20.0)
+    # the robot moved at most max_joint_velocity per second of sim time, stays finite
+    elapsed = (node.sim_ns - 1_000_000_000) * 1e-9
+    assert np.all(np.isfinite(node.robot.q))
+    assert np.max(np.abs(node.robot.q - q0)) <= 0.5 * elapsed + 1e-9   # ns stamps
+    assert node.counts['steps clipped velocity'] > 0
+    assert node.drops.total == 0

@@ -220,3 +220,69 @@ def test_bad_configuration_refuses_to_start(ros):
     with pytest.raises(ValueError, match='camera_names'):
         ShapeEstimatorNode(context=ros.context,
                            parameter_overrides=_overrides(camera_names=['cam0', 'cam0']))
+
+
+def test_parameter_table_refuses_misspelt_names_and_applies_after_set(ros):
+    from trunk_kinematics.params import ParamError
+    from trunk_vision.shape_estimator_node import ESTIMATOR_NODE_PARAMETERS
+    with pytest.raises(ParamError) as err:
+        ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides(metod='x'))
+    assert err.value.name == 'metod'
+    with pytest.raises(ParamError, match='parameter process_std: must have 2 entries'):
+        ShapeEstimatorNode(context=ros.context,
+                           parameter_overrides=_overrides(process_std=[0.1]))
+    node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides(
+        sync_window=0.01)))
+    assert node.parameter_table is ESTIMATOR_NODE_PARAMETERS
+    assert node.values['sync_window'] == 0.01 and node.values['method'] == 'refined'
+    estimator, state_filter = node.estimator, node.filter
+    result = node.set_parameters([Parameter('method', value='best')])[0]
+    assert not result.successful and "must be one of 'homography', 'refined'" in result.reason
+    result = node.set_parameters([Parameter('corner_sigma', value=0.5)])[0]
+    assert not result.successful     # read only
+    assert node.set_parameters([Parameter('method', value='homography'),
+                                Parameter('set_timeout', value=1)])[0].successful
+    assert node.values['method'] == 'homography' and node.values['set_timeout'] == 1.0
+    assert isinstance(node.values['set_timeout'], float)
+    # applied in place: the estimator (its warm start) and the filter stay
+    assert node.estimator is estimator and node.filter is state_filter
+
+
+def test_future_and_backwards_stamps_are_refused_and_do_not_freeze_the_filter(ros):
+    cfg = _config()
+    node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides()))
+    feed = _Feed(ros, cfg)
+    feed.wait_matched()
+    now = node.get_clock().now().seconds_nanoseconds()[0]
+    for k in range(4):
+        n = len(feed.got)
+        feed.frame(Q, now - 10, 1000 * k)
+        ros.spin_until(lambda: len(feed.got) > n or (k == 0 and node.counts['cold starts ok']),
+                       10.0)
+    assert ros.spin_until(lambda: len(feed.got) >= 1, 10.0)
+    # one image set stamped an hour ahead is refused: it must not become the filter's time
+    feed.frame(Q, now + 3600)
+    assert ros.spin_until(lambda: all(
+        s.drops.counts.get('stamp in the future') == 1 for s in node.slots.values()), 10.0)
+    # a set before the last accepted one is refused too
+    feed.frame(Q, now - 20)
+    assert ros.spin_until(lambda: all(
+        s.drops.counts.get('stamp before the previous one') == 1
+        for s in node.slots.values()), 10.0)
+    # commands: a future stamp and a wrong length are refused, a good one is kept
+    names = node.names
+    pub = feed.probe.create_publisher(JointState, 'trunk/velocity_command', RELIABLE_QOS)
+    assert ros.wait_for_subscribers(pub)
+    from trunk_kinematics.ros_interface import make_joint_state
+    pub.publish(make_joint_state(names, Time(sec=now + 3600), velocity=np.zeros(8)))
+    pub.publish(make_joint_state(names[:3], Time(sec=now), velocity=np.zeros(3)))
+    assert ros.spin_until(lambda: node.command_drops.counts == {
+        'stamp in the future': 1, 'wrong number of values': 1}, 10.0)
+    assert node.filter.time is not None and node.filter.time < now
+    # and later frames are still estimated, at their own stamps
+    n = len(feed.got)
+    for k in range(4):
+        feed.frame(Q, now - 5, 1000 * k)
+        ros.spin_for(0.05)
+    assert ros.spin_until(lambda: len(feed.got) > n, 15.0)
+    assert feed.got[-1].header.stamp.sec == now - 5
