@@ -23,9 +23,6 @@ NODES = [
     ('trunk_kinematics', 'shape_publisher', 'trunk_kinematics.shape_publisher_node',
      'ShapePublisher'),
 ]
-SHARED = {'section_lengths', 'max_bend', 'workspace_bend', 'body_radius', 'q_ref',
-          'camera_rotation', 'camera_translation', 'image_width', 'image_height',
-          'camera_matrix', 'distortion', 'marker_size', 'marker_offset', 'use_sim_time'}
 
 
 def _node_class(module: str, name: str):
@@ -58,7 +55,13 @@ def tables() -> str:
     from trunk_kinematics import load_parameters
     from trunk_kinematics.testing import RosHarness
 
-    overrides = [Parameter(k, value=v) for k, v in load_parameters().items()]
+    from trunk_kinematics.config import robot_values, shared_parameter_names
+
+    values = load_parameters()
+    overrides = [Parameter(k, value=v) for k, v in values.items()]
+    # the robot description's names (declare_robot_parameters declares them in every
+    # node) go to the shared table, once
+    shared = set(shared_parameter_names(robot_values(values)))
     out = []
     shared_rows = {}
     with RosHarness() as ros:
@@ -90,7 +93,7 @@ def tables() -> str:
                 text = desc.description.replace('|', '\\|')
                 row = (f'| `{name}` | {_fmt(value)} | {text}'
                        f'{" (" + "; ".join(extra) + ")" if extra else ""} |')
-                if name in SHARED:
+                if name in shared:
                     shared_rows[name] = row
                 else:
                     rows.append(row)
