@@ -39,6 +39,8 @@ BENCHMARKS = {
     'loop': (['src/bench_loop.py', '--duration', '10'], 'the closed loop in real time'),
     'fuzz': (['src/fuzz_nodes.py', '--per-topic', '10000'],
              'malformed messages on every subscription of the running nodes'),
+    'eval_loop': (['src/eval_loop.py'],
+                  'the lockstep closed loop from images, in-process, 50 random goals'),
     'link': (['src/bench_link.py', '--duration', '10'],
              'the closed loop in real time, one host and two hosts over a veth link'),
     'demo': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag'],

@@ -1,0 +1,573 @@
+"""
+Compiled kernels of the shape fit (numba, ROS-free).
+
+The corner residuals with their Jacobian through the model and the cameras, and the
+whole Levenberg-Marquardt fit of ``MultiCameraEstimator`` as one compiled function
+over the packed observations (the arrays of ``estimator._Pack``). They walk the chain
+with trunk_kinematics' kernels. ``warm_up()`` runs each once (see
+trunk_kinematics.kernels: the machine code is cached, ``cache=True``).
+
+Packed observations of V markers: ``sections (V,)`` (1..N), ``local (V, 4, 3)`` the
+corners in their end frames, ``meas (V, 4, 2)`` undistorted pixels, ``KR (V, 3, 3)``
+and ``Kx (V, 3)``: K R0 and K x0 of each marker's camera (``p = KR X + Kx``),
+``weight (V,)``: corner_sigma over the marker's own corner sigma.
+"""
+
+import math
+
+from numba import njit
+import numpy as np
+from trunk_kinematics import kernels as _kin
+
+
+@njit(cache=True)
+def residuals_jacobian(q, lengths, sections, local, meas, KR, Kx, weight, n_cols,
+                       with_jacobian):
+    """
+    Return the weighted corner residuals (8 V,) and their Jacobian (8 V, n_cols) at q.
+
+    Residual 2 (4 v + i) + (0, 1) is corner i of marker v's projection minus its
+    measurement (px) times weight[v]; the Jacobian holds the first ``n_cols`` joints'
+    columns (shape (0, n_cols) without it).
+    """
+    V = sections.shape[0]
+    T = _kin.chain_frames(q, lengths)
+    secs = np.empty(4 * V, np.int64)
+    for v in range(V):
+        for i in range(4):
+            secs[4 * v + i] = sections[v]
+    X, JX = _kin.points_jacobian(q, lengths, T, secs, local.reshape(4 * V, 3),
+                                 with_jacobian)
+    r = np.empty(8 * V)
+    J = np.zeros((8 * V if with_jacobian else 0, n_cols))
+    for v in range(V):
+        for i in range(4):
+            k = 4 * v + i
+            p0 = Kx[v, 0] + KR[v, 0, 0] * X[k, 0] + KR[v, 0, 1] * X[k, 1] + KR[v, 0, 2] * X[k, 2]
+            p1 = Kx[v, 1] + KR[v, 1, 0] * X[k, 0] + KR[v, 1, 1] * X[k, 1] + KR[v, 1, 2] * X[k, 2]
+            w = Kx[v, 2] + KR[v, 2, 0] * X[k, 0] + KR[v, 2, 1] * X[k, 1] + KR[v, 2, 2] * X[k, 2]
+            u = p0 / w
+            vv = p1 / w
+            wt = weight[v]
+            r[2 * k] = (u - meas[v, i, 0]) * wt
+            r[2 * k + 1] = (vv - meas[v, i, 1]) * wt
+            if with_jacobian:
+                # d(u, v) = (dp_xy - (u, v) dp_z) / w, dp = KR dX
+                for j in range(min(n_cols, 2 * secs[k])):
+                    d0 = KR[v, 0, 0] * JX[k, 0, j] + KR[v, 0, 1] * JX[k, 1, j] + \
+                        KR[v, 0, 2] * JX[k, 2, j]
+                    d1 = KR[v, 1, 0] * JX[k, 0, j] + KR[v, 1, 1] * JX[k, 1, j] + \
+                        KR[v, 1, 2] * JX[k, 2, j]
+                    d2 = KR[v, 2, 0] * JX[k, 0, j] + KR[v, 2, 1] * JX[k, 1, j] + \
+                        KR[v, 2, 2] * JX[k, 2, j]
+                    J[2 * k, j] = (d0 - u * d2) * wt / w
+                    J[2 * k + 1, j] = (d1 - vv * d2) * wt / w
+    return r, J
+
+
+@njit(cache=True)
+def _huber_cost(r, x, x_prior, P2, fs):
+    """Return the Huber cost (scale fs px per corner) plus the weak prior's."""
+    cost = 0.0
+    for k in range(r.shape[0] // 2):
+        e2 = r[2 * k] * r[2 * k] + r[2 * k + 1] * r[2 * k + 1]
+        e = math.sqrt(e2)
+        cost += e2 if e <= fs else 2.0 * fs * e - fs * fs
+    for j in range(x.shape[0]):
+        d = x[j] - x_prior[j]
+        cost += P2[j] * d * d
+    return cost
+
+
+@njit(cache=True)
+def _solve(A, b):
+    """Return x of A x = b (Gaussian elimination, partial pivoting); ok False if singular."""
+    n = b.shape[0]
+    M = A.copy()
+    x = b.copy()
+    scale = 0.0
+    for i in range(n):
+        for j in range(n):
+            scale = max(scale, abs(M[i, j]))
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(M[i, c]) > abs(M[p, c]):
+                p = i
+        if not abs(M[p, c]) > 1e-300 + 1e-15 * scale:
+            return x, False
+        if p != c:
+            for j in range(n):
+                M[c, j], M[p, j] = M[p, j], M[c, j]
+            x[c], x[p] = x[p], x[c]
+        for i in range(c + 1, n):
+            f = M[i, c] / M[c, c]
+            if f != 0.0:
+                for j in range(c, n):
+                    M[i, j] -= f * M[c, j]
+                x[i] -= f * x[c]
+    for c in range(n - 1, -1, -1):
+        acc = x[c]
+        for j in range(c + 1, n):
+            acc -= M[c, j] * x[j]
+        x[c] = acc / M[c, c]
+    return x, True
+
+
+@njit(cache=True)
+def levenberg_marquardt(x0, q_work, lengths, sections, local, meas, KR, Kx, weight, lo, hi,
+                        prior_scale, x_prior, fs, max_iterations):
+    """
+    Minimise the Huber-weighted corner error over the first x0.size joints of q.
+
+    Iteratively reweighted normal equations (Huber of scale ``fs`` px per corner), the
+    weak prior ``prior_scale`` (px per unit of x) about ``x_prior``, bounds lo..hi;
+    the other joints keep their values in ``q_work``. Converged when a step lowers the
+    cost by less than 1e-10 of it or moves x by less than 1e-10 (rad, and kappa l), or
+    when no step lowers it at all (a stationary point); not converged when the
+    iterations run out. Returns ``(x, iterations, converged)``; ``q_work`` holds x.
+    """
+    na = x0.shape[0]
+    P2 = prior_scale * prior_scale
+    x = x0.copy()
+    q_work[:na] = x
+    r, J = residuals_jacobian(q_work, lengths, sections, local, meas, KR, Kx, weight,
+                              na, True)
+    cost = _huber_cost(r, x, x_prior, P2, fs)
+    lam = 1e-4
+    converged = False
+    it = 0
+    m = r.shape[0]
+    A = np.empty((na, na))
+    g = np.empty(na)
+    for it in range(1, max_iterations + 1):
+        # Huber weights per corner, the normal equations J^T W J + P2, J^T W r + prior
+        A[:, :] = 0.0
+        for j in range(na):
+            A[j, j] = P2[j]
+            g[j] = P2[j] * (x[j] - x_prior[j])
+        for k in range(m // 2):
+            e = math.sqrt(r[2 * k] * r[2 * k] + r[2 * k + 1] * r[2 * k + 1])
+            w = 1.0 if e <= fs else fs / max(e, 1e-12)
+            for row in range(2 * k, 2 * k + 2):
+                for a in range(na):
+                    wa = w * J[row, a]
+                    if wa != 0.0:
+                        g[a] += wa * r[row]
+                        for b in range(na):
+                            A[a, b] += wa * J[row, b]
+        improved = False
+        x_new = x
+        r_new, J_new, c_new = r, J, cost
+        for _ in range(8):
+            D = A.copy()
+            for j in range(na):
+                D[j, j] += lam * (A[j, j] + 1e-12)
+            step, ok = _solve(D, -g)
+            if not ok:
+                lam *= 10.0
+                continue
+            x_new = np.minimum(np.maximum(x + step, lo), hi)
+            q_work[:na] = x_new
+            r_new, J_new = residuals_jacobian(q_work, lengths, sections, local, meas, KR,
+                                              Kx, weight, na, True)
+            c_new = _huber_cost(r_new, x_new, x_prior, P2, fs)
+            if c_new <= cost:
+                improved = True
+                break
+            lam *= 10.0
+        if not improved:
+            q_work[:na] = x
+            # no step lowers the cost, however damped: a stationary point (whether it
+            # is the right one is for the data to tell: the markers' RMS)
+            converged = True
+            break
+        moved = np.max(np.abs((x_new - x) * prior_scale / prior_scale[0]))
+        drop = cost - c_new
+        x, cost, r, J = x_new, c_new, r_new, J_new
+        lam = max(lam * 0.1, 1e-12)
+        if moved < 1e-10 or drop <= 1e-10 * max(cost, 1e-300) or cost < 1e-18:
+            converged = True
+            break
+    q_work[:na] = x
+    return x, it, converged
+
+
+@njit(cache=True)
+def section_stds(q, lengths, cov, n_active):
+    """
+    Return the posterior std of each section end's position and of its own chord.
+
+    ``cov (na, na)`` is the covariance of q's first na joints. Returns ``pos_std
+    (n_active,)``: sqrt(trace(J cov J^T)) of the end position in base (m), and
+    ``chord_std (n_active,)``: the same of the section's chord in its start frame, a
+    function of (phi_s, kappa_s) alone: its own shape.
+    """
+    na = cov.shape[0]
+    T = _kin.chain_frames(q, lengths)
+    sections = np.arange(1, n_active + 1)
+    _, Jo = _kin.points_jacobian(q, lengths, T, sections, np.zeros((n_active, 3)), True)
+    pos_std = np.empty(n_active)
+    chord_std = np.empty(n_active)
+    Jc = np.zeros((3, 2))
+    for s in range(n_active):
+        acc = 0.0
+        for a in range(3):
+            for i in range(min(na, 2 * s + 2)):
+                for j in range(min(na, 2 * s + 2)):
+                    acc += Jo[s, a, i] * cov[i, j] * Jo[s, a, j]
+        pos_std[s] = math.sqrt(max(acc, 0.0))
+        chord = np.zeros(3)
+        for a in range(3):
+            for b in range(3):
+                chord[a] += T[s, b, a] * (T[s + 1, b, 3] - T[s, b, 3])
+        length = lengths[s]
+        theta = q[2 * s + 1] * length
+        phi = q[2 * s]
+        dx = length * length * _kin.df_scalar(theta)
+        # d chord / d phi_s (a turn about the start frame's z) and d chord / d kappa_s
+        Jc[0, 0], Jc[1, 0], Jc[2, 0] = -chord[1], chord[0], 0.0
+        Jc[0, 1], Jc[1, 1] = math.cos(phi) * dx, math.sin(phi) * dx
+        Jc[2, 1] = length * length * _kin.dg_scalar(theta)
+        acc = 0.0
+        for a in range(3):
+            for i in range(2):
+                for j in range(2):
+                    acc += Jc[a, i] * cov[2 * s + i, 2 * s + j] * Jc[a, j]
+        chord_std[s] = math.sqrt(max(acc, 0.0))
+    return pos_std, chord_std
+
+
+# ------------------------------------------------------------------ detection
+_NEXT = (1, 2, 3, 0)
+_PREV = (3, 0, 1, 2)
+
+
+@njit(cache=True)
+def sample_bilinear(img, x, y):
+    """
+    Sample an image bilinearly at points ``x, y`` (1-D, pixel centres at integers).
+
+    Points outside the image take the nearest border value; returns float32 (P,).
+    """
+    h, w = img.shape
+    out = np.empty(x.shape[0], np.float32)
+    for i in range(x.shape[0]):
+        xc = min(max(x[i], 0.0), w - 1.0)
+        yc = min(max(y[i], 0.0), h - 1.0)
+        # the top-left pixel of the 2 x 2 neighbourhood, one short of the last row and
+        # column so that its right and lower neighbours exist
+        x0 = min(int(xc), w - 2)
+        y0 = min(int(yc), h - 2)
+        fx = xc - x0
+        fy = yc - y0
+        a = float(img[y0, x0])
+        b = float(img[y0, x0 + 1])
+        c = float(img[y0 + 1, x0])
+        d = float(img[y0 + 1, x0 + 1])
+        top = a + fx * (b - a)
+        out[i] = top + fy * (c + fx * (d - c) - top)
+    return out
+
+
+@njit(cache=True)
+def _median(a):
+    """Return the median of a 1-D array (the mean of the two middle values)."""
+    s = np.sort(a)
+    n = s.shape[0]
+    return 0.5 * (s[(n - 1) // 2] + s[n // 2])
+
+
+@njit(cache=True)
+def edge_pass(img, c, half_width, step, end_margin, samples):
+    """
+    Sample edge profiles around quads and fit lines: one sample-fit-intersect pass.
+
+    ``c (M, 4, 2)`` corners in order around each quad. Along each side, ``samples``
+    profiles of +- ``half_width`` px every ``step`` px across the edge (outwards),
+    ``end_margin`` px clear of the corners; each profile's edge point is the centroid
+    of its positive steps; the profiles whose step is at least a quarter of the quad's
+    median step carry a weighted line fit per side (major axis of the scatter); the
+    new corners are the intersections of adjacent lines.
+
+    Returns the new corners (M, 4, 2), the profiles (M, 4, k, m) (inside to outside,
+    float32), the edge points' distances from their lines (M, 4, k) with their weights
+    (M, 4, k), the side lengths (M, 4) and the line intersections' determinants (M, 4).
+    """
+    offsets = np.arange(-half_width, half_width + 1e-9, step)
+    n_off = offsets.shape[0]
+    mid = 0.5 * (offsets[1:] + offsets[:-1])
+    k = samples
+    M = c.shape[0]
+    prof = np.empty((M, 4, k, n_off), np.float32)
+    off_line = np.zeros((M, 4, k))
+    wts = np.zeros((M, 4, k))
+    length = np.empty((M, 4))
+    det = np.empty((M, 4))
+    out = np.empty((M, 4, 2))
+    px = np.empty(n_off)
+    py = np.empty(n_off)
+    tot = np.empty((4, k))
+    base = np.empty((4, k, 2))
+    nrm = np.empty((4, 2))
+    edge_off = np.empty((4, k))
+    n_line = np.empty((4, 2))
+    dist = np.empty(4)
+    for q in range(M):
+        cx = 0.25 * (c[q, 0, 0] + c[q, 1, 0] + c[q, 2, 0] + c[q, 3, 0])
+        cy = 0.25 * (c[q, 0, 1] + c[q, 1, 1] + c[q, 2, 1] + c[q, 3, 1])
+        for i in range(4):
+            ax, ay = c[q, i, 0], c[q, i, 1]
+            dx, dy = c[q, _NEXT[i], 0] - ax, c[q, _NEXT[i], 1] - ay
+            ln = math.sqrt(dx * dx + dy * dy)
+            length[q, i] = ln
+            tx, ty = dx / max(ln, 1e-9), dy / max(ln, 1e-9)
+            nx, ny = -ty, tx
+            # normals point outwards
+            if (cx - ax) * nx + (cy - ay) * ny > 0.0:
+                nx, ny = -nx, -ny
+            nrm[i, 0], nrm[i, 1] = nx, ny
+            for j in range(k):
+                u = j / (k - 1) if k > 1 else 0.0
+                sl = end_margin + u * (ln - 2.0 * end_margin)
+                bx, by = ax + sl * tx, ay + sl * ty
+                base[i, j, 0], base[i, j, 1] = bx, by
+                for o in range(n_off):
+                    px[o] = bx + offsets[o] * nx
+                    py[o] = by + offsets[o] * ny
+                vals = sample_bilinear(img, px, py)
+                acc = 0.0
+                acc_mid = 0.0
+                for o in range(n_off):
+                    prof[q, i, j, o] = vals[o]
+                    if o > 0:
+                        step_up = max(float(vals[o]) - float(vals[o - 1]), 0.0)
+                        acc += step_up
+                        acc_mid += step_up * mid[o - 1]
+                tot[i, j] = acc
+                edge_off[i, j] = acc_mid / max(acc, 1e-9)
+        # profiles with a step of at least a quarter of the quad's median step carry
+        # the fit (a threshold relative to the quad's contrast)
+        level = _median(tot.reshape(4 * k))
+        for i in range(4):
+            wsum = 0.0
+            mx = 0.0
+            my = 0.0
+            for j in range(k):
+                t = tot[i, j]
+                wj = t if (t > 0.25 * level and t > 0.0) else 0.0
+                wts[q, i, j] = wj
+                ex = base[i, j, 0] + edge_off[i, j] * nrm[i, 0]
+                ey = base[i, j, 1] + edge_off[i, j] * nrm[i, 1]
+                wsum += wj
+                mx += wj * ex
+                my += wj * ey
+            wsum = max(wsum, 1e-9)
+            mx /= wsum
+            my /= wsum
+            sxx = 0.0
+            syy = 0.0
+            sxy = 0.0
+            for j in range(k):
+                ex = base[i, j, 0] + edge_off[i, j] * nrm[i, 0] - mx
+                ey = base[i, j, 1] + edge_off[i, j] * nrm[i, 1] - my
+                wj = wts[q, i, j]
+                sxx += wj * ex * ex
+                syy += wj * ey * ey
+                sxy += wj * ex * ey
+            # direction of the fitted line: major axis of the 2 x 2 scatter
+            ang = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+            lx, ly = -math.sin(ang), math.cos(ang)
+            n_line[i, 0], n_line[i, 1] = lx, ly
+            for j in range(k):
+                ex = base[i, j, 0] + edge_off[i, j] * nrm[i, 0] - mx
+                ey = base[i, j, 1] + edge_off[i, j] * nrm[i, 1] - my
+                off_line[q, i, j] = ex * lx + ey * ly
+            dist[i] = lx * mx + ly * my
+        for i in range(4):
+            p = _PREV[i]                      # the side ending at corner i, and its own
+            n1x, n1y, d1 = n_line[p, 0], n_line[p, 1], dist[p]
+            n2x, n2y, d2 = n_line[i, 0], n_line[i, 1], dist[i]
+            dt = n1x * n2y - n1y * n2x
+            det[q, i] = dt
+            safe = dt if abs(dt) > 1e-6 else 1.0
+            out[q, i, 0] = (d1 * n2y - n1y * d2) / safe
+            out[q, i, 1] = (n1x * d2 - d1 * n2x) / safe
+    return out, prof, off_line, wts, length, det
+
+
+@njit(cache=True)
+def quad_checks(prof, off_line, w, length, det, c, c_in, end_margin, min_contrast,
+                min_side_step, max_end_slope, max_profile_residual, max_line_residual,
+                max_shift):
+    """
+    Check the last edge pass of M quads (see detection.refine_quads for the limits).
+
+    Per quad, from the profiles ``prof (M, 4, k, m)``: its contrast (median step of
+    the profiles), dark and bright (medians of the side means' ends), the RMS of the
+    profiles about their side's mean over the contrast, and the RMS distance of the
+    edge points from their lines (worst side). Returns ``failed (M,)``: the first
+    failed check, 1-based in refine_quads' order (0: passed), and those figures.
+    """
+    M, _, k, m = prof.shape
+    failed = np.zeros(M, np.int64)
+    contrast = np.empty(M)
+    dark = np.empty(M)
+    bright = np.empty(M)
+    prof_res = np.empty(M)
+    line_res = np.empty(M)
+    side = np.empty((4, m))
+    steps = np.empty(4 * k)
+    ends = np.empty((2, 4))
+    for q in range(M):
+        for i in range(4):
+            for o in range(m):
+                acc = 0.0
+                for j in range(k):
+                    acc += prof[q, i, j, o]
+                side[i, o] = acc / k
+            for j in range(k):
+                steps[i * k + j] = float(prof[q, i, j, m - 1]) - float(prof[q, i, j, 0])
+            ends[0, i], ends[1, i] = side[i, 0], side[i, m - 1]
+        contrast[q] = _median(steps)
+        dark[q] = _median(ends[0])
+        bright[q] = _median(ends[1])
+        scale = max(contrast[q], 1e-9)
+        acc = 0.0
+        for i in range(4):
+            for j in range(k):
+                for o in range(m):
+                    d = prof[q, i, j, o] - side[i, o]
+                    acc += d * d
+        prof_res[q] = math.sqrt(acc / (4 * k * m)) / scale
+        worst = 0.0
+        for i in range(4):
+            wsum = 0.0
+            acc = 0.0
+            for j in range(k):
+                wsum += w[q, i, j]
+                acc += w[q, i, j] * off_line[q, i, j] ** 2
+            worst = max(worst, acc / max(wsum, 1e-9))
+        line_res[q] = math.sqrt(worst)
+        too_small = weak = incomplete = degenerate = False
+        for i in range(4):
+            too_small |= length[q, i] <= 2.0 * end_margin + 2.0
+            weak |= side[i, m - 1] - side[i, 0] < min_side_step * contrast[q]
+            peak = -math.inf
+            for o in range(m - 1):
+                peak = max(peak, side[i, o + 1] - side[i, o])
+            peak = max(peak, 1e-9)
+            end_slope = max(side[i, 1] - side[i, 0], side[i, m - 1] - side[i, m - 2]) / peak
+            incomplete |= end_slope > max_end_slope
+            degenerate |= abs(det[q, i]) <= 1e-6
+            degenerate |= not (math.isfinite(c[q, i, 0]) and math.isfinite(c[q, i, 1]))
+        shift = 0.0
+        for i in range(4):
+            for a in range(2):
+                shift = max(shift, abs(c[q, i, a] - c_in[q, i, a]))
+        checks = (too_small, not contrast[q] >= min_contrast, weak, incomplete,
+                  not prof_res[q] <= max_profile_residual,
+                  not line_res[q] <= max_line_residual, degenerate, shift > max_shift)
+        for n_check in range(8):
+            if checks[n_check]:
+                failed[q] = n_check + 1
+                break
+    return failed, contrast, dark, bright, prof_res, line_res
+
+
+@njit(cache=True)
+def read_errors(img, corners, cell_uv, mid, expected):
+    """
+    Count, for each of M markers, the cells that do not read as expected.
+
+    ``corners (M, 4, 2)`` map the unit square's (0, 0), (1, 0), (1, 1), (0, 1) (the
+    projective square-to-quad map); ``cell_uv (n, 2)`` are the cell centres in the
+    unit square, ``mid (M,)`` the grey level between black and white, ``expected
+    (M, n)`` bool the white cells. Returns (M,) counts.
+    """
+    M = corners.shape[0]
+    n = cell_uv.shape[0]
+    errors = np.zeros(M, np.int64)
+    px = np.empty(n)
+    py = np.empty(n)
+    for q in range(M):
+        x0, y0 = corners[q, 0, 0], corners[q, 0, 1]
+        x1, y1 = corners[q, 1, 0], corners[q, 1, 1]
+        x2, y2 = corners[q, 2, 0], corners[q, 2, 1]
+        x3, y3 = corners[q, 3, 0], corners[q, 3, 1]
+        dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
+        dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
+        den = dx1 * dy2 - dx2 * dy1
+        g = (dx3 * dy2 - dx2 * dy3) / den if den != 0.0 else 0.0
+        h = (dx1 * dy3 - dx3 * dy1) / den if den != 0.0 else 0.0
+        a, b, c = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
+        d, e, f = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
+        for i in range(n):
+            u, v = cell_uv[i, 0], cell_uv[i, 1]
+            wz = g * u + h * v + 1.0
+            px[i] = (a * u + b * v + c) / wz
+            py[i] = (d * u + e * v + f) / wz
+        values = sample_bilinear(img, px, py)
+        for i in range(n):
+            if (values[i] > mid[q]) != expected[q, i]:
+                errors[q] += 1
+    return errors
+
+
+@njit(cache=True)
+def quad_problem(c, width, height, min_side):
+    """
+    Return why a (4, 2) quad is malformed as a code, 0 when it is not.
+
+    1: not finite, 2: a side shorter than min_side, 3: not convex, 4: off the image.
+    """
+    for i in range(4):
+        if not (math.isfinite(c[i, 0]) and math.isfinite(c[i, 1])):
+            return 1
+    sign = 0
+    for i in range(4):
+        j = _NEXT[i]
+        ex, ey = c[j, 0] - c[i, 0], c[j, 1] - c[i, 1]
+        if ex * ex + ey * ey < min_side * min_side:
+            return 2
+    for i in range(4):
+        j = _NEXT[i]
+        kk = _NEXT[j]
+        e1x, e1y = c[j, 0] - c[i, 0], c[j, 1] - c[i, 1]
+        e2x, e2y = c[kk, 0] - c[j, 0], c[kk, 1] - c[j, 1]
+        cross = e1x * e2y - e1y * e2x
+        s = 1 if cross > 0 else (-1 if cross < 0 else 0)
+        if s == 0 or (sign != 0 and s != sign):
+            return 3
+        sign = s
+    for i in range(4):
+        if c[i, 0] < 0 or c[i, 1] < 0 or c[i, 0] > width - 1 or c[i, 1] > height - 1:
+            return 4
+    return 0
+
+
+def warm_up() -> None:
+    """Run every kernel of this module (and trunk_kinematics') once."""
+    _kin.warm_up()
+    lengths = np.array([0.2, 0.2])
+    q = np.array([0.1, 0.5, -0.2, 0.3])
+    sections = np.array([1, 2])
+    local = np.zeros((2, 4, 3))
+    local[:, :, 0] = [[-0.01, 0.01, 0.01, -0.01]] * 2
+    local[:, :, 1] = [[0.01, 0.01, -0.01, -0.01]] * 2
+    KR = np.tile(np.diag([500.0, 500.0, 1.0]), (2, 1, 1))
+    Kx = np.tile(np.array([128.0, 128.0, 1.0]), (2, 1))
+    meas = np.full((2, 4, 2), 128.0)
+    weight = np.ones(2)
+    residuals_jacobian(q, lengths, sections, local, meas, KR, Kx, weight, 4, False)
+    section_stds(q, lengths, np.eye(4), 2)
+    img = np.zeros((32, 32), np.uint8)
+    img[8:24, 8:24] = 200
+    quad = np.array([[[8.0, 8.0], [23.0, 8.0], [23.0, 23.0], [8.0, 23.0]]])
+    c, prof, off_line, w, length, det = edge_pass(img, quad, 1.75, 0.25, 1.5, 12)
+    quad_checks(prof, off_line, w, length, det, c, quad, 1.5, 10.0, 0.5, 0.6, 0.15, 0.5, 3.0)
+    quad_problem(quad[0], 32, 32, 6.0)
+    read_errors(img, quad, np.full((4, 2), 0.5), np.array([100.0]), np.ones((1, 4), np.bool_))
+    x0 = q.copy()
+    levenberg_marquardt(x0, q.copy(), lengths, sections, local, meas, KR, Kx, weight,
+                        np.full(4, -np.inf), np.full(4, np.inf), np.full(4, 1e-3), x0, 1.0, 3)
