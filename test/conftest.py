@@ -44,14 +44,9 @@ class NotConverged(AssertionError):
 
 
 def wait_until(condition, timeout: float, period: float = 0.02) -> bool:
-    """Poll ``condition()`` until it holds or ``timeout`` s pass; return whether it held."""
-    import time
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(period)
-    return bool(condition())
+    """Poll ``condition()`` until it holds or ``timeout`` s pass (trunk_tools.launch's)."""
+    from trunk_tools.launch import wait_until as poll
+    return poll(condition, timeout, period)
 
 
 class LoopWatch:

@@ -49,6 +49,7 @@ import time
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+from trunk_tools.launch import wait_until
 
 # The simulator's frame rate during the campaign (Hz): low, so that the 2-core machine
 # has room for the fuzzing itself; the loop still closes at this rate.
@@ -484,6 +485,7 @@ class Watch:
         self.watched: Dict[str, int] = dict.fromkeys(OUTPUTS, 0)
         self.events: Dict[str, List[Tuple[float, object]]] = {t: [] for t in OUTPUTS}
         self.diagnostics: Dict[str, Dict[str, str]] = {}
+        self.diagnostics_at: Dict[str, float] = {}
         self.sentinel_seen = threading.Event()
         self._stamp = stamp_to_seconds
         self.context = Context()
@@ -552,9 +554,11 @@ class Watch:
                 self.bad[topic]['out of limit'] += 1
 
     def _on_diagnostics(self, msg) -> None:
+        now = time.monotonic()
         with self.lock:
             for status in msg.status:
                 self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+                self.diagnostics_at[status.name] = now
 
     def since(self, topic: str, t0: float) -> List[Tuple[float, object]]:
         """Return the (receipt time, (stamp, vector)) of a topic received after t0."""
@@ -567,6 +571,12 @@ class Watch:
         with self.lock:
             for topic, events in self.events.items():
                 self.events[topic] = [e for e in events if e[0] > cut]
+
+    def diagnostics_after(self, t: float) -> bool:
+        """Tell whether every node's /diagnostics has come since ``t`` (monotonic)."""
+        with self.lock:
+            return all(self.diagnostics_at.get(name, -math.inf) > t
+                       for name in DIAGNOSTIC_NAMES.values())
 
     def refused(self, node: str, what: str) -> Optional[int]:
         """Return a node's count of refused ``what`` from its latest diagnostics."""
@@ -582,15 +592,6 @@ def _sentinel():
     msg = JointState()
     msg.header.frame_id = SENTINEL_FRAME
     return msg
-
-
-def _wait(condition: Callable[[], bool], timeout: float, period: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(period)
-    return bool(condition())
 
 
 # ------------------------------------------------------------------ the campaign
@@ -660,7 +661,7 @@ def run_campaign(output_dir: str, domain: int, per_topic: int = 2000, rate: floa
         goal_msg = pose_stamped(model.frames(np.array(config.q_ref) + 0.2)[-1],
                                 watch.node.get_clock().now().to_msg())
         watch.pubs['trunk/goal_pose'].publish(goal_msg)
-        up = _wait(lambda: nodes.poll() is not None or (
+        up = wait_until(lambda: nodes.poll() is not None or (
             len(watch.since('trunk/joint_states', start)) > 5
             and len(watch.since('trunk/velocity_command', start)) > 5
             and len(watch.since('trunk/markers', start)) > 5), START_TIMEOUT)
@@ -676,8 +677,9 @@ def run_campaign(output_dir: str, domain: int, per_topic: int = 2000, rate: floa
                 watch.fuzzing = topic
             # every node's reader matched first (the watch's own reader counts too)
             own = 1 if topic in OUTPUTS else 0
-            if not _wait(lambda: watch.pubs[topic].get_subscription_count()
-                         >= readers[topic] + own, 20.0):
+            wanted = readers[topic] + own
+            if not wait_until(lambda: watch.pubs[topic].get_subscription_count() >= wanted,
+                              20.0):
                 result.problems.append(f'{topic}: not every subscriber matched')
             t0 = time.monotonic()
             sent = 0
@@ -712,9 +714,11 @@ def run_campaign(output_dir: str, domain: int, per_topic: int = 2000, rate: floa
                                                          replace=True))
             check_alive()
             log(f'[fuzz] {topic}: {sent} sent in {time.monotonic() - t0:.1f} s')
-        # the nodes' own counts: the diagnostics of a period after the campaign
+        # the nodes' own counts: diagnostics sent a period (1 s) after the campaign, when
+        # the callbacks have caught up with what was sent
         t_end = time.monotonic()
-        _wait(lambda: False, 2.5)
+        if not wait_until(lambda: watch.diagnostics_after(t_end + 1.0), 15.0):
+            result.problems.append('not every node published /diagnostics after the campaign')
         for sub in result.subscriptions:
             result.refused[(sub.node, sub.topic)] = watch.refused(sub.node, sub.what)
         check_alive()
@@ -746,17 +750,17 @@ def _answers(watch: Watch, result: CampaignResult, t_end: float) -> None:
     def estimates():
         return watch.since('trunk/joint_states', t_end)
 
-    result.answers['simulator frames'] = _wait(
+    result.answers['simulator frames'] = wait_until(
         lambda: len(watch.since('trunk/joint_states_true', t_end)) >= 10, 20.0)
-    result.answers['estimator estimates'] = _wait(lambda: len(estimates()) >= 5, 30.0)
+    result.answers['estimator estimates'] = wait_until(lambda: len(estimates()) >= 5, 30.0)
 
     def answered(topic: str) -> bool:
         stamps = {s for _, (s, _) in estimates()}
         return any(s in stamps for _, (s, _) in watch.since(topic, t_end))
 
-    result.answers['controller commands'] = _wait(
+    result.answers['controller commands'] = wait_until(
         lambda: answered('trunk/velocity_command'), 20.0)
-    result.answers['shape_publisher markers'] = _wait(lambda: answered('trunk/markers'), 20.0)
+    result.answers['shape_publisher markers'] = wait_until(lambda: answered('trunk/markers'), 20.0)
 
 
 def _watchdog_and_restarts(nodes, watch: Watch, result: CampaignResult, input_timeout: float,
@@ -770,7 +774,7 @@ def _watchdog_and_restarts(nodes, watch: Watch, result: CampaignResult, input_ti
 
     killed = time.monotonic()
     nodes.stop_child('shape_estimator', first_signal=signal.SIGKILL)
-    if _wait(lambda: watchdog_commands(killed) != [], 5.0):
+    if wait_until(lambda: watchdog_commands(killed) != [], 5.0):
         first = min(watchdog_commands(killed))
         before = [t for t, _ in watch.since('trunk/joint_states', killed - 10.0) if t < first]
         if before:
@@ -783,7 +787,7 @@ def _watchdog_and_restarts(nodes, watch: Watch, result: CampaignResult, input_ti
     # restart the estimator: time to its first estimate
     t0 = time.monotonic()
     nodes.start(['shape_estimator'])
-    if _wait(lambda: watch.since('trunk/joint_states', t0) != [], 60.0):
+    if wait_until(lambda: watch.since('trunk/joint_states', t0) != [], 60.0):
         result.restart_estimator = watch.since('trunk/joint_states', t0)[0][0] - t0
     else:
         result.problems.append('the restarted estimator published no estimate in 60 s')
@@ -797,7 +801,7 @@ def _watchdog_and_restarts(nodes, watch: Watch, result: CampaignResult, input_ti
         times = [t for t, (s, _) in watch.since('trunk/velocity_command', t0) if s in stamps]
         return min(times) if times else None
 
-    if _wait(lambda: first_answer() is not None, 60.0):
+    if wait_until(lambda: first_answer() is not None, 60.0):
         result.restart_controller = first_answer() - t0
     else:
         result.problems.append('the restarted controller answered no estimate in 60 s')

@@ -43,6 +43,16 @@ from .run import find_executable
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
 
 
+def wait_until(condition: Callable[[], bool], timeout: float, period: float = 0.02) -> bool:
+    """Poll ``condition()`` until it holds or ``timeout`` s pass; return whether it held."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(period)
+    return bool(condition())
+
+
 def tail(path: str, lines: int = 20) -> str:
     """Return the last ``lines`` lines of a text file ('' if it does not exist)."""
     try:
