@@ -36,6 +36,7 @@ setup(
             'eval_controller = trunk_system.eval_controller:main',
             'eval_loop = trunk_system.eval_loop:main',
             'eval_vision = trunk_system.eval_vision:main',
+            'fuzz_nodes = trunk_system.fuzz_nodes:main',
         ],
     },
 )

@@ -6,12 +6,12 @@ from .homography import (decompose_homography, homography_dlt, plane_rotation,
                          plane_rotation_full, PlaneRotation, PlaneStatus)
 from .kernels import warm_up
 from .state_filter import (CorrectionResult, CorrectionStatus, FilteredState, FilterStatus,
-                           StateFilter, wrap_to_pi)
+                           StateFilter)
 
 __all__ = [
     'CorrectionResult', 'CorrectionStatus', 'decompose_homography', 'EstimateStatus',
     'FilteredState', 'FilterStatus', 'homography_dlt', 'Method', 'MultiCameraEstimator',
     'plane_rotation', 'plane_rotation_full', 'plate_points_jacobian', 'PlaneRotation',
     'PlaneStatus', 'points_jacobian', 'ShapeEstimate', 'ShapeEstimator', 'StateFilter',
-    'warm_up', 'wrap_to_pi',
+    'warm_up',
 ]
