@@ -235,7 +235,7 @@ def test_parameter_table_refuses_misspelt_names_and_applies_after_set(ros):
         sync_window=0.01)))
     assert node.parameter_table is ESTIMATOR_NODE_PARAMETERS
     assert node.values['sync_window'] == 0.01 and node.values['method'] == 'refined'
-    estimator, state_filter = node.estimator, node.filter
+    estimator, state_filter = node.estimator, node.state_filter
     result = node.set_parameters([Parameter('method', value='best')])[0]
     assert not result.successful and "must be one of 'homography', 'refined'" in result.reason
     result = node.set_parameters([Parameter('corner_sigma', value=0.5)])[0]
@@ -245,7 +245,7 @@ def test_parameter_table_refuses_misspelt_names_and_applies_after_set(ros):
     assert node.values['method'] == 'homography' and node.values['set_timeout'] == 1.0
     assert isinstance(node.values['set_timeout'], float)
     # applied in place: the estimator (its warm start) and the filter stay
-    assert node.estimator is estimator and node.filter is state_filter
+    assert node.estimator is estimator and node.state_filter is state_filter
 
 
 def test_future_and_backwards_stamps_are_refused_and_do_not_freeze_the_filter(ros):
@@ -278,7 +278,7 @@ def test_future_and_backwards_stamps_are_refused_and_do_not_freeze_the_filter(ro
     pub.publish(make_joint_state(names[:3], Time(sec=now), velocity=np.zeros(3)))
     assert ros.spin_until(lambda: node.command_drops.counts == {
         'stamp in the future': 1, 'wrong number of values': 1}, 10.0)
-    assert node.filter.time is not None and node.filter.time < now
+    assert node.state_filter.time is not None and node.state_filter.time < now
     # and later frames are still estimated, at their own stamps
     n = len(feed.got)
     for k in range(4):

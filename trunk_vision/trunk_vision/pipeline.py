@@ -260,23 +260,33 @@ class VisionPipeline:
             fit.status is EstimateStatus.PARTIAL and self.publish_partial)
         return FrameEstimate(fit.q.copy() if ok else None, fit.status.value)
 
-    def cold(self, t: float, observations, sigmas) -> bool:
+    def cold_fit(self, observations, sigmas) -> Optional[ShapeEstimate]:
         """
-        Cold-start on these observations with an estimator of its own.
+        Return a cold-start fit of these observations, or None when it determines nothing.
 
-        On success (some section valid) the filter restarts from that fit and the next
-        warm fit starts from it. Returns whether it succeeded.
+        An estimator of its own: the pipeline's state is not touched (the node runs
+        this in a thread while tracking goes on).
         """
         if not any(observations.values()):
-            return False
+            return None
         fit = self.make_estimator().estimate_full(observations, allow_cold=True,
                                                   sigmas=sigmas)
-        if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any():
-            self.filter.reset()
-            self.filter.correct(t, fit)
-            self.estimator.q_prev = fit.q.copy()
-            return True
-        return False
+        ok = fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any()
+        return fit if ok else None
+
+    def restart_from(self, t: float, fit: ShapeEstimate) -> None:
+        """Restart the filter (and the next warm fit) from a cold start's fit at t."""
+        self.filter.reset()
+        self.filter.correct(t, fit)
+        self.estimator.q_prev = fit.q.copy()
+
+    def cold(self, t: float, observations, sigmas) -> bool:
+        """Cold-start on these observations; on success restart from the fit (True)."""
+        fit = self.cold_fit(observations, sigmas)
+        if fit is None:
+            return False
+        self.restart_from(t, fit)
+        return True
 
     def step(self, t: float, images: Optional[Mapping[str, np.ndarray]] = None,
              corners: Optional[Mapping[str, Mapping[int, np.ndarray]]] = None,
@@ -294,7 +304,7 @@ class VisionPipeline:
         prior = self.prior(t)
         dets = {}
         if corners is not None:
-            dets = {n: Detection(dict(c), dict(c), {m: True for m in c})
+            dets = {n: Detection(dict(c), dict(c), dict.fromkeys(c, True))
                     for n, c in corners.items()}
         else:
             expected = None if prior is None else self.expected(prior)

@@ -92,20 +92,15 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters
                                             refuse_unknown_parameters, RELIABLE_QOS,
                                             SENSOR_QOS, spin_node, watch_table)
 
-from .detection import corner_sigmas, MarkerDetector
-from .estimator import EstimateStatus, Method, MultiCameraEstimator, ShapeEstimate
+from .estimator import Method
 from .kernels import warm_up
+from .pipeline import VisionPipeline
 from .reference import load_reference, save_reference
-from .state_filter import StateFilter
 
 NEWEST_ONLY = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.VOLATILE,
                          history=HistoryPolicy.KEEP_LAST)
 """Images: best effort, a queue of one: a servo wants the newest image, not a backlog."""
-
-_FACING_COS = 0.2       # markers predicted to face a camera less than this are not tracked
-_BORDER_PX = 2.0        # nor those predicted nearer the image edge than this
-
 
 METHODS = tuple(m.value for m in Method)
 
@@ -175,17 +170,14 @@ class _Frame:
 class _CameraSlot:
     """One camera's state: its model, detector, newest frame and counters."""
 
-    def __init__(self, model, detector: MarkerDetector) -> None:
+    def __init__(self, model) -> None:
         self.model = model
-        self.detector = detector
         self.latest: Optional[_Frame] = None
         self.last_rx = -math.inf
         self.received = 0
         self.replaced = 0
         self.tracked = 0
         self.lost = 0
-        self.reacquired: Dict[int, np.ndarray] = {}   # id -> raw corners found by search
-        self.lost_ids: set = set()
         self.search_image: Optional[np.ndarray] = None
         self.last_stamp_ns: Optional[int] = None   # of the newest image accepted
         self.drops: Optional[DropCounter] = None
@@ -218,19 +210,19 @@ class ShapeEstimatorNode(Node):
                 raise ValueError(f'parameter reference_file: {err}') from None
         self.q_ref = np.asarray(q_ref, dtype=float)
         self.references = references
-        self.estimator = self._make_estimator(list(self.config.cameras))
-        ids = self.config.markers.ids
+        self.use_filter = p('use_filter')
+        self.pipeline = VisionPipeline(
+            self.model, self.config.cameras, self.config.markers, q_ref=self.q_ref,
+            references=references, method=p('method'), use_filter=self.use_filter,
+            publish_partial=p('publish_partial'), process_std=tuple(p('process_std')),
+            max_position_std=p('max_position_std'), command_timeout=p('command_timeout'),
+            corner_sigma=p('corner_sigma'), restart_px=p('restart_px'))
         self.slots: Dict[str, _CameraSlot] = {}
         for cam in self.config.cameras:
-            slot = _CameraSlot(cam, MarkerDetector(self.config.markers.dictionary, ids))
+            slot = _CameraSlot(cam)
             slot.drops = DropCounter(self, f'{cam.name} images')
             slot.info_drops = DropCounter(self, f'{cam.name} camera_info')
             self.slots[cam.name] = slot
-        self.use_filter = p('use_filter')
-        self.filter = StateFilter(
-            self.model, process_std=tuple(p('process_std')),
-            max_position_std=p('max_position_std'),
-            command_timeout=p('command_timeout'))
         self.command_drops = DropCounter(self, 'velocity commands')
 
         # state shared by the threads
@@ -281,11 +273,15 @@ class ShapeEstimatorNode(Node):
             f"{p('method')}, filter {'on' if self.use_filter else 'off'}, reference "
             f"{ref_path or 'predicted from the model'}")
 
-    def _make_estimator(self, cameras) -> MultiCameraEstimator:
-        return MultiCameraEstimator(
-            self.model, cameras, self.config.markers, q_ref=self.q_ref,
-            reference_corners=self.references, method=self.values['method'],
-            corner_sigma=self.values['corner_sigma'], restart_px=self.values['restart_px'])
+    @property
+    def estimator(self):
+        """Return the pipeline's (tracking) estimator."""
+        return self.pipeline.estimator
+
+    @property
+    def state_filter(self):
+        """Return the pipeline's state filter."""
+        return self.pipeline.filter
 
     def destroy_node(self) -> bool:
         """Stop the worker threads, then destroy the node."""
@@ -343,8 +339,7 @@ class ShapeEstimatorNode(Node):
         if slot.last_stamp_ns is not None and frame.stamp_ns < slot.last_stamp_ns:
             # the node clock went back (a restarted simulation): start the filter afresh
             with self._lock:
-                self.filter.reset()
-                self.estimator.q_prev = None
+                self.pipeline.reset()
         slot.last_stamp_ns = frame.stamp_ns
         with self._cond:
             if slot.latest is not None:
@@ -365,10 +360,8 @@ class ShapeEstimatorNode(Node):
                     np.array_equal(camera.distortion, slot.model.distortion):
                 return
             with self._lock:
-                estimator = self._make_estimator(
-                    [camera if n == name else s.model for n, s in self.slots.items()])
+                self.pipeline.set_camera(camera)
                 slot.model = camera
-                self.estimator = estimator
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             slot.info_drops.drop(f'error {type(err).__name__}: {err}')
 
@@ -384,7 +377,7 @@ class ShapeEstimatorNode(Node):
                 self.command_drops.drop(reason)
                 return
             with self._lock:
-                self.filter.add_command(stamp.sec + 1e-9 * stamp.nanosec, qdot)
+                self.pipeline.add_command(stamp.sec + 1e-9 * stamp.nanosec, qdot)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             self.command_drops.drop(f'error {type(err).__name__}: {err}')
 
@@ -436,61 +429,16 @@ class ShapeEstimatorNode(Node):
                 self._no_estimate(f'error: {type(err).__name__}')
                 self.get_logger().error(f'frame set failed: {err}', throttle_duration_sec=2.0)
 
-    def _predicted_q(self, t: float) -> Optional[np.ndarray]:
-        """Return q predicted at t for tracking: the filter's, or the last fit's."""
-        with self._lock:
-            if not self.use_filter:
-                return None if self.estimator.q_prev is None else self.estimator.q_prev.copy()
-            if not self.filter.initialised:
-                return None
-            if self.filter.time is not None and t < self.filter.time:
-                return self.filter.current().q
-            return self.filter.predict(t).q
-
-    def _track(self, name: str, frame: _Frame, expected: Optional[Dict[int, np.ndarray]]):
-        """Return (raw corners id -> (4, 2), detection) of one camera's frame."""
+    def _track(self, name: str, frame: _Frame, expected):
+        """Return the detection of one camera's frame (tracked, or searched)."""
         slot = self.slots[name]
-        if expected is None:
-            det = slot.detector.detect(frame.image)
-            return det.corners, det
-        wanted = dict(expected)
-        for m, c in list(slot.reacquired.items()):
-            wanted[m] = c            # found by the search where tracking lost it
-        slot.reacquired.clear()
-        det = slot.detector.track(frame.image, wanted)
-        if det.lost:
-            self._recover(slot, frame.image, det, wanted)
-        slot.tracked += len(det.corners)
-        slot.lost += len(det.lost)
-        slot.lost_ids = set(det.lost)
-        if det.lost:
-            slot.search_image = frame.image
-        return det.corners, det
-
-    @staticmethod
-    def _recover(slot: _CameraSlot, image: np.ndarray, det, wanted) -> None:
-        """
-        Search a small window around each lost marker's prediction (ArUco, same frame).
-
-        Tracking needs a marker's quiet border; one partly covered (by a neighbouring
-        plate, say) is lost by track() but still read by ArUco. The window costs a
-        fraction of a full-frame search and keeps that marker in this frame's fit.
-        """
-        h, w = image.shape
-        for m in list(det.lost):
-            c = wanted[m]
-            margin = max(6.0, 0.5 * float(np.ptp(c[:, 0]) + np.ptp(c[:, 1])) / 2.0)
-            x0 = int(max(0, np.floor(c[:, 0].min() - margin)))
-            y0 = int(max(0, np.floor(c[:, 1].min() - margin)))
-            x1 = int(min(w, np.ceil(c[:, 0].max() + margin) + 1))
-            y1 = int(min(h, np.ceil(c[:, 1].max() + margin) + 1))
-            if x1 - x0 < 8 or y1 - y0 < 8:
-                continue
-            found = slot.detector.detect(np.ascontiguousarray(image[y0:y1, x0:x1]))
-            if m in found.corners:
-                det.corners[m] = found.corners[m] + [x0, y0]
-                det.refined[m] = found.refined.get(m, False)
-                det.lost = tuple(i for i in det.lost if i != m)
+        det = self.pipeline.track(name, frame.image, expected)
+        if expected is not None:
+            slot.tracked += len(det.corners)
+            slot.lost += len(det.lost)
+            if det.lost:
+                slot.search_image = frame.image
+        return det
 
     def _estimate_set(self, frames: Dict[str, _Frame]) -> None:
         t_start = time.perf_counter()
@@ -498,18 +446,15 @@ class ShapeEstimatorNode(Node):
         stamp = next(f.stamp for f in frames.values() if f.stamp_ns == stamp_ns)
         t = stamp_ns * 1e-9
         self.counts['frame sets'] += 1
-        prior = self._predicted_q(t)
-        expected = None if prior is None else \
-            self.estimator.expected_markers(prior, _FACING_COS, _BORDER_PX)
+        with self._lock:
+            prior = self.pipeline.prior(t)
+        expected = None if prior is None else self.pipeline.expected(prior)
         jobs = {n: self._pool.submit(self._track, n, f,
                                      None if expected is None else expected.get(n, {}))
                 for n, f in frames.items()}
-        raw, dets = {}, {}
-        for n, job in jobs.items():
-            raw[n], dets[n] = job.result()
-        observations = {n: self._undistort(n, c) for n, c in raw.items()}
-        sigma = self.values['corner_sigma']
-        sigmas = {n: corner_sigmas(d, sigma) for n, d in dets.items()}
+        dets = {n: job.result() for n, job in jobs.items()}
+        raw = {n: d.corners for n, d in dets.items()}
+        observations, sigmas = self.pipeline.observations(dets)
         if self.capture_pending:
             self._capture(observations)
         method = Method(self.values['method'])
@@ -518,54 +463,30 @@ class ShapeEstimatorNode(Node):
             self._no_estimate('cold start running')
             return
         with self._lock:
-            fit = self.estimator.estimate_full(observations, method=method, q_init=prior,
-                                               allow_cold=False, sigmas=sigmas)
+            fit = self.pipeline.fit(observations, sigmas, prior, method)
         self.last_rms = fit.reprojection_rms
         self.last_valid = ''.join('1' if v else '0' for v in fit.valid)
-        if method == Method.REFINED and fit.status == EstimateStatus.NOT_CONVERGED:
+        if self.pipeline.needs_cold_start(fit):
             self._start_cold(t, observations, sigmas)
-        self._publish(t, stamp, fit, frames, raw, observations, t_start)
-
-    def _undistort(self, name: str, corners) -> Dict[int, np.ndarray]:
-        cam = self.slots[name].model
-        out = {}
-        for m, c in corners.items():
-            u = cam.undistort_pixels(c)
-            if np.all(np.isfinite(u)):
-                out[m] = u
-        return out
-
-    def _publish(self, t, stamp, fit: ShapeEstimate, frames, raw, observations,
-                 t_start) -> None:
         with self._lock:
-            if self.use_filter:
-                if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and \
-                        fit.valid.any():
-                    self.filter.correct(t, fit)
-                if not self.filter.initialised:
-                    out, ok, q, why = None, False, None, 'filter not initialised'
-                else:
-                    out = self.filter.predict(t) if self.filter.time is None or \
-                        t >= self.filter.time else self.filter.current()
-                    ok, q, why = out.valid, out.q, out.status.value
-            else:
-                ok = fit.status == EstimateStatus.OK or (
-                    fit.status == EstimateStatus.PARTIAL
-                    and self.values['publish_partial'])
-                q, why, out = fit.q, fit.status.value, None
-        self.last_status = why
-        if not ok:
-            self._no_estimate(why)
+            out = self.pipeline.publishable(t, fit)
+        self.last_status = out.status
+        if out.q is None:
+            self._no_estimate(out.status)
             return
+        self._publish(stamp, out, frames, raw, t_start)
+
+    def _publish(self, stamp, out, frames, raw, t_start) -> None:
+        q = out.q
         frames_q = self.model.frames(q)
         self.joint_pub.publish(make_joint_state(self.names, stamp, position=q))
         self.tip_pub.publish(pose_stamped(frames_q[-1], stamp))
-        if out is not None:
+        if out.state is not None:
             msg = PoseWithCovarianceStamped()
             msg.header.stamp = stamp
             msg.header.frame_id = BASE_FRAME
             msg.pose.pose = pose_from_matrix(frames_q[-1])
-            msg.pose.covariance = [float(v) for v in out.tip_covariance.reshape(-1)]
+            msg.pose.covariance = [float(v) for v in out.state.tip_covariance.reshape(-1)]
             self.tip_cov_pub.publish(msg)
         self.sections_pub.publish(pose_array(frames_q[1:], stamp))
         self.counts['published'] += 1
@@ -584,15 +505,10 @@ class ShapeEstimatorNode(Node):
 
     def _cold(self, t: float, observations, sigmas) -> None:
         try:
-            with self._lock:
-                # an estimator of its own: the tracking one keeps working meanwhile
-                estimator = self._make_estimator([s.model for s in self.slots.values()])
-            fit = estimator.estimate_full(observations, allow_cold=True, sigmas=sigmas)
-            if fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any():
+            fit = self.pipeline.cold_fit(observations, sigmas)   # long: no lock held
+            if fit is not None:
                 with self._lock:
-                    self.filter.reset()
-                    self.filter.correct(t, fit)
-                    self.estimator.q_prev = fit.q.copy()
+                    self.pipeline.restart_from(t, fit)
                 self.counts['cold starts ok'] += 1
         except Exception as err:  # noqa: B902 - a worker must survive anything
             self.get_logger().error(f'cold start failed: {err}', throttle_duration_sec=2.0)
@@ -606,20 +522,17 @@ class ShapeEstimatorNode(Node):
             with self._cond:
                 if not self._running:
                     return
-                self._cond.wait(timeout=self.values['search_period'])
+                self._cond.wait(timeout=float(self.values['search_period']))
                 if not self._running:
                     return
-            for slot in self.slots.values():
-                img, lost = slot.search_image, set(slot.lost_ids)
-                if img is None or not lost:
+            for name, slot in self.slots.items():
+                img, slot.search_image = slot.search_image, None
+                if img is None:
                     continue
-                slot.search_image = None
                 try:
-                    det = slot.detector.detect(img)
+                    self.pipeline.search(name, img)
                 except Exception:  # noqa: B902 - the search must survive anything
                     continue
-                for m in lost & set(det.corners):
-                    slot.reacquired[m] = det.corners[m]
 
     # ------------------------------------------------------------ outputs
     def _no_estimate(self, reason: str) -> None:
@@ -633,7 +546,7 @@ class ShapeEstimatorNode(Node):
             return
         with self._lock:
             self.references = seen
-            self.estimator = self._make_estimator([s.model for s in self.slots.values()])
+            self.pipeline.set_references(seen)
         path = self.values['reference_file']
         if path:
             save_reference(path, seen, self.q_ref)
