@@ -194,3 +194,24 @@ def test_one_camera_file_becomes_a_named_group():
     assert params['camera']['translation'] == [0.01, 0.0, 1.2]
     again = RobotConfig.from_parameters(params)
     np.testing.assert_array_equal(again.x0, [0.01, 0.0, 1.2])
+
+
+def test_round_trip_on_rendered_images(cfg):
+    """Render every camera at q_ref (noise 1), detect, calibrate: the true poses back."""
+    from trunk_sim.camera import CameraRig
+    from trunk_vision.detection import MarkerDetector
+
+    rng = np.random.default_rng(9)
+    frames = CameraRig.from_config(cfg, noise_sigma=1.0, seed=9).render_all(cfg.q_ref)
+    detector = MarkerDetector(cfg.markers.dictionary, cfg.markers.ids)
+    obs = {name: detector.detect(frame.image).corners for name, frame in frames.items()}
+    assert all(len(c) >= 2 for c in obs.values()), {n: sorted(c) for n, c in obs.items()}
+    guess = perturbed(cfg.cameras, rng)
+    result = ExtrinsicCalibrator(cfg.model(), cfg.markers, cfg.q_ref).calibrate(guess, obs)
+    for cam in cfg.cameras:
+        cal = result.cameras[cam.name]
+        assert cal.status == CalibrationStatus.OK, cal.reason
+        d, a = pose_errors(cam, cal.R0, cal.x0)
+        # from 5 cm and 3 deg off to within a few mm and a few tenths of a degree
+        assert d < 0.01 and math.degrees(a) < 0.3, (cam.name, d, math.degrees(a))
+        assert cal.rms_px < 0.5
