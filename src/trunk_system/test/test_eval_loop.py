@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from trunk_kinematics import RobotConfig
 from trunk_system.eval_loop import draw_goals, ExactCorners, run_goal, table
-from trunk_vision.pipeline import VisionPipeline
 from trunk_system.report import clearance
 from trunk_system.scenario import make_controller
+from trunk_vision.pipeline import VisionPipeline
 
 
 @pytest.fixture(scope='module')

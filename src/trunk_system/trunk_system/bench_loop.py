@@ -194,7 +194,7 @@ def main(argv=None) -> int:
         print(f'\nthe default set: highest rate with >= {100 * TARGET:.0f} % of frame sets '
               'fused and commanded: ' + (f'{best:g} Hz' if best else 'none of '
                                          + ', '.join(f'{r:g}' for r in SEARCH_RATES)))
-    print('\n| case | what the estimator\'s /diagnostics said last |')
+    print("\n| case | what the estimator's /diagnostics said last |")
     print('|---|---|')
     keys = ('time per frame set median (ms)', 'time per frame set p99 (ms)', 'status',
             'cold starts', 'sets incomplete')

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import math
 import sys
 import time
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Sequence
 
 import numpy as np
 from trunk_controller.controller import ControllerStatus, task_error
