@@ -1,100 +1,126 @@
 #!/usr/bin/env python3
 """
-Time per frame of trunk_vision (detection + estimate) at 256 x 256.
+Time per frame set of the shape estimator's work (tracking + fit + filter), 256 x 256.
 
-Renders a smooth trajectory with trunk_sim's default camera (noise 1 grey level) and
-then times, per frame, the detector (tracking mode: windows around the last plates,
-full-frame fallback) and the estimator (warm-started from the previous frame), as
-the node runs them. Prints median and p99 of each part and of the total, for both
-methods; and, for reference, the untracked full-frame detector and a cold start.
+Renders a smooth trajectory through bent shapes of the default workspace with the
+simulator's cameras (noise 1 grey level), then runs ``trunk_vision.pipeline.
+VisionPipeline`` on each frame set as the shape estimator node does (after a cold
+start on the first): the markers tracked from the filter's prediction in every
+camera, undistorted, the warm-started joint fit, the filter's correction. Times
+(medians and p99 over --frames frame sets) for the first design's single camera
+(one_camera.yaml), and for one, two, three and four cameras of the default set, so
+the cost of each extra camera shows. For reference: a full-frame detection of one
+image and a cold start.
 
-Usage: python src/bench_vision.py [--frames 500]
+Usage: python src/bench_vision.py [--frames 1000]
 """
 
 import argparse
+import sys
 import time
 
 import numpy as np
-from trunk_kinematics import RobotConfig
-from trunk_sim.camera import TrunkCamera
-from trunk_vision import ShapeEstimator
+from trunk_kinematics import default_config_path, RobotConfig
+from trunk_sim.camera import CameraRig
 from trunk_vision.detection import MarkerDetector
+from trunk_vision.pipeline import VisionPipeline
 
 
-def _stats(name, ms):
-    ms = np.asarray(ms)
-    print(f'| {name} | {np.median(ms):.3f} | {np.percentile(ms, 99):.3f} |')
+def _trajectory(model, frames: int, rate: float, seed: int) -> np.ndarray:
+    """Return q at each frame: a smooth sweep between random bent shapes, (F, 2N)."""
+    rng = np.random.default_rng(seed)
+    knots = [model.sample_q(rng, 0.5) for _ in range(4)]
+    out = []
+    per = max(1, frames // (len(knots) - 1))
+    for a, b in zip(knots[:-1], knots[1:]):
+        for u in np.linspace(0.0, 1.0, per, endpoint=False):
+            w = 0.5 - 0.5 * np.cos(np.pi * u)
+            out.append((1.0 - w) * a + w * b)
+    while len(out) < frames:
+        out.append(knots[-1])
+    return np.array(out[:frames])
 
 
-def main() -> None:
-    """Render, then time detection and estimation per frame."""
-    parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
-    parser.add_argument('--frames', type=int, default=500)
-    args = parser.parse_args()
-    cfg = RobotConfig.from_yaml()
-    model = cfg.model()
-    cam = TrunkCamera.from_config(cfg, noise_sigma=1.0, seed=3)
-    # a slow smooth motion about a near-straight shape whose four plates are all seen
-    # (the default camera sees few plates of strongly bent shapes), and a second run
-    # through bent shapes where plates hide each other
-    rng = np.random.default_rng(4)
-    probe = MarkerDetector(model.n_sections, tracking=False)
-    for _ in range(500):
-        q_c = model.sample_q(rng, 0.25)
-        if len(probe.detect(cam.render(q_c)).corners) == model.n_sections:
-            break
-    t = np.linspace(0.0, 2.0 * np.pi, args.frames)
-    d_a = np.array([0.05, 0.2, -0.05, 0.2, 0.05, -0.2, 0.05, 0.3])
-    d_b = np.array([0.02, -0.1, 0.03, 0.2, -0.02, 0.2, 0.05, -0.2])
-    images = [cam.render(q_c + np.sin(ti) * d_a + (1 - np.cos(ti)) * d_b) for ti in t]
-    print(f'{args.frames} frames 256x256, noise 1 grey level')
-    for method in ('refined', 'homography'):
-        est = ShapeEstimator(model, cfg.K, cfg.R0, cfg.x0, cfg.marker_size,
-                             cfg.marker_offset, q_ref=cfg.q_ref, method=method)
-        det = MarkerDetector(model.n_sections, tracking=True)
-        t_det, t_est, t_all, plates, iters = [], [], [], [], []
-        for img in images:
-            t0 = time.perf_counter()
-            d = det.detect(img)
-            t1 = time.perf_counter()
-            r = est.estimate_full(d.corners)
-            t2 = time.perf_counter()
-            t_det.append((t1 - t0) * 1e3)
-            t_est.append((t2 - t1) * 1e3)
-            t_all.append((t2 - t0) * 1e3)
-            plates.append(len(d.corners))
-            iters.append(r.iterations)
-        print(f'\n### method {method} (tracking, warm start); plates/frame '
-              f'{np.mean(plates):.2f}, evaluations/frame {np.mean(iters):.1f}\n')
-        print('| part | median (ms) | p99 (ms) |')
-        print('|---|---|---|')
-        _stats('detection (ArUco + edge refinement)', t_det)
-        _stats('estimate', t_est)
-        _stats('total', t_all)
-    det = MarkerDetector(model.n_sections, tracking=False)
-    raw = MarkerDetector(model.n_sections, tracking=False, refine=False)
-    est = ShapeEstimator(model, cfg.K, cfg.R0, cfg.x0, cfg.marker_size, cfg.marker_offset,
-                         q_ref=cfg.q_ref)
-    full, aruco, cold = [], [], []
-    for img in images[::5]:
+def _time_pipeline(cfg: RobotConfig, cameras, qs: np.ndarray, rate: float, seed: int):
+    """Return per frame set the pipeline's time (ms) and how many were estimated."""
+    sub = RobotConfig.from_parameters(dict(cfg.extra, camera_names=list(cameras))) \
+        if not cfg.legacy_camera else cfg
+    rig = CameraRig.from_config(sub, noise_sigma=1.0, seed=seed)
+    images = [{n: r.image for n, r in rig.render_all(q, labels=False).items()} for q in qs]
+    pipeline = VisionPipeline.from_config(sub)
+    pipeline.step(0.0, images[0])                    # the cold start
+    times, estimated = [], 0
+    dt = 1.0 / rate
+    for k in range(1, len(qs)):
+        t = k * dt
+        pipeline.add_command(t - dt, (qs[k] - qs[k - 1]) / dt)
         t0 = time.perf_counter()
-        d = det.detect(img)
-        t1 = time.perf_counter()
-        raw.detect(img)
-        t2 = time.perf_counter()
-        est.reset()
-        est.estimate_full(d.corners)
-        t3 = time.perf_counter()
-        full.append((t1 - t0) * 1e3)
-        aruco.append((t2 - t1) * 1e3)
-        cold.append((t3 - t2) * 1e3)
-    print('\n### for reference\n')
-    print('| part | median (ms) | p99 (ms) |')
+        out = pipeline.step(t, images[k])
+        times.append((time.perf_counter() - t0) * 1e3)
+        estimated += out.q is not None
+    return np.array(times), estimated
+
+
+def main(argv=None) -> int:
+    """Render, then time the pipeline per frame set for each camera count."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
+    parser.add_argument('--frames', type=int, default=1000)
+    parser.add_argument('--rate', type=float, default=955.0,
+                        help='frame rate of the trajectory (Hz)')
+    parser.add_argument('--seed', type=int, default=4)
+    args = parser.parse_args(argv)
+    cfg = RobotConfig.from_yaml()
+    one = RobotConfig.from_yaml(default_config_path().replace('elephant_trunk.yaml',
+                                                              'one_camera.yaml'))
+    model = cfg.model()
+    print(f'{args.frames} frame sets of a smooth motion at {args.rate:g} Hz through bent '
+          'shapes (|kappa l| <= 0.5 rad), 256 x 256, noise 1 grey level; per frame set: '
+          'tracking in every camera, undistortion, the warm fit, the filter\n')
+    print('| cameras | median (ms) | p99 (ms) | per extra camera (ms, median) '
+          '| frame sets estimated |')
+    print('|---|---|---|---|---|')
+    # the first design's camera sees its four flags only near home: the move from home
+    # to a goal 87 mm away that it follows (the real-time benchmark's)
+    from trunk_system.bench_loop import GOAL_Q
+    u = np.linspace(0.0, 1.0, args.frames)[:, None]
+    qs_one = (0.5 - 0.5 * np.cos(np.pi * u)) * np.array(GOAL_Q)[None, :]
+    t, n = _time_pipeline(one, ['camera'], qs_one, args.rate, args.seed)
+    print(f'| the single camera of one_camera.yaml (flags; home to a goal 87 mm away) '
+          f'| {np.median(t):.3f} | {np.percentile(t, 99):.3f} | - '
+          f'| {n} / {len(t)} |', flush=True)
+    qs = _trajectory(model, args.frames, args.rate, args.seed)
+    base = None
+    for k in range(1, len(cfg.cameras) + 1):
+        names = cfg.camera_names[:k]
+        t, n = _time_pipeline(cfg, names, qs, args.rate, args.seed)
+        med = float(np.median(t))
+        extra = '-' if base is None else f'{(med - base) / (k - 1):+.3f}'
+        base = med if base is None else base
+        print(f"| {', '.join(names)} (collars) | {med:.3f} | {np.percentile(t, 99):.3f} "
+              f'| {extra} | {n} / {len(t)} |', flush=True)
+    # for reference
+    rig = CameraRig.from_config(cfg, noise_sigma=1.0, seed=args.seed)
+    frames = [rig.render_all(q, labels=False) for q in qs[:200]]
+    detector = MarkerDetector(cfg.markers.dictionary, cfg.markers.ids)
+    full = []
+    for f in frames:
+        t0 = time.perf_counter()
+        detector.detect(f['cam0'].image)
+        full.append((time.perf_counter() - t0) * 1e3)
+    cold = []
+    for f in frames[:30]:
+        pipeline = VisionPipeline.from_config(cfg)
+        t0 = time.perf_counter()
+        pipeline.step(0.0, {n: r.image for n, r in f.items()})
+        cold.append((time.perf_counter() - t0) * 1e3)
+    print('\n| for reference | median (ms) | p99 (ms) |')
     print('|---|---|---|')
-    _stats('full-frame detection with refinement', full)
-    _stats('full-frame ArUco only', aruco)
-    _stats('refined estimate, cold start (grid search)', cold)
+    print(f'| full-frame detection of one image (the search for lost markers) '
+          f'| {np.median(full):.3f} | {np.percentile(full, 99):.3f} |')
+    print(f'| a cold start, four cameras (detection + grid search + fit) '
+          f'| {np.median(cold):.3f} | {np.percentile(cold, 99):.3f} |')
+    return 0
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())
