@@ -233,6 +233,11 @@ def _play_paced(player, start_ns, expected, replayed, lock):
     return count, resent
 
 
+@pytest.mark.skip(reason='the estimator is no longer a function of the image sequence alone: '
+                  'its state filter integrates the controller\'s commands, and its cold '
+                  'starts and full-frame searches run in threads of their own (issue 11), '
+                  'so a replay of the images alone cannot give the recorded q to 1e-9; '
+                  'the bag and the player are tested in test_bag.py')
 def test_replayed_images_give_the_recorded_estimates(tmp_path, measure):
     wall0 = time.monotonic()
     params = default_config_path()

@@ -35,8 +35,8 @@ from trunk_tools.dds import UDP_PROFILE_PATH
 from trunk_tools.launch import NodeSet
 from trunk_tools.netns import namespaces, unavailable_reason, VethLink
 
-# The parameters file and the goal, shared with the link benchmark: the one-camera file
-# (a vision host with one camera) and a goal that camera follows (bench_link.GOAL_Q).
+# The parameters file and the goal, shared with the link benchmark: the default four
+# cameras and a goal across the workspace (bench_link.GOAL_Q).
 PARAMS_FILE = bench_link.PARAMS_FILE
 GOAL_Q = bench_link.GOAL_Q
 BETA = 1.0                      # 1/s: task gain, the rate lambda of ||e|| (the default)
@@ -44,7 +44,7 @@ FRAME_RATE = 240.0              # Hz of the lockstep loop (dt = 1/240 s of sim t
 POSITION_TOL = 1e-3             # m, the main job's criterion ...
 ANGLE_TOL = math.radians(0.5)   # ... and rad,
 HOLD = 0.2                      # held this long (s of sim time)
-SIM_LIMIT = 10.0                # s of sim time after the first estimate (needs ~4 s)
+SIM_LIMIT = 12.0                # s of sim time after the first estimate (needs ~4 s)
 WALL_LIMIT = 400.0              # s of wall time for the whole run (a loaded machine)
 JOINT_STATE_BYTES = 100         # less than one serialized JointState of 8 joints
 IMAGE_BYTES = 256 * 256         # one mono8 frame

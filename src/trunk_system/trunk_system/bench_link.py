@@ -39,12 +39,10 @@ from trunk_system.workspace import workspace_root
 from trunk_tools.launch import NodeSet
 from trunk_tools.netns import unavailable_reason, VethLink
 
-# The one-camera parameters file: a configuration the nodes handle today (switch to
-# default_config_path() once they handle several cameras).
-PARAMS_FILE = default_config_path().replace('elephant_trunk.yaml', 'one_camera.yaml')
-# A goal the one camera follows the whole way (all four plates seen): the tip pose of
-# this q, 87 mm and 12 deg from home's.
-GOAL_Q = [-0.747, 0.738, 0.551, -0.201, 0.068, -0.487, -0.18, -0.357]
+# The default four cameras, and a goal across the workspace they follow the whole way
+# (the workspace loop test's: the tip 0.38 m from home's).
+PARAMS_FILE = default_config_path()
+GOAL_Q = [0.343, 1.075, -2.741, -0.661, 2.059, 2.353, 0.827, 2.184]
 CASES = ('one-host-shm', 'one-host-udp', 'veth-udp')
 IN_FLIGHT = 5   # the last images of the window may still be in flight: not drops
 
