@@ -72,11 +72,11 @@ def run_case(case: str, args, out: str, domain: int) -> Dict[str, object]:
                                                  args.duration, args.duration + 90.0),
                           env={'ROS_AUTOMATIC_DISCOVERY_RANGE': discovery}, prefix=vision,
                           required=False)
-        parameters = {'frame_rate': args.rate, 'pixel_noise': args.noise}
-        build('vision-host', PARAMS_FILE, {}, '', parameters=parameters, sim=True,
+        camera = {'simulator': {'frame_rate': args.rate, 'pixel_noise': args.noise}}
+        build('vision-host', PARAMS_FILE, {}, '', sim=True, node_parameters=camera,
               discovery_range=discovery, prefix=vision, nodes=nodes)
-        build('control-host', PARAMS_FILE, {}, '', parameters=parameters,
-              discovery_range=discovery, prefix=control, nodes=nodes)
+        build('control-host', PARAMS_FILE, {}, '', discovery_range=discovery,
+              prefix=control, nodes=nodes)
         rx0 = {s: link.rx_bytes(s) for s in ('a', 'b')} if link else {}
         with nodes:
             dead = nodes.wait(timeout=args.duration + 120.0, until=lambda: not watch.running)

@@ -10,7 +10,7 @@ Prints:
   render_frame(), which also works out occlusion, at 256 x 256);
 - the frame rate the simulator node holds in real time at 955 Hz: the node runs in a
   subprocess (python -m trunk_sim.simulator_node), this process counts the images
-  it receives on camera/image_raw and reads the rate the node reports on /diagnostics;
+  it receives on the first camera's image_raw and reads the rate the node reports on /diagnostics;
 - the lockstep rate: frames per second when a stand-in controller (in this process)
   answers every frame at once.
 No asserts: figures only.
@@ -82,7 +82,9 @@ def bench_node_realtime(seconds: float) -> None:
     node = rclpy.create_node('bench_sim_counter')
     stamps = []
     rates = []
-    node.create_subscription(Image, 'camera/image_raw',
+    # the first camera of the description: every camera of a frame set shares its stamp
+    first = RobotConfig.from_yaml(default_config_path()).camera_names[0]
+    node.create_subscription(Image, f'{first}/image_raw',
                              lambda m: stamps.append(time.monotonic()), SENSOR_QOS)
 
     def on_diag(msg):
