@@ -234,7 +234,7 @@ def _play_paced(player, start_ns, expected, replayed, lock):
 
 
 @pytest.mark.skip(reason='the estimator is no longer a function of the image sequence alone: '
-                  'its state filter integrates the controller\'s commands, and its cold '
+                  "its state filter integrates the controller's commands, and its cold "
                   'starts and full-frame searches run in threads of their own (issue 11), '
                   'so a replay of the images alone cannot give the recorded q to 1e-9; '
                   'the bag and the player are tested in test_bag.py')
