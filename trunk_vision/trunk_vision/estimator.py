@@ -412,8 +412,8 @@ class MultiCameraEstimator:
 
     def estimate_full(self, observations: Observations, method=None,
                       q_init: Optional[np.ndarray] = None, allow_cold: bool = True,
-                      sigmas: Optional[Mapping[str, Mapping[int, float]]] = None
-                      ) -> ShapeEstimate:
+                      sigmas: Optional[Mapping[str, Mapping[int, float]]] = None,
+                      check_ambiguity: bool = True) -> ShapeEstimate:
         """
         Estimate with every detail (see ShapeEstimate).
 
@@ -432,6 +432,13 @@ class MultiCameraEstimator:
         sigmas : dict camera -> (dict marker id -> px), optional
             The corner noise of each marker where it is not ``corner_sigma``: e.g. a
             marker whose subpixel refinement failed has ArUco's coarser corners.
+        check_ambiguity : bool
+            Look for another solution of the sections around each unobserved end (a
+            grid search: milliseconds) and report them not valid when there is one.
+            A tracking caller whose prior follows the robot frame by frame passes
+            False: the fit stays on the branch of the prior, which continuity chose,
+            and the check would cost a frame's budget whenever an end goes unseen.
+            The check is always made after a cold start.
 
         """
         method = self.method if method is None else Method(method)
@@ -462,12 +469,14 @@ class MultiCameraEstimator:
                     best = cold
         inliers = pack.subset([v for v, k in enumerate(pack.keys) if k not in best.outliers])
         key = tuple(inliers.anchors)
-        if best.cold_start or self._ambiguity_cache is None or \
+        if not (check_ambiguity or best.cold_start):
+            flagged = set()
+        elif best.cold_start or self._ambiguity_cache is None or \
                 self._ambiguity_cache[0] != key:
             flagged = self._ambiguous_sections(inliers, best)
+            self._ambiguity_cache = (key, flagged)
         else:
             flagged = self._ambiguity_cache[1]
-        self._ambiguity_cache = (key, flagged)
         for s in flagged:
             best.valid[s - 1] = False
         best.end_valid &= np.logical_and.accumulate(best.valid)

@@ -1,5 +1,5 @@
 """
-Compiled kernels of the shape fit (numba, ROS-free).
+Compiled kernels of the shape fit and the state filter (numba, ROS-free).
 
 The corner residuals with their Jacobian through the model and the cameras, and the
 whole Levenberg-Marquardt fit of ``MultiCameraEstimator`` as one compiled function
@@ -11,6 +11,10 @@ Packed observations of V markers: ``sections (V,)`` (1..N), ``local (V, 4, 3)`` 
 corners in their end frames, ``meas (V, 4, 2)`` undistorted pixels, ``KR (V, 3, 3)``
 and ``Kx (V, 3)``: K R0 and K x0 of each marker's camera (``p = KR X + Kx``),
 ``weight (V,)``: corner_sigma over the marker's own corner sigma.
+
+The state filter's correction (``kalman_update``) and its published uncertainty
+(``filter_output``) are here too: a frame set's filter work is a few small matrix
+products, whose numpy calls cost more than the arithmetic.
 """
 
 import math
@@ -546,6 +550,122 @@ def quad_problem(c, width, height, min_side):
     return 0
 
 
+@njit(cache=True)
+def _wrap(a):
+    """Wrap an angle to (-pi, pi] (as trunk_kinematics.wrap_angle)."""
+    w = a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
+    if w <= -math.pi:
+        w += 2.0 * math.pi
+    return w
+
+
+@njit(cache=True)
+def kalman_update(q_p, P_p, idx, z, R, phi_rows):
+    """
+    Return the Kalman correction of (q_p, P_p) by z, a measurement of q_p[idx].
+
+    ``R`` is z's covariance, ``phi_rows`` marks the rows of z that are twists (their
+    innovation wrapped). Returns ``(q_c, P_c, d2, ok)``: the corrected state (every
+    twist of q_c wrapped, P_c in Joseph form, symmetric), the squared Mahalanobis
+    distance of the innovation, and False (with q_p, P_p, nan) when the innovation
+    covariance is not positive definite.
+    """
+    m = idx.size
+    n = q_p.size
+    S = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            S[i, j] = 0.5 * (P_p[idx[i], idx[j]] + P_p[idx[j], idx[i]]) + R[i, j]
+    L = np.zeros((m, m))
+    for j in range(m):
+        d = S[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return q_p.copy(), P_p.copy(), np.nan, False
+        L[j, j] = math.sqrt(d)
+        for i in range(j + 1, m):
+            v = S[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / L[j, j]
+    nu = np.empty(m)
+    for i in range(m):
+        nu[i] = z[i] - q_p[idx[i]]
+        if phi_rows[i]:
+            nu[i] = _wrap(nu[i])
+    # w = L^-1 nu; d2 = |w|^2
+    w = np.empty(m)
+    for i in range(m):
+        v = nu[i]
+        for k in range(i):
+            v -= L[i, k] * w[k]
+        w[i] = v / L[i, i]
+    d2 = 0.0
+    for i in range(m):
+        d2 += w[i] * w[i]
+    # K = P H^T S^-1, from S X = H P (X = K^T, m x n) by the two triangular solves
+    X = np.empty((m, n))
+    for c in range(n):
+        for i in range(m):
+            v = P_p[c, idx[i]]
+            for k in range(i):
+                v -= L[i, k] * X[k, c]
+            X[i, c] = v / L[i, i]
+        for i in range(m - 1, -1, -1):
+            v = X[i, c]
+            for k in range(i + 1, m):
+                v -= L[k, i] * X[k, c]
+            X[i, c] = v / L[i, i]
+    K = X.T.copy()
+    q_c = q_p + K @ nu
+    for j in range(0, n, 2):
+        q_c[j] = _wrap(q_c[j])
+    A = np.eye(n)
+    for i in range(m):
+        for r in range(n):
+            A[r, idx[i]] -= K[r, i]
+    P_c = A @ P_p @ A.T + K @ R @ K.T
+    return q_c, 0.5 * (P_c + P_c.T), d2, True
+
+
+@njit(cache=True)
+def filter_output(J, P, R_tip, n):
+    """
+    Return the position std of each section end (n,) and the tip pose covariance (6, 6).
+
+    ``J`` (n + 3, 3, 2N): the Jacobians of the n end frame origins, then of the tip
+    frame's unit axes (points 1 m along x, y, z of the tip frame); ``R_tip`` the tip
+    rotation. The tip's angular Jacobian is 1/2 sum_i r_i x dr_i/dq (r_i its axes),
+    exact for any infinitesimal rotation; the covariance is in position, then rotation
+    about the base axes (geometry_msgs/PoseWithCovariance).
+    """
+    m = P.shape[0]
+    pos_std = np.empty(n)
+    for s in range(n):
+        JP = J[s] @ P
+        tr = 0.0
+        for i in range(3):
+            for k in range(m):
+                tr += JP[i, k] * J[s, i, k]
+        pos_std[s] = math.sqrt(max(tr, 0.0))
+    J_pose = np.zeros((6, m))
+    for i in range(3):
+        for k in range(m):
+            J_pose[i, k] = J[n - 1, i, k]
+    for a in range(3):
+        r0, r1, r2 = R_tip[0, a], R_tip[1, a], R_tip[2, a]
+        for k in range(m):
+            d0 = J[n + a, 0, k] - J[n - 1, 0, k]
+            d1 = J[n + a, 1, k] - J[n - 1, 1, k]
+            d2 = J[n + a, 2, k] - J[n - 1, 2, k]
+            J_pose[3, k] += 0.5 * (r1 * d2 - r2 * d1)
+            J_pose[4, k] += 0.5 * (r2 * d0 - r0 * d2)
+            J_pose[5, k] += 0.5 * (r0 * d1 - r1 * d0)
+    C = J_pose @ P @ J_pose.T
+    return pos_std, 0.5 * (C + C.T)
+
+
 def warm_up() -> None:
     """Run every kernel of this module (and trunk_kinematics') once."""
     _kin.warm_up()
@@ -561,6 +681,9 @@ def warm_up() -> None:
     weight = np.ones(2)
     residuals_jacobian(q, lengths, sections, local, meas, KR, Kx, weight, 4, False)
     section_stds(q, lengths, np.eye(4), 2)
+    kalman_update(q, np.eye(4), np.array([0, 1], np.int64), q[:2].copy(), np.eye(2),
+                  np.array([True, False]))
+    filter_output(np.zeros((5, 3, 4)), np.eye(4), np.eye(3), 2)
     img = np.zeros((32, 32), np.uint8)
     img[8:24, 8:24] = 200
     quad = np.array([[[8.0, 8.0], [23.0, 8.0], [23.0, 23.0], [8.0, 23.0]]])

@@ -154,7 +154,7 @@ class VisionPipeline:
             return None
         if self.filter.time is not None and t < self.filter.time:
             return self.filter.current().q
-        return self.filter.predict(t).q
+        return self.filter.predict_q(t)
 
     def expected(self, q: np.ndarray) -> Dict[str, Dict[int, np.ndarray]]:
         """Return per camera the raw corners of the markers it should see at q."""
@@ -167,9 +167,11 @@ class VisionPipeline:
 
         With ``expected`` (that camera's predictions), each marker is refined from its
         prediction (MarkerDetector.track), or from where the full-frame search found it
-        after tracking lost it; a marker tracking loses is looked for in a small window
-        around its prediction in the same image (tracking needs a marker's quiet
-        border, ArUco does not). Without, a full-frame detection.
+        after tracking lost it; a marker tracking loses that it held in the camera's
+        previous frame set is looked for in a small window around its prediction in
+        the same image (tracking needs a marker's quiet border, ArUco does not). One
+        that stays lost (covered, say) is left to the full-frame search, so that its
+        cost does not recur on every frame. Without, a full-frame detection.
         """
         detector = self.detectors[name]
         if expected is None:
@@ -180,16 +182,18 @@ class VisionPipeline:
         wanted.update(self.reacquired[name])
         self.reacquired[name] = {}
         det = detector.track(image, wanted)
-        if det.lost:
-            self._recover(detector, image, det, wanted)
+        fresh = [m for m in det.lost if m not in self.lost[name]]
+        if fresh:
+            self._recover(detector, image, det, wanted, fresh)
         self.lost[name] = tuple(det.lost)
         return det
 
     @staticmethod
     def _recover(detector: MarkerDetector, image: np.ndarray, det: Detection,
-                 wanted: Mapping[int, np.ndarray]) -> None:
+                 wanted: Mapping[int, np.ndarray], markers: Sequence[int]) -> None:
+        """Look for ``markers`` (lost by tracking) in windows around their predictions."""
         h, w = image.shape
-        for m in list(det.lost):
+        for m in markers:
             c = wanted[m]
             margin = max(6.0, 0.25 * float(np.ptp(c[:, 0]) + np.ptp(c[:, 1])))
             x0 = int(max(0, np.floor(c[:, 0].min() - margin)))
@@ -234,9 +238,16 @@ class VisionPipeline:
         return obs, sigmas
 
     def fit(self, obs, sigmas, prior: Optional[np.ndarray], method=None) -> ShapeEstimate:
-        """Return the warm-started fit of every camera's markers (no cold start)."""
+        """
+        Return the warm-started fit of every camera's markers (no cold start).
+
+        The prior follows the robot frame set by frame set, so the fit stays on its
+        branch: no search for another solution around unobserved ends (the cold
+        start makes it).
+        """
         return self.estimator.estimate_full(obs, method=method, q_init=prior,
-                                            allow_cold=False, sigmas=sigmas)
+                                            allow_cold=False, sigmas=sigmas,
+                                            check_ambiguity=prior is None)
 
     @staticmethod
     def needs_cold_start(fit: ShapeEstimate) -> bool:
@@ -251,8 +262,9 @@ class VisionPipeline:
                 self.filter.correct(t, fit)
             if not self.filter.initialised:
                 return FrameEstimate(None, 'filter not initialised')
+            # the correction leaves the filter at the later of t and its time
             out = self.filter.predict(t) if self.filter.time is None or \
-                t >= self.filter.time else self.filter.current()
+                t > self.filter.time else self.filter.current()
             return FrameEstimate(out.q.copy() if out.valid else None, out.status.value, out)
         if fit is None:
             return FrameEstimate(None, 'no fit')

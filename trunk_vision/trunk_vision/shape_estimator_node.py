@@ -182,6 +182,7 @@ class _CameraSlot:
         self.last_stamp_ns: Optional[int] = None   # of the newest image accepted
         self.drops: Optional[DropCounter] = None
         self.info_drops: Optional[DropCounter] = None
+        self.info_key: Optional[tuple] = None   # of the camera_info last taken
 
 
 class ShapeEstimatorNode(Node):
@@ -352,16 +353,22 @@ class ShapeEstimatorNode(Node):
         """Take K, D and the size from camera_info; a bad one never replaces a good one."""
         slot = self.slots[name]
         try:
+            # the same camera_info comes with every image: the one taken is not re-checked
+            key = (tuple(msg.k), tuple(msg.d), msg.distortion_model, msg.width, msg.height)
+            if key == slot.info_key:
+                return
             camera, reason = camera_from_info(msg, slot.model)
             if camera is None:
                 slot.info_drops.drop(reason)
                 return
             if np.array_equal(camera.K, slot.model.K) and \
                     np.array_equal(camera.distortion, slot.model.distortion):
+                slot.info_key = key
                 return
             with self._lock:
                 self.pipeline.set_camera(camera)
                 slot.model = camera
+            slot.info_key = key
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             slot.info_drops.drop(f'error {type(err).__name__}: {err}')
 

@@ -56,6 +56,7 @@ import numpy as np
 from scipy.special import chdtri
 from trunk_kinematics import TrunkModel, wrap_angle
 
+from . import kernels as _kernels
 from .estimator import points_jacobian, ShapeEstimate
 
 
@@ -200,10 +201,13 @@ class StateFilter:
     def reset(self) -> None:
         """Forget the state and the commands: nothing is valid until the next fit."""
         self._commands: List[Tuple[float, np.ndarray]] = []
+        self._stamps: List[float] = []        # the commands' stamps, for bisect
         self._anchor: Optional[Tuple[float, np.ndarray, np.ndarray]] = None
         self._time: Optional[float] = None
         self._q: Optional[np.ndarray] = None
         self._P: Optional[np.ndarray] = None
+        self._predicted: Optional[Tuple[float, float]] = None
+        """(anchor time, time) of the prediction in _q, _P while no command came since."""
         self._outliers = 0
 
     @property
@@ -238,19 +242,21 @@ class StateFilter:
         qdot = self.model.check_q(qdot).copy()
         if not np.all(np.isfinite(qdot)) or not np.isfinite(stamp):
             raise ValueError('a command needs a finite stamp and velocity')
+        self._predicted = None
         stamp = float(stamp)
-        stamps = [t for t, _ in self._commands]
+        stamps = self._stamps
         i = bisect.bisect_left(stamps, stamp)
         if i < len(stamps) and stamps[i] == stamp:
             self._commands[i] = (stamp, qdot)
         else:
             self._commands.insert(i, (stamp, qdot))
+            stamps.insert(i, stamp)
         if self._anchor is not None:
             self._prune(self._anchor[0])
 
     def command_at(self, t: float) -> np.ndarray:
         """Return the command in force at t (2N,): the latest not after t, zero if stale."""
-        stamps = [s for s, _ in self._commands]
+        stamps = self._stamps
         i = bisect.bisect_right(stamps, t) - 1
         if i < 0 or t - stamps[i] > self.command_timeout:
             return np.zeros(self.model.n_joints)
@@ -258,29 +264,40 @@ class StateFilter:
 
     def _prune(self, t: float) -> None:
         """Drop the commands before t except the one in force at t."""
-        stamps = [s for s, _ in self._commands]
-        i = bisect.bisect_right(stamps, t) - 1
+        i = bisect.bisect_right(self._stamps, t) - 1
         if i > 0:
             del self._commands[:i]
+            del self._stamps[:i]
 
     def _propagate(self, q: np.ndarray, P: np.ndarray, t0: float, t1: float
                    ) -> Tuple[np.ndarray, np.ndarray]:
         """Predict (q, P) from t0 to t1 >= t0 over the intervals of constant command."""
+        if t1 <= t0:
+            return q.copy(), P.copy()
         q = q.copy()
         var = np.zeros(q.size)
         cuts = {t0, t1}
-        for s, _ in self._commands:
+        # the commands that can change the velocity inside (t0, t1): stamped in
+        # (t0 - command_timeout, t1)
+        stamps = self._stamps
+        lo = bisect.bisect_right(stamps, t0 - self.command_timeout)
+        hi = bisect.bisect_left(stamps, t1)
+        for s in stamps[lo:hi]:
             for b in (s, s + self.command_timeout):
                 if t0 < b < t1:
                     cuts.add(b)
         cuts = sorted(cuts)
         for a, b in zip(cuts[:-1], cuts[1:]):
             dt = b - a
+            if dt <= 0.0:
+                continue
             c = self.command_at(0.5 * (a + b))      # constant over (a, b)
             q = self.model.clip_to_limits(q + c * dt)
             var += (self.process_var + self.slip2 * c * c) * dt
         q[0::2] = wrap_angle(q[0::2])
-        return q, P + np.diag(var)
+        P = P.copy()
+        P[np.diag_indices(q.size)] += var
+        return q, P
 
     # ------------------------------------------------------------ public API
     def predict(self, t: float) -> FilteredState:
@@ -295,6 +312,18 @@ class StateFilter:
             self._advance(t)
         return self._output(t)
 
+    def predict_q(self, t: float) -> Optional[np.ndarray]:
+        """
+        Predict q at t (s) and make t the filter's time, as ``predict`` does.
+
+        Only q (2N,): none of the published uncertainty is computed (the prior of the
+        tracking, once per frame set). None before initialisation.
+        """
+        if self._anchor is None:
+            return None
+        self._advance(float(t))
+        return self._q.copy()
+
     def _advance(self, t: float) -> None:
         """Predict the state from the anchor to t and make t the filter's time."""
         t_anchor, q_a, P_a = self._anchor
@@ -306,9 +335,12 @@ class StateFilter:
             t_new = t - self.max_lag
             q_a, P_a = self._propagate(q_a, P_a, t_anchor, t_new)
             self._anchor = (t_new, q_a, P_a)
+            self._predicted = None
             t_anchor = t_new
             self._prune(t_anchor)
-        self._q, self._P = self._propagate(q_a, P_a, t_anchor, t)
+        if self._predicted != (t_anchor, t):
+            self._q, self._P = self._propagate(q_a, P_a, t_anchor, t)
+            self._predicted = (t_anchor, t)
         self._time = t
 
     def current(self) -> FilteredState:
@@ -363,17 +395,18 @@ class StateFilter:
             return self._initialise(t, q0, np.diag(self.unmeasured_var), idx, z, R,
                                     sections, CorrectionStatus.INITIALISED, t)
         t_later = max(t, self._time)
-        q_p, P_p = self._propagate(self._anchor[1], self._anchor[2], self._anchor[0], t)
-        innovation = z - q_p[idx]
-        innovation[phi_rows] = wrap_angle(innovation[phi_rows])
-        S = P_p[np.ix_(idx, idx)] + R
-        try:
-            L = np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:
+        if self._predicted == (self._anchor[0], t):
+            q_p, P_p = self._q, self._P      # predicted for this frame set's prior
+        else:
+            q_p, P_p = self._propagate(self._anchor[1], self._anchor[2], self._anchor[0], t)
+        # the gain through the Cholesky factor of the innovation covariance; Joseph
+        # form keeps P symmetric positive semi-definite (one compiled kernel)
+        q_c, P_c, d2, ok = _kernels.kalman_update(q_p, P_p, idx.astype(np.int64), z, R,
+                                                  phi_rows)
+        if not ok:
             return CorrectionResult(CorrectionStatus.NO_COVARIANCE, dof=idx.size,
                                     measured_sections=sections)
-        w = np.linalg.solve(L, innovation)
-        d2 = float(w @ w)
+        d2 = float(d2)
         if d2 > self._gate[idx.size]:
             self._outliers += 1
             if self._outliers > self.max_outliers:
@@ -383,16 +416,7 @@ class StateFilter:
                 return result
             self._advance(t_later)
             return CorrectionResult(CorrectionStatus.OUTLIER, d2, idx.size, sections)
-        # gain K = P H^T S^-1 through the Cholesky factor; Joseph form keeps P symmetric
-        # positive semi-definite
-        PHt = P_p[:, idx]
-        K = np.linalg.solve(L.T, np.linalg.solve(L, PHt.T)).T
-        q_c = q_p + K @ innovation
-        q_c[0::2] = wrap_angle(q_c[0::2])
-        A = np.eye(q_p.size)
-        A[:, idx] -= K
-        P_c = A @ P_p @ A.T + K @ R @ K.T
-        self._set_anchor(t, q_c, 0.5 * (P_c + P_c.T), t_later)
+        self._set_anchor(t, q_c, P_c, t_later)
         return CorrectionResult(CorrectionStatus.APPLIED, d2, idx.size, sections)
 
     # ------------------------------------------------------------ helpers
@@ -410,6 +434,7 @@ class StateFilter:
     def _set_anchor(self, t: float, q: np.ndarray, P: np.ndarray, t_later: float) -> None:
         """Make (t, q, P) the corrected state and predict it to t_later."""
         self._anchor = (t, q, P)
+        self._predicted = None
         self._outliers = 0
         self._prune(t)
         self._advance(t_later)
@@ -422,17 +447,11 @@ class StateFilter:
                                  np.full(n, np.inf), None, None)
         q, P = self._q, self._P
         T, _, J = points_jacobian(self.model, q, self._sections, self._local)
-        J_ends = J[:n]                                           # (N, 3, 2N)
-        cov_ends = np.einsum('sij,jk,slk->sil', J_ends, P, J_ends)
-        pos_std = np.sqrt(np.maximum(np.trace(cov_ends, axis1=1, axis2=2), 0.0))
         # the tip's axes r_i = R e_i move by J_axis_i dq = omega x r_i; the rotation rate
         # is omega = 1/2 sum_i r_i x (d r_i / dq), exact for any infinitesimal rotation
-        R_tip = T[-1, :3, :3]
-        J_axes = J[n:] - J[n - 1][None]                          # (3, 3, 2N)
-        J_rot = 0.5 * np.cross(R_tip.T[:, :, None], J_axes, axis=1).sum(axis=0)
-        J_pose = np.vstack([J[n - 1], J_rot])                    # (6, 2N)
-        tip_cov = J_pose @ P @ J_pose.T
+        pos_std, tip_cov = _kernels.filter_output(np.ascontiguousarray(J), P,
+                                                  np.ascontiguousarray(T[-1, :3, :3]), n)
         valid = bool(np.all(pos_std <= self.max_position_std))
         status = FilterStatus.OK if valid else FilterStatus.UNCERTAIN
         return FilteredState(t, status, valid, q.copy(), P.copy(), pos_std, T[-1].copy(),
-                             0.5 * (tip_cov + tip_cov.T))
+                             tip_cov)
