@@ -38,12 +38,13 @@ one-camera file), reliable depth 5 (a best-effort, sensor-data subscriber matche
 <camera>/camera_info (sensor_msgs/CameraInfo, plumb_bob; K, D, P of the camera, P =
 [K | 0]), reliable depth 5, the image's stamp.
 trunk/markers_seen_true (diagnostic_msgs/DiagnosticArray, reliable depth 10, stamped
-with the frame): ground truth of which markers each camera's image shows. One status
-per camera (name = the camera's name, hardware_id its frame id, message "n of M
-markers seen"), with a KeyValue per marker (key = the marker id, value = the
-trunk_sim.PlateView name: SEEN, HIDDEN, OUTSIDE, FACING_AWAY, OBLIQUE, TOO_SMALL,
-BEHIND). A blanked camera's status says "blank" and a silent one's "silent", with no
-KeyValues (their images show no marker). For evaluation only.
+with the frame; published only while it has a subscriber, since the occlusion
+bookkeeping costs a fifth of the rendering): ground truth of which markers each
+camera's image shows. One status per camera (name = the camera's name, hardware_id
+its frame id, message "n of M markers seen"), with a KeyValue per marker (key = the
+marker id, value = the trunk_sim.PlateView name: SEEN, HIDDEN, OUTSIDE, FACING_AWAY,
+OBLIQUE, TOO_SMALL, BEHIND). A blanked camera's status says "blank" and a silent
+one's "silent", with no KeyValues (their images show no marker). For evaluation only.
 trunk/joint_states_true (sensor_msgs/JointState: position = true q, velocity = the
 mean q dot applied over the last step), reliable depth 10. Ground truth, for
 evaluation only.
@@ -388,6 +389,8 @@ class TrunkSimulator(Node):
         q = self.robot.q
         scene = self.rig.scene(q)
         out = []       # (camera name, Image)
+        # the occlusion bookkeeping (a label image per camera) only for a subscriber
+        truth = self.seen_pub.get_subscription_count() > 0
         seen = DiagnosticArray()
         seen.header.stamp = stamp
         for cam in self.rig:
@@ -403,14 +406,16 @@ class TrunkSimulator(Node):
                 out.append((name, image_msg(self._black[name], stamp, cam.camera.frame_id)))
                 continue
             t0 = time.perf_counter()
-            result = cam.render_scene(scene, self._spheres)
+            result = cam.render_scene(scene, self._spheres, labels=truth)
             msg = image_msg(result.image, stamp, cam.camera.frame_id)
             self._render_times[name].append(time.perf_counter() - t0)
             out.append((name, msg))
-            views = result.view
-            status.values = [KeyValue(key=str(i), value=v.name) for i, v in views.items()]
-            n_seen = sum(1 for v in views.values() if v is PlateView.SEEN)
-            status.message = f'{n_seen} of {len(views)} markers seen'
+            if truth:
+                views = result.view
+                status.values = [KeyValue(key=str(i), value=v.name)
+                                 for i, v in views.items()]
+                n_seen = sum(1 for v in views.values() if v is PlateView.SEEN)
+                status.message = f'{n_seen} of {len(views)} markers seen'
         self.frame += 1
         self._diag_frames += 1
         self.waiting = self.lockstep
@@ -421,7 +426,8 @@ class TrunkSimulator(Node):
             info = self.camera_infos[name]
             info.header.stamp = stamp
             self.info_pubs[name].publish(info)
-        self.seen_pub.publish(seen)
+        if truth:
+            self.seen_pub.publish(seen)
         self.truth_pub.publish(make_joint_state(self.names, stamp, BASE_FRAME,
                                                 position=q, velocity=self.last_qdot))
 

@@ -1,10 +1,10 @@
 """
 The vision pipeline of the shape estimator, frame set by frame set; ROS-free.
 
-One implementation for the node (which runs its steps in threads: tracking per camera
-in parallel, the cold start and the full-frame search off the tracking path) and for
-the in-process lockstep evaluation (which runs them one after another, on the same
-frame set). Per frame set at time t:
+One implementation for the node (which runs the cold start and the full-frame search
+in threads of their own, off the tracking path) and for the in-process lockstep
+evaluation (which runs them one after another, on the same frame set). Per frame set
+at time t:
 
 1. ``prior(t)``: q predicted at t by the state filter from the commanded q dot (or
    the last fit without the filter); None before the first successful cold start.
@@ -286,19 +286,30 @@ class VisionPipeline:
         ok = fit.status in (EstimateStatus.OK, EstimateStatus.PARTIAL) and fit.valid.any()
         return fit if ok else None
 
-    def restart_from(self, t: float, fit: ShapeEstimate) -> None:
-        """Restart the filter (and the next warm fit) from a cold start's fit at t."""
-        self.filter.reset()
+    def restart_from(self, t: float, fit: ShapeEstimate) -> bool:
+        """
+        Restart the filter (and the next warm fit) from a cold start's fit at t.
+
+        The commands are kept, so that the prediction from t to the newest frame set
+        follows what the robot was told meanwhile (the node's cold start runs while
+        frames keep coming). When the filter has been corrected after t (tracking
+        came back on its own while the cold start ran) the older fit is not taken:
+        returns False.
+        """
+        after = self.filter.corrected_at
+        if after is not None and after > t:
+            return False
+        self.filter.reset(keep_commands=True)
         self.filter.correct(t, fit)
         self.estimator.q_prev = fit.q.copy()
+        return True
 
     def cold(self, t: float, observations, sigmas) -> bool:
         """Cold-start on these observations; on success restart from the fit (True)."""
         fit = self.cold_fit(observations, sigmas)
         if fit is None:
             return False
-        self.restart_from(t, fit)
-        return True
+        return self.restart_from(t, fit)
 
     def step(self, t: float, images: Optional[Mapping[str, np.ndarray]] = None,
              corners: Optional[Mapping[str, Mapping[int, np.ndarray]]] = None,

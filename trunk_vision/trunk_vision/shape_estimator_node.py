@@ -7,8 +7,8 @@ worker. The worker groups the cameras' frames by stamp (exactly equal stamps, or
 within ``sync_window`` for unsynchronised cameras: the newest complete set, or what has
 come when ``set_timeout`` passes; a camera silent for ``silent_after`` is not waited
 for), tracks each camera's markers from corners predicted at the frame's stamp
-(``MarkerDetector.track``: windows around the prediction, no search; the cameras in
-parallel threads, OpenCV releases the GIL), undistorts them through each camera's
+(``MarkerDetector.track``: windows around the prediction, no search; one camera after
+another), undistorts them through each camera's
 model, and fits q to every camera's corners at once (``MultiCameraEstimator``, a warm
 start). The state filter (``StateFilter``) predicts q from the commanded q dot
 (``trunk/velocity_command``) and corrects it with each fit: a section unseen for some
@@ -41,7 +41,8 @@ trunk/joint_states (sensor_msgs/JointState, position = q), stamped with the imag
 stamp, one per frame set whose estimate is valid.
 trunk/tip_pose (geometry_msgs/PoseStamped), trunk/tip_pose_covariance
 (geometry_msgs/PoseWithCovarianceStamped: the filter's tip covariance),
-trunk/section_poses (geometry_msgs/PoseArray).
+trunk/section_poses (geometry_msgs/PoseArray): with the same stamps, each built and
+published while it has a subscriber.
 vision/debug_image (sensor_msgs/Image, bgr8): every camera side by side, detected
 corners (green) and the fitted model's corners (red), at most every debug_period of
 the node clock.
@@ -81,6 +82,7 @@ from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
@@ -182,7 +184,7 @@ class _CameraSlot:
         self.last_stamp_ns: Optional[int] = None   # of the newest image accepted
         self.drops: Optional[DropCounter] = None
         self.info_drops: Optional[DropCounter] = None
-        self.info_key: Optional[tuple] = None   # of the camera_info last taken
+        self.info_key: Optional[bytes] = None   # of the camera_info last taken
 
 
 class ShapeEstimatorNode(Node):
@@ -232,7 +234,8 @@ class ShapeEstimatorNode(Node):
         self._running = True
         self.capture_pending = False
         self.counts = {'frame sets': 0, 'published': 0, 'cold starts': 0,
-                       'cold starts ok': 0, 'sets incomplete': 0}
+                       'cold starts ok': 0, 'cold starts overtaken': 0,
+                       'sets incomplete': 0}
         self.no_estimate: Dict[str, int] = {}
         self.frame_times: List[float] = []
         self.last_rms = math.nan
@@ -253,16 +256,15 @@ class ShapeEstimatorNode(Node):
         for name in self.slots:
             self.create_subscription(Image, f'{name}/image_raw',
                                      lambda msg, n=name: self.on_image(n, msg), NEWEST_ONLY)
+            # raw: the same camera_info comes with every image, and is compared as bytes
             self.create_subscription(CameraInfo, f'{name}/camera_info',
-                                     lambda msg, n=name: self.on_camera_info(n, msg),
-                                     SENSOR_QOS)
+                                     lambda raw, n=name: self.on_camera_info(n, raw),
+                                     SENSOR_QOS, raw=True)
         self.create_subscription(JointState, 'trunk/velocity_command', self.on_command,
                                  RELIABLE_QOS)
         self.create_service(Trigger, 'capture_reference', self.on_capture_reference)
         self.create_timer(p('diagnostics_period'), self.publish_diagnostics)
 
-        self._pool = ThreadPoolExecutor(max_workers=max(1, len(self.slots)),
-                                        thread_name_prefix='detect')
         self._cold_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix='cold')
         self._worker = threading.Thread(target=self._run, name='estimate', daemon=True)
         self._searcher = threading.Thread(target=self._search, name='search', daemon=True)
@@ -291,7 +293,6 @@ class ShapeEstimatorNode(Node):
             self._cond.notify_all()
         self._worker.join(timeout=2.0)
         self._searcher.join(timeout=2.0)
-        self._pool.shutdown(wait=False, cancel_futures=True)
         self._cold_pool.shutdown(wait=False, cancel_futures=True)
         return super().destroy_node()
 
@@ -349,14 +350,24 @@ class ShapeEstimatorNode(Node):
             slot.last_rx = frame.received
             self._cond.notify_all()
 
-    def on_camera_info(self, name: str, msg: CameraInfo) -> None:
-        """Take K, D and the size from camera_info; a bad one never replaces a good one."""
+    def on_camera_info(self, name: str, raw) -> None:
+        """
+        Take K, D and the size from camera_info; a bad one never replaces a good one.
+
+        ``raw``: the serialised message (or a CameraInfo). One whose bytes after the
+        stamp equal those of the one last taken is the same camera: not deserialised
+        or checked again.
+        """
         slot = self.slots[name]
         try:
-            # the same camera_info comes with every image: the one taken is not re-checked
-            key = (tuple(msg.k), tuple(msg.d), msg.distortion_model, msg.width, msg.height)
-            if key == slot.info_key:
-                return
+            if isinstance(raw, CameraInfo):
+                msg, key = raw, None
+            else:
+                # CDR: 4 bytes of encapsulation, then the stamp (8), then the rest
+                key = bytes(raw[:4]) + bytes(raw[12:])
+                if key == slot.info_key:
+                    return
+                msg = deserialize_message(raw, CameraInfo)
             camera, reason = camera_from_info(msg, slot.model)
             if camera is None:
                 slot.info_drops.drop(reason)
@@ -456,10 +467,10 @@ class ShapeEstimatorNode(Node):
         with self._lock:
             prior = self.pipeline.prior(t)
         expected = None if prior is None else self.pipeline.expected(prior)
-        jobs = {n: self._pool.submit(self._track, n, f,
-                                     None if expected is None else expected.get(n, {}))
+        # one camera after another: the tracking kernels hold the GIL, so threads would
+        # add switches and no speed
+        dets = {n: self._track(n, f, None if expected is None else expected.get(n, {}))
                 for n, f in frames.items()}
-        dets = {n: job.result() for n, job in jobs.items()}
         raw = {n: d.corners for n, d in dets.items()}
         observations, sigmas = self.pipeline.observations(dets)
         if self.capture_pending:
@@ -485,19 +496,27 @@ class ShapeEstimatorNode(Node):
 
     def _publish(self, stamp, out, frames, raw, t_start) -> None:
         q = out.q
-        frames_q = self.model.frames(q)
+        # the controller's input first: the time per frame set ends here
         self.joint_pub.publish(make_joint_state(self.names, stamp, position=q))
-        self.tip_pub.publish(pose_stamped(frames_q[-1], stamp))
-        if out.state is not None:
+        self.counts['published'] += 1
+        self.frame_times.append(time.perf_counter() - t_start)
+        # the poses are built only for topics someone listens to (at the camera's rate
+        # they cost a tenth of a frame set)
+        tip, cov, sections = (p.get_subscription_count() > 0 for p in
+                              (self.tip_pub, self.tip_cov_pub, self.sections_pub))
+        if tip or cov or sections:
+            frames_q = self.model.frames(q)
+        if tip:
+            self.tip_pub.publish(pose_stamped(frames_q[-1], stamp))
+        if cov and out.state is not None:
             msg = PoseWithCovarianceStamped()
             msg.header.stamp = stamp
             msg.header.frame_id = BASE_FRAME
             msg.pose.pose = pose_from_matrix(frames_q[-1])
             msg.pose.covariance = [float(v) for v in out.state.tip_covariance.reshape(-1)]
             self.tip_cov_pub.publish(msg)
-        self.sections_pub.publish(pose_array(frames_q[1:], stamp))
-        self.counts['published'] += 1
-        self.frame_times.append(time.perf_counter() - t_start)
+        if sections:
+            self.sections_pub.publish(pose_array(frames_q[1:], stamp))
         self._debug(stamp, frames, raw, q)
 
     # ------------------------------------------------------------ cold starts, search
@@ -515,8 +534,8 @@ class ShapeEstimatorNode(Node):
             fit = self.pipeline.cold_fit(observations, sigmas)   # long: no lock held
             if fit is not None:
                 with self._lock:
-                    self.pipeline.restart_from(t, fit)
-                self.counts['cold starts ok'] += 1
+                    taken = self.pipeline.restart_from(t, fit)
+                self.counts['cold starts ok' if taken else 'cold starts overtaken'] += 1
         except Exception as err:  # noqa: B902 - a worker must survive anything
             self.get_logger().error(f'cold start failed: {err}', throttle_duration_sec=2.0)
         finally:

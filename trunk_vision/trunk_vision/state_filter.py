@@ -198,10 +198,16 @@ class StateFilter:
         self.reset()
 
     # ------------------------------------------------------------ state
-    def reset(self) -> None:
-        """Forget the state and the commands: nothing is valid until the next fit."""
-        self._commands: List[Tuple[float, np.ndarray]] = []
-        self._stamps: List[float] = []        # the commands' stamps, for bisect
+    def reset(self, keep_commands: bool = False) -> None:
+        """
+        Forget the state (nothing is valid until the next fit) and the commands.
+
+        ``keep_commands``: keep the command history (a restart from a cold start's
+        fit of an older frame set predicts from it to now with the commands since).
+        """
+        if not keep_commands or not hasattr(self, '_commands'):
+            self._commands: List[Tuple[float, np.ndarray]] = []
+            self._stamps: List[float] = []        # the commands' stamps, for bisect
         self._anchor: Optional[Tuple[float, np.ndarray, np.ndarray]] = None
         self._time: Optional[float] = None
         self._q: Optional[np.ndarray] = None
@@ -214,6 +220,11 @@ class StateFilter:
     def initialised(self) -> bool:
         """Tell whether a fit has initialised the state."""
         return self._anchor is not None
+
+    @property
+    def corrected_at(self) -> Optional[float]:
+        """Return the time of the last correction (s), None before initialisation."""
+        return None if self._anchor is None else self._anchor[0]
 
     @property
     def time(self) -> Optional[float]:

@@ -31,13 +31,20 @@ import threading
 import time
 from typing import Dict, Optional
 
+from trunk_system import bench_link
 from trunk_system.workspace import workspace_root
 from trunk_tools.dds import apply_dds_environment
 from trunk_tools.launch import NodeSet
 
-# A goal the single camera follows the whole way (its four plates seen): the tip pose
-# of this q, 87 mm and 12 deg from home's (as in the link benchmark).
-GOAL_Q = [-0.747, 0.738, 0.551, -0.201, 0.068, -0.487, -0.18, -0.357]
+# The goals (the tip pose of these q). For the first design's single camera, one whose
+# path from home keeps its four flags in view and uncovered (checked along the
+# model-only path with the simulator's occlusion truth): the tip 0.22 m from home's.
+# Most of the workspace is not like that (eval_vision: one camera determines 11.5 % of
+# random shapes); the single camera stops the loop when a flag stays covered.
+ONE_CAMERA_GOAL_Q = [-2.22, 1.624, 2.327, 2.034, 0.033, -1.586, 2.867, 1.859]
+# For the default set, the workspace goal of the link benchmark and the workspace loop
+# test: the tip 0.38 m from home's.
+DEFAULT_SET_GOAL_Q = bench_link.GOAL_Q
 SEARCH_RATES = (955.0, 700.0, 500.0, 400.0, 300.0, 200.0, 100.0)
 TARGET = 0.99
 
@@ -50,7 +57,7 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / ticks
 
 
-def run_case(params: str, rate: float, duration: float, warmup: float, noise: float,
+def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, noise: float,
              command_mode: str = 'estimate', out: Optional[str] = None) -> Dict[str, object]:
     """Run the loop in real time at ``rate`` and return its figures (see the module doc)."""
     import math
@@ -63,7 +70,7 @@ def run_case(params: str, rate: float, duration: float, warmup: float, noise: fl
 
     cfg = RobotConfig.from_yaml(params)
     model = cfg.model()
-    p_d = model.task_pose(np.array(GOAL_Q))
+    p_d = model.task_pose(np.array(goal_q, dtype=float))
     domain = random.randint(1, 100)
     apply_dds_environment(domain)
     out = out or os.path.join(workspace_root(), 'log', 'bench_loop')
@@ -165,21 +172,21 @@ def main(argv=None) -> int:
     one = default.replace('elephant_trunk.yaml', 'one_camera.yaml')
     rows = []
     print(f'closed loop in real time, 256 x 256, noise {args.noise:g}; figures after '
-          f'{args.warmup:g} s of warm-up; the goal 87 mm from home (converged: 1 mm, 0.5 deg '
-          'by the end)\n', flush=True)
+          f'{args.warmup:g} s of warm-up; goals 0.22 m (one camera) and 0.38 m (the default '
+          'set) from home (converged: 1 mm, 0.5 deg by the end)\n', flush=True)
     if 'one' in args.cases:
         rows.append(('one camera, a command per estimate',
-                     run_case(one, args.rate, args.duration, args.warmup, args.noise,
-                              'estimate', args.out)))
+                     run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
+                              args.noise, 'estimate', args.out)))
     if 'timer' in args.cases:
         rows.append(('one camera, command timer at the camera rate',
-                     run_case(one, args.rate, args.duration, args.warmup, args.noise,
-                              'timer', args.out)))
+                     run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
+                              args.noise, 'timer', args.out)))
     best = None
     if 'default' in args.cases:
         for rate in [r for r in SEARCH_RATES if r <= args.rate]:
-            r = run_case(default, rate, args.search_duration, args.warmup, args.noise,
-                         'estimate', args.out)
+            r = run_case(default, DEFAULT_SET_GOAL_Q, rate, args.search_duration, args.warmup,
+                         args.noise, 'estimate', args.out)
             rows.append((f'default set (4 cameras) at {rate:g} Hz', r))
             if 'error' not in r and min(r['estimated_share'], r['commanded_share']) >= TARGET:
                 best = rate

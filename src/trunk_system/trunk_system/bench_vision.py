@@ -79,13 +79,13 @@ def main(argv=None) -> int:
     print('| cameras | median (ms) | p99 (ms) | per extra camera (ms, median) '
           '| frame sets estimated |')
     print('|---|---|---|---|---|')
-    # the first design's camera sees its four flags only near home: the move from home
-    # to a goal 87 mm away that it follows (the real-time benchmark's)
-    from trunk_system.bench_loop import GOAL_Q
+    # the first design's camera sees its four flags only in parts of the workspace: the
+    # move from home to the goal of the real-time benchmark's single camera
+    from trunk_system.bench_loop import ONE_CAMERA_GOAL_Q
     u = np.linspace(0.0, 1.0, args.frames)[:, None]
-    qs_one = (0.5 - 0.5 * np.cos(np.pi * u)) * np.array(GOAL_Q)[None, :]
+    qs_one = (0.5 - 0.5 * np.cos(np.pi * u)) * np.array(ONE_CAMERA_GOAL_Q)[None, :]
     t, n = _time_pipeline(one, ['camera'], qs_one, args.rate, args.seed)
-    print(f'| the single camera of one_camera.yaml (flags; home to a goal 87 mm away) '
+    print(f'| the single camera of one_camera.yaml (flags; home to a goal 0.22 m away) '
           f'| {np.median(t):.3f} | {np.percentile(t, 99):.3f} | - '
           f'| {n} / {len(t)} |', flush=True)
     qs = _trajectory(model, args.frames, args.rate, args.seed)
