@@ -207,7 +207,8 @@ class TrunkSimulator(Node):
         self.waiting = False
         self.counts = {'commands received': 0, 'frames with stale command': 0,
                        'steps clipped velocity': 0, 'steps clipped curvature': 0,
-                       'lockstep timeouts': 0, 'obstacles ignored (over max_obstacles)': 0}
+                       'lockstep timeouts': 0, 'obstacles ignored (over max_obstacles)': 0,
+                       'frames missed (real time behind the set rate)': 0}
         self.drops = DropCounter(self, 'velocity commands')
         self.marker_drops = DropCounter(self, 'obstacle markers')
         self._render_times = {name: [] for name in self.rig.names}
@@ -362,6 +363,10 @@ class TrunkSimulator(Node):
         try:
             now = time.monotonic()
             if self._last_tick is not None:
+                # periods that passed without a frame: the node could not keep the rate
+                late = int((now - self._last_tick) * self.frame_rate + 0.5) - 1
+                if late > 0:
+                    self.counts['frames missed (real time behind the set rate)'] += late
                 dt = min(now - self._last_tick, MAX_REALTIME_STEP)
                 if dt > 0.0:
                     self._step(self.current_command(), dt)

@@ -184,8 +184,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     domain = args.domain_id if args.domain_id is not None else random.randint(1, 100)
     apply_dds_environment(domain)
     lockstep = args.mode == 'lockstep'
+    # frequent diagnostics of every node: the summary counts the frames at each stage
     sim_params = {'frame_rate': args.rate, 'clock_mode': args.mode,
-                  'pixel_noise': args.noise}
+                  'pixel_noise': args.noise, 'diagnostics_period': 0.05}
     common = {'use_sim_time': lockstep}
     nodes = NodeSet(os.path.join(out, 'logs'), domain_id=domain)
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params,
@@ -269,6 +270,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         spin.join(timeout=2.0)
         monitor_latency = monitor.latency_stats(skip_first=10)
         monitor_counts = monitor.counts()
+        stages = monitor.stage_counts()
         monitor.destroy_node()
         rclpy.try_shutdown()
     wall = time.monotonic() - wall_start
@@ -289,6 +291,7 @@ def main(argv: Optional[List[str]] = None) -> int:
              'method': args.method, 'wall_time_s': wall,
              'loop_time_s': t, 'loop_rate_hz': monitor_counts['images'] / max(wall, 1e-9),
              'monitor': {**monitor_latency, **monitor_counts},
+             'frames_by_stage': stages,
              'controller_overrides': overrides,
              'all_goals_converged': converged,
              'stop_reason': None if stop is None else stop.value,
@@ -351,6 +354,7 @@ def print_summary(summary: dict, counts: dict, latency: dict, extra: dict, out: 
         ('frames / estimates / commands', f'{counts["images"]} / '
          f'{counts["estimates"]} / {counts["commands"]}'),
         ('frame rate achieved (Hz, wall)', extra['loop_rate_hz']),
+        *((f'  {name}', value) for name, value in extra.get('frames_by_stage', {}).items()),
         ('latency image -> command (ms, median / p99)',
          f'{latency.get("latency_ms_median", float("nan")):.2f} / '
          f'{latency.get("latency_ms_p99", float("nan")):.2f}'),
@@ -361,7 +365,7 @@ def print_summary(summary: dict, counts: dict, latency: dict, extra: dict, out: 
     for name, value in rows:
         if isinstance(value, float):
             value = f'{value:.4g}'
-        print(f'  {name:44s} {value}')
+        print(f'  {name:50s} {value}')
     print('  goal  outcome           t conv (s)  final (mm / deg)  est. (mm)  '
           'clear. (mm)  no-est. frames')
     for g in summary.get('goals', []):

@@ -274,6 +274,47 @@ class LoopMonitor(Node):
                     'commands': len(self.command_wall),
                     'truth': len(self.truth) + len(self._raw_truth)}
 
+    def stage_counts(self) -> Dict[str, float]:
+        """
+        Return the frames at each stage of the loop, from the nodes' last /diagnostics.
+
+        The simulator: frame sets published, and periods of the set rate it missed
+        (real time). The estimator: images received (every camera), images replaced
+        in its queue of one before the worker took them (dropped: the worker was
+        busy), frame sets estimated and estimates published. The controller:
+        estimates received, commands answering them, and watchdog zeros. Counts
+        since each node started; nan where a node has not reported.
+        """
+        with self.lock:
+            diag = {k: dict(v) for k, v in self.diagnostics.items()}
+        sim = diag.get('trunk_sim: simulator', {})
+        est = diag.get('trunk_vision: shape_estimator', {})
+        ctl = diag.get('trunk_controller: controller', {})
+
+        def num(d: Dict[str, str], key: str) -> float:
+            try:
+                return float(d[key])
+            except (KeyError, ValueError):
+                return math.nan
+
+        def total(suffix: str) -> float:
+            return sum((num(est, f'{c} {suffix}') for c in self.config.camera_names),
+                       0.0) if est else math.nan
+
+        commands, watchdog = num(ctl, 'commands'), num(ctl, 'watchdog_commands')
+        return {
+            'simulator frame sets published': num(sim, 'frames'),
+            'simulator frames missed (behind the set rate)':
+                num(sim, 'frames missed (real time behind the set rate)'),
+            'estimator images received': total('received'),
+            'estimator images dropped (replaced before use)': total('replaced before use'),
+            'estimator frame sets estimated': num(est, 'frame sets'),
+            'estimator estimates published': num(est, 'published'),
+            'controller estimates received': num(ctl, 'estimates'),
+            'controller commands answering estimates': commands - watchdog,
+            'controller watchdog zero commands': watchdog,
+        }
+
     def latency_stats(self, skip_first: int = 0) -> Dict[str, float]:
         """
         Return end-to-end figures per image stamp, in ms and counts.

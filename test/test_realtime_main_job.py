@@ -1,0 +1,74 @@
+"""
+The main job in real time at a modest rate: a goal across the workspace converges.
+
+``src/run_demo --mode realtime --rate 100`` from the repository root, on the default
+camera set, with the goal of the workspace loop test (the tip 0.38 m from home's) and
+no obstacle, images left out of the bag to keep CI short. The simulator runs on the
+wall clock: nothing waits for the estimator, frames the estimator cannot take are
+dropped, and the estimator's cold starts run beside the tracking. The run must exit 0
+with the goal converged (final tip error below 1 mm), and its summary must account for
+the frames at each stage: what the simulator published, what the estimator received,
+dropped, estimated and published, and what the controller answered, each stage no
+more than the one before it. No timing is asserted: the share of frames estimated on a
+loaded machine is a figure (``src/bench_loop.py``), not a test.
+"""
+
+import json
+import subprocess
+
+from conftest import dds_domain, ROOT
+import pytest
+from trunk_kinematics import RobotConfig
+from trunk_system.bench_link import GOAL_Q
+
+RATE = 100.0
+TIMEOUT = 600.0  # s; the bound of a stuck run, not a timing assertion
+
+
+@pytest.fixture(scope='module')
+def run(tmp_path_factory):
+    env = dds_domain('realtime main job')
+    out = tmp_path_factory.mktemp('realtime') / 'run'
+    command = ['src/run_demo', '--mode', 'realtime', '--rate', str(RATE), '--out', str(out),
+               '--domain-id', env['ROS_DOMAIN_ID'], '--no-images-in-bag', '--no-obstacles',
+               '--goal-q', *map(str, GOAL_Q), '--duration', '20']
+    proc = subprocess.run(command, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True, timeout=TIMEOUT)
+    with open(out / 'summary.json', encoding='utf-8') as f:
+        summary = json.load(f)
+    return proc, summary
+
+
+def test_realtime_main_job_converges(run):
+    proc, summary = run
+    tail = '\n'.join(proc.stdout.splitlines()[-40:])
+    assert proc.returncode == 0, tail
+    assert summary['mode'] == 'realtime' and summary['frame_rate_set_hz'] == RATE
+    assert summary['all_goals_converged'] is True, summary['why']
+    assert len(summary['goals']) == 1
+    assert summary['final_position_error_mm'] < 1.0, summary['final_position_error_mm']
+    assert 'frame rate achieved' in proc.stdout and 'estimator images dropped' in proc.stdout
+
+
+def test_realtime_summary_accounts_for_every_stage(run):
+    stages = run[1]['frames_by_stage']
+    cameras = len(RobotConfig.from_yaml().cameras)
+    # each node's counts are from its last /diagnostics, which the main job asks for
+    # every 0.05 s or faster: a later stage may have counted up to this many frame sets
+    # that the stage before it had not reported yet
+    slack = 0.2 * RATE
+    published = stages['simulator frame sets published']
+    received = stages['estimator images received']
+    dropped = stages['estimator images dropped (replaced before use)']
+    estimated = stages['estimator frame sets estimated']
+    estimates = stages['estimator estimates published']
+    answered = stages['controller commands answering estimates']
+    assert published > RATE, stages            # the loop ran for more than a second
+    assert stages['simulator frames missed (behind the set rate)'] >= 0, stages
+    assert 0 < received <= cameras * (published + slack), stages
+    assert 0 <= dropped <= received, stages
+    # every frame set the worker took was estimated, from images received and kept
+    assert 0 < estimated <= received - dropped, stages
+    assert 0 < estimates <= estimated, stages
+    assert 0 < stages['controller estimates received'] <= estimates + slack, stages
+    assert 0 < answered <= stages['controller estimates received'], stages
