@@ -6,7 +6,8 @@ Usage (after `source src/bootstrap.sh`)::
     python src/bench_loop.py [--duration 10] [--cases one timer default]
 
 Starts the simulator (a real-time clock), the shape estimator and the controller as
-processes, with a light watcher (raw subscriptions: only header stamps are read), and
+processes, with a light watcher (raw subscriptions: only header stamps are read; a
+frame's arrival is that of its camera_info, published with the image), and
 after a warm-up measures, per case: the images published (the first camera's), the
 share estimated and commanded, the latency from an image's arrival to the arrival of
 the command answering it (median, p99; one watching process, one clock), whether the
@@ -34,7 +35,7 @@ from typing import Dict, Optional
 from trunk_system import bench_link
 from trunk_system.workspace import workspace_root
 from trunk_tools.dds import apply_dds_environment
-from trunk_tools.launch import NodeSet
+from trunk_tools.launch import NodeSet, wait_until
 
 # The goals (the tip pose of these q). For the first design's single camera, one whose
 # path from home keeps its four flags in view and uncovered (checked along the
@@ -84,7 +85,9 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
                    parameters={'command_mode': command_mode, 'command_rate': rate})
     context = rclpy.Context()
     rclpy.init(domain_id=domain, context=context)
-    monitor = LoopMonitor(cfg, p_d, light=True, context=context)
+    # no parameter services or rosout: fewer entities make each executor wake-up cheaper
+    monitor = LoopMonitor(cfg, p_d, light=True, context=context,
+                          start_parameter_services=False, enable_rosout=False)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(monitor)
     spin = threading.Thread(target=executor.spin, daemon=True)
@@ -119,6 +122,9 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
         with monitor.lock:
             measured = len(monitor.image_wall) - skip
             diagnostics = dict(monitor.diagnostics)
+        # the true state only now (watching it at the frame rate would cost the watcher)
+        monitor.watch_truth()
+        wait_until(lambda: monitor.true_error() is not None, 5.0)
         err = monitor.true_error()
         result.update(stats)
         result.update({

@@ -45,6 +45,9 @@ BENCHMARKS = {
              'the closed loop in real time, one host and two hosts over a veth link'),
     'demo': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag'],
              'the main job, lockstep, default scenario'),
+    'demo_realtime': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag',
+                       '--mode', 'realtime', '--rate', '100'],
+                      'the main job in real time at 100 Hz, default scenario'),
 }
 
 

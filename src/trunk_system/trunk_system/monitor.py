@@ -31,7 +31,7 @@ from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import Image, JointState
+from sensor_msgs.msg import CameraInfo, Image, JointState
 from trunk_controller.controller import task_error
 from trunk_kinematics import RobotConfig, rot_x, rot_y
 from trunk_kinematics.ros_interface import (BASE_FRAME, joint_state_vector, LATCHED_QOS,
@@ -79,8 +79,12 @@ class LoopMonitor(Node):
         Create the publishers (latched) and the watching subscriptions.
 
         ``light``: estimates, commands and true states arrive as raw bytes, of which only
-        the header's stamp is read (the true states are decoded only when asked for),
-        so that watching a 955 Hz loop costs little CPU (the end-to-end benchmark).
+        the header's stamp is read, so that watching a 955 Hz loop costs little CPU
+        (the end-to-end benchmark). Each frame's arrival is that of the first camera's
+        camera_info, which the simulator publishes right after the image with its
+        stamp: the watcher takes no 64 KB image copy. The true states are watched from
+        the first ``true_error()`` (or ``watch_truth()``) on, not at the frame rate all
+        along.
         """
         super().__init__('trunk_monitor', **kwargs)
         self.config = config
@@ -97,20 +101,24 @@ class LoopMonitor(Node):
         self.last_command: Optional[np.ndarray] = None
         self.goal_pub = self.create_publisher(PoseStamped, 'trunk/goal_pose', LATCHED_QOS)
         self.obstacle_pub = self.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
-        if watch_images:
-            # the first camera's images: every camera's frame of a set has its stamp
-            self.create_subscription(Image, f'{config.camera_names[0]}/image_raw',
-                                     self._on_image, SENSOR_QOS, raw=True)
-        deep = WATCH_QOS
         self.light = bool(light)
+        if watch_images:
+            # the first camera's frames: every camera's frame of a set has its stamp
+            first = config.camera_names[0]
+            if self.light:
+                self.create_subscription(CameraInfo, f'{first}/camera_info', self._on_image,
+                                         SENSOR_QOS, raw=True)
+            else:
+                self.create_subscription(Image, f'{first}/image_raw', self._on_image,
+                                         SENSOR_QOS, raw=True)
+        deep = WATCH_QOS
         self._raw_truth: List[bytes] = []
+        self._truth_sub = None
         if self.light:
             self.create_subscription(JointState, 'trunk/joint_states', self._on_raw_estimate,
                                      deep, raw=True)
             self.create_subscription(JointState, 'trunk/velocity_command',
                                      self._on_raw_command, deep, raw=True)
-            self.create_subscription(JointState, 'trunk/joint_states_true',
-                                     self._on_raw_truth, deep, raw=True)
         else:
             self.create_subscription(JointState, 'trunk/joint_states', self._on_estimate,
                                      deep)
@@ -180,6 +188,13 @@ class LoopMonitor(Node):
         with self.lock:
             self._raw_truth.append(raw)
 
+    def watch_truth(self) -> None:
+        """Light mode: subscribe to the true states now (they were not watched so far)."""
+        if self.light and self._truth_sub is None:
+            self._truth_sub = self.create_subscription(
+                JointState, 'trunk/joint_states_true', self._on_raw_truth, WATCH_QOS,
+                raw=True)
+
     def _decode_truth(self) -> None:
         """Decode the true states that came raw (light mode) into ``truth``."""
         from rclpy.serialization import deserialize_message
@@ -233,6 +248,7 @@ class LoopMonitor(Node):
     def true_error(self) -> Optional[Tuple[float, float, float]]:
         """Return (sim time, tip position error (m), direction error (rad)), or None."""
         if self.light:
+            self.watch_truth()
             self._decode_truth()
         with self.lock:
             if not self.truth:
