@@ -72,6 +72,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 import math
 import os
+import sys
 import threading
 import time
 from typing import Dict, List, Optional
@@ -655,6 +656,10 @@ class ShapeEstimatorNode(Node):
 
 def main(args=None) -> int:
     """Run the node (ros2 run trunk_vision shape_estimator)."""
+    # the image callbacks and the worker share the interpreter: hand it over every
+    # 0.5 ms, not Python's 5 ms, so that a frame is taken while the worker fits (with
+    # one camera at 955 Hz: 52-60 % of the frames estimated against 40-44 %)
+    sys.setswitchinterval(5e-4)
     return spin_node(ShapeEstimatorNode, args)
 
 

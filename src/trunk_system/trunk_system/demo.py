@@ -289,7 +289,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     converged = sequencer.all_converged()
     extra = {'mode': args.mode, 'frame_rate_set_hz': args.rate, 'pixel_noise': args.noise,
              'method': args.method, 'wall_time_s': wall,
-             'loop_time_s': t, 'loop_rate_hz': monitor_counts['images'] / max(wall, 1e-9),
+             'loop_time_s': t, 'loop_rate_hz': loop_rate(args, stages, monitor_counts, wall),
              'monitor': {**monitor_latency, **monitor_counts},
              'frames_by_stage': stages,
              'controller_overrides': overrides,
@@ -307,6 +307,21 @@ def main(argv: Optional[List[str]] = None) -> int:
                            model_check=(goals, obstacles, args.duration))
     print_summary(summary, monitor_counts, monitor_latency, extra, out)
     return 0 if converged else 1
+
+
+def loop_rate(args, stages: dict, counts: dict, wall: float) -> float:
+    """
+    Return the frame rate the loop achieved (Hz).
+
+    In real time, the set rate times the share of its periods in which the simulator
+    published a frame set (its own counts); in lockstep, frame sets per second of wall
+    time (what this process saw).
+    """
+    published = stages.get('simulator frame sets published', math.nan)
+    missed = stages.get('simulator frames missed (behind the set rate)', math.nan)
+    if args.mode == 'realtime' and published + missed > 0:
+        return args.rate * published / (published + missed)
+    return counts['images'] / max(wall, 1e-9)
 
 
 def goal_sequence_account(sequencer, n_goals: int) -> str:
@@ -353,7 +368,7 @@ def print_summary(summary: dict, counts: dict, latency: dict, extra: dict, out: 
         ('frames without a valid estimate', summary.get('frames_without_estimate')),
         ('frames / estimates / commands', f'{counts["images"]} / '
          f'{counts["estimates"]} / {counts["commands"]}'),
-        ('frame rate achieved (Hz, wall)', extra['loop_rate_hz']),
+        ('frame rate achieved (Hz)', extra['loop_rate_hz']),
         *((f'  {name}', value) for name, value in extra.get('frames_by_stage', {}).items()),
         ('latency image -> command (ms, median / p99)',
          f'{latency.get("latency_ms_median", float("nan")):.2f} / '

@@ -48,6 +48,14 @@ BENCHMARKS = {
     'demo_realtime': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag',
                        '--mode', 'realtime', '--rate', '100'],
                       'the main job in real time at 100 Hz, default scenario'),
+    # the first design's single camera at the paper's 955 Hz, to the goal its flags
+    # stay uncovered on the way to (trunk_system.bench_loop.ONE_CAMERA_GOAL_Q)
+    'demo_one_camera': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag',
+                         '--mode', 'realtime', '--rate', '955',
+                         '--params', 'trunk_kinematics/config/one_camera.yaml',
+                         '--no-obstacles', '--goal-q', '-2.22', '1.624', '2.327', '2.034',
+                         '0.033', '-1.586', '2.867', '1.859'],
+                        'the main job in real time, the single camera at 955 Hz'),
 }
 
 

@@ -4,11 +4,12 @@ The closed loop seen from outside: goal and obstacles in, progress and latency o
 ``LoopMonitor`` is a node the main job and the end-to-end benchmark run beside the
 simulator, the estimator and the controller. It publishes the goal (PoseStamped) and
 the obstacles (MarkerArray, transient local), and watches the loop without taking
-part in it: images (raw subscription; only the header stamp is read), estimates,
-commands and the simulator's ground truth (for evaluation only; nothing it computes
-is fed back). Per image stamp it keeps the wall time at which the image, the estimate
-and the command answering it arrived here, which gives the end-to-end latency and the
-drops at each stage.
+part in it: frames (the first camera's camera_info, published with each image and
+stamped alike; raw, only the header stamp is read), estimates, commands and the
+simulator's ground truth (for evaluation only; nothing it computes is fed back). Per
+frame stamp it keeps the wall time at which the frame, the estimate and the command
+answering it arrived here, which gives the end-to-end latency and the drops at each
+stage.
 
 For a sequence of goals, ``set_goal`` publishes the next one, stamped with the loop's
 clock (the last ground-truth stamp: sim time in lockstep), and ``GoalSequencer``
@@ -31,7 +32,7 @@ from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, Image, JointState
+from sensor_msgs.msg import CameraInfo, JointState
 from trunk_controller.controller import task_error
 from trunk_kinematics import RobotConfig, rot_x, rot_y
 from trunk_kinematics.ros_interface import (BASE_FRAME, joint_state_vector, LATCHED_QOS,
@@ -80,11 +81,9 @@ class LoopMonitor(Node):
 
         ``light``: estimates, commands and true states arrive as raw bytes, of which only
         the header's stamp is read, so that watching a 955 Hz loop costs little CPU
-        (the end-to-end benchmark). Each frame's arrival is that of the first camera's
-        camera_info, which the simulator publishes right after the image with its
-        stamp: the watcher takes no 64 KB image copy. The true states are watched from
-        the first ``true_error()`` (or ``watch_truth()``) on, not at the frame rate all
-        along.
+        (the end-to-end benchmark); the true states are watched from the first
+        ``true_error()`` (or ``watch_truth()``) on, not at the frame rate all along.
+        In both modes a frame's arrival is that of the first camera's camera_info.
         """
         super().__init__('trunk_monitor', **kwargs)
         self.config = config
@@ -103,14 +102,11 @@ class LoopMonitor(Node):
         self.obstacle_pub = self.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
         self.light = bool(light)
         if watch_images:
-            # the first camera's frames: every camera's frame of a set has its stamp
-            first = config.camera_names[0]
-            if self.light:
-                self.create_subscription(CameraInfo, f'{first}/camera_info', self._on_image,
-                                         SENSOR_QOS, raw=True)
-            else:
-                self.create_subscription(Image, f'{first}/image_raw', self._on_image,
-                                         SENSOR_QOS, raw=True)
+            # the first camera's frames (every camera's frame of a set has its stamp),
+            # timed by their camera_info: published right after the image with its
+            # stamp, and no 64 KB copy for the watcher to take at the camera's rate
+            self.create_subscription(CameraInfo, f'{config.camera_names[0]}/camera_info',
+                                     self._on_image, SENSOR_QOS, raw=True)
         deep = WATCH_QOS
         self._raw_truth: List[bytes] = []
         self._truth_sub = None
