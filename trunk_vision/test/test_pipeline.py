@@ -56,3 +56,29 @@ def test_first_frame_set_cold_starts_then_estimates_follow(config):
     assert raw.step(0.0, images).q is None
     out = raw.step(1 / 60.0, images)
     assert out.q is not None and out.state is None
+
+
+def test_a_cold_start_of_an_older_frame_set_is_predicted_forward_with_the_commands(config):
+    # the node's cold start fits a frame set some time back while frames keep coming
+    # and the robot moves: its restart must predict to now with the commands since,
+    # and a fit older than the filter's last correction must not be taken
+    model = config.model()
+    q0 = model.sample_q(np.random.default_rng(7), bend=0.4)
+    qdot = np.tile([0.3, 0.8], model.n_sections)
+    pipeline = VisionPipeline.from_config(config)
+    cameras = {c.name: c for c in config.cameras}
+    obs = {n: {m: cameras[n].undistort_pixels(c) for m, c in corners.items()}
+           for n, corners in pipeline.expected(q0).items()}
+    # commands sent from t = 0 on, the cold start's frame set stamped 0 (q0)
+    for k in range(5):
+        pipeline.add_command(0.02 * k, qdot)
+    fit = pipeline.cold_fit(obs, None)
+    assert fit is not None
+    assert pipeline.restart_from(0.0, fit)
+    prior = pipeline.prior(0.08)
+    moved = model.clip_to_limits(q0 + 0.08 * qdot)
+    assert np.abs(prior - moved).max() < 1e-3, (prior, moved)
+    # the filter now holds a correction at 0.0; a cold start of an older set is refused
+    assert pipeline.filter.corrected_at == 0.0
+    assert not pipeline.restart_from(-0.05, fit)
+    assert pipeline.filter.corrected_at == 0.0
