@@ -129,7 +129,11 @@ def _estimation_tip_errors(model, watch):
     t_est, q_est = watch.series('estimates')
     errors = [np.linalg.norm(model.tip_frame(q)[:3, 3] - model.tip_frame(truth[t])[:3, 3])
               for t, q in zip(t_est, q_est) if t in truth]
-    return np.array(errors), len(t_est)
+    # the true states published before the monitor's reader was matched to the
+    # simulator's writer never come (volatile): count the estimates from the first
+    # true state on, so that only a state lost afterwards is missed
+    first = min(t_true) if len(t_true) else math.inf
+    return np.array(errors), int(sum(t >= first for t in t_est))
 
 
 def _controller_sees_no_ground_truth(watch, nodes):
@@ -177,7 +181,6 @@ def test_lockstep_loop_converges_at_the_rate_beta_sets(tmp_path, measure):
         measure('counts', watch.monitor.counts())
     # estimation: every estimate against the truth of the same stamp
     errors, n_est = _estimation_tip_errors(model, watch)
-    # (the first frames' truth may go out before the monitor has matched the simulator)
     measure('estimates_without_truth', n_est - errors.size)
     assert n_est > 100 and errors.size >= n_est - 5, (n_est, errors.size)
     measure('estimation_tip_error_mm_median', float(np.median(errors) * 1e3))
