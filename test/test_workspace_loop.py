@@ -23,7 +23,7 @@ from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from trunk_controller.controller import task_error
-from trunk_kinematics import default_config_path, RobotConfig
+from trunk_kinematics import default_config_path, one_camera_config_path, RobotConfig
 from trunk_sim.camera import TrunkCamera
 
 FRAME_RATE = 240.0
@@ -103,8 +103,7 @@ def _set_cameras(watch, node_name, name, value, timeout=10.0):
 
 
 def test_the_single_camera_cannot_follow_this_goal():
-    one = RobotConfig.from_yaml(default_config_path().replace('elephant_trunk.yaml',
-                                                              'one_camera.yaml'))
+    one = RobotConfig.from_yaml(one_camera_config_path())
     _, cfg, model, q_goal, _ = _setup()
     seen = TrunkCamera.from_config(one).render_frame(q_goal).seen()
     assert sum(seen.values()) <= 1, seen

@@ -4,10 +4,10 @@ import numpy as np
 from numpy.testing import assert_allclose
 import pytest
 from trunk_kinematics import ConfigError, look_at, marker_corners_local, RobotConfig
-from trunk_kinematics.config import default_config_path, load_parameters
+from trunk_kinematics.config import default_config_path, load_parameters, one_camera_config_path
 import yaml
 
-ONE_CAMERA = default_config_path().replace('elephant_trunk.yaml', 'one_camera.yaml')
+ONE_CAMERA = one_camera_config_path()
 
 
 def _write(tmp_path, shared: dict) -> str:

@@ -15,3 +15,11 @@ def test_wrap_angle_range_and_exact_in_range_values():
     inside = np.array([0.1, -3.0, 3.1, 1e-300, np.pi])
     assert_array_equal(wrap_angle(inside), inside)
     assert wrap_angle(4.0).shape == ()
+
+
+def test_the_compiled_wrap_is_the_same_wrap():
+    from trunk_kinematics.kernels import wrap_scalar
+    rng = np.random.default_rng(0)
+    a = np.concatenate([rng.uniform(-40.0, 40.0, 2000),
+                        [np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 0.0, 1e-300, 2 * np.pi]])
+    assert_array_equal([wrap_scalar(float(v)) for v in a], wrap_angle(a))

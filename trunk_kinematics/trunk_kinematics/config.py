@@ -44,6 +44,7 @@ from .model import TrunkModel
 
 PACKAGE = 'trunk_kinematics'
 DEFAULT_CONFIG_NAME = 'elephant_trunk.yaml'
+ONE_CAMERA_CONFIG_NAME = 'one_camera.yaml'
 
 RIGS = ('flag', 'collar', 'custom')
 CAMERA_FIELDS = ('camera_matrix', 'distortion', 'image_width', 'image_height', 'rotation',
@@ -65,21 +66,30 @@ class ConfigError(ValueError):
         self.reason = reason
 
 
-def default_config_path() -> str:
-    """Return the path of the default YAML (the simulated Elephant Trunk)."""
+def _config_file(name: str) -> str:
+    """Return the path of one of the package's YAML files (installed, else the source)."""
     try:
         from ament_index_python.packages import get_package_share_directory
-        path = os.path.join(get_package_share_directory(PACKAGE), 'config',
-                            DEFAULT_CONFIG_NAME)
+        path = os.path.join(get_package_share_directory(PACKAGE), 'config', name)
         if os.path.isfile(path):
             return path
     except Exception:  # noqa: B902 - not installed: fall back to the source tree
         pass
     here = os.path.dirname(os.path.abspath(__file__))
-    path = os.path.join(os.path.dirname(here), 'config', DEFAULT_CONFIG_NAME)
+    path = os.path.join(os.path.dirname(here), 'config', name)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f'cannot find {DEFAULT_CONFIG_NAME} (looked in {path})')
+        raise FileNotFoundError(f'cannot find {name} (looked in {path})')
     return path
+
+
+def default_config_path() -> str:
+    """Return the path of the default YAML (the simulated Elephant Trunk)."""
+    return _config_file(DEFAULT_CONFIG_NAME)
+
+
+def one_camera_config_path() -> str:
+    """Return the path of the first design's YAML: one camera, one flag per section."""
+    return _config_file(ONE_CAMERA_CONFIG_NAME)
 
 
 def flatten(params: Mapping[str, Any], prefix: str = '') -> Dict[str, Any]:

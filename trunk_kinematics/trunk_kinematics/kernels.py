@@ -25,6 +25,14 @@ SERIES_THETA = 2e-2
 
 
 @njit(cache=True)
+def wrap_scalar(a: float) -> float:
+    """Wrap one angle to (-pi, pi]: transforms.wrap_angle's formula, for compiled callers."""
+    if -np.pi < a <= np.pi:
+        return a
+    return np.pi - (np.pi - a) % (2.0 * np.pi)
+
+
+@njit(cache=True)
 def f_scalar(theta: float) -> float:
     """(cos(theta) - 1) / theta, exact at 0: -sin(theta/2)^2 / (theta/2)."""
     half = 0.5 * theta
@@ -316,6 +324,7 @@ def warm_up() -> None:
     """Run every kernel of this module once, so that none compiles or loads later."""
     q = np.array([0.3, 1.0, -0.2, 0.0])
     lengths = np.array([0.2, 0.2])
+    wrap_scalar(4.0)
     arc_f(q), arc_g(q), arc_df(q), arc_dg(q)
     T = chain_frames(q, lengths)
     task_pose_and_jacobian(q, lengths)

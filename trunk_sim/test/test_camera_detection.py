@@ -1,19 +1,16 @@
 """Rendered plates are where the geometry says: cv2.aruco finds them at the true corners."""
 
-import os
-
 import cv2
 import numpy as np
 import pytest
-from trunk_kinematics import default_config_path, RobotConfig
+from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim import PlateView, TrunkCamera
 
 
 @pytest.fixture(scope='module')
 def cfg():
     # the first design: one camera named 'camera' and a flag per section, id s
-    return RobotConfig.from_yaml(os.path.join(os.path.dirname(default_config_path()),
-                                              'one_camera.yaml'))
+    return RobotConfig.from_yaml(one_camera_config_path())
 
 
 def _detector():

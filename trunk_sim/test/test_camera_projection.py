@@ -1,20 +1,17 @@
 """TrunkCamera.project() against cv2.projectPoints; the renderer's determinism."""
 
-import os
-
 import cv2
 import numpy as np
 from numpy.testing import assert_allclose, assert_array_equal
 import pytest
-from trunk_kinematics import default_config_path, look_at, RobotConfig
+from trunk_kinematics import look_at, one_camera_config_path, RobotConfig
 from trunk_sim import PlateView, TrunkCamera
 
 
 @pytest.fixture(scope='module')
 def cfg():
     # the first design: one camera named 'camera' and a flag per section, id s
-    return RobotConfig.from_yaml(os.path.join(os.path.dirname(default_config_path()),
-                                              'one_camera.yaml'))
+    return RobotConfig.from_yaml(one_camera_config_path())
 
 
 def _random_camera(cfg, rng, skew, distortion):

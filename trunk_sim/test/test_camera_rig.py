@@ -1,12 +1,10 @@
 """The general form: every camera of the default set, the collar rig, hostile obstacles."""
 
-import os
-
 import cv2
 import numpy as np
 from numpy.testing import assert_allclose, assert_array_equal
 import pytest
-from trunk_kinematics import default_config_path, RobotConfig
+from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim import CameraRig, PlateView, TrunkCamera
 
 
@@ -67,8 +65,7 @@ def test_every_seen_marker_of_every_camera_is_found(cfg):
 
 
 def test_one_camera_form_is_the_first_design(cfg):
-    one = RobotConfig.from_yaml(os.path.join(os.path.dirname(default_config_path()),
-                                             'one_camera.yaml'))
+    one = RobotConfig.from_yaml(one_camera_config_path())
     model = one.model()
     legacy = TrunkCamera(model, one.K, one.image_width, one.image_height, one.R0, one.x0,
                          one.marker_size, one.marker_offset)

@@ -1,7 +1,5 @@
 """The simulator node in-process: lockstep integration, watchdog, bad input, parameters."""
 
-import os
-
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
@@ -10,7 +8,7 @@ import pytest
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
-from trunk_kinematics import default_config_path, load_parameters, RobotConfig
+from trunk_kinematics import load_parameters, one_camera_config_path, RobotConfig
 from trunk_kinematics.ros_interface import (joint_state_vector, LATCHED_QOS, make_joint_state,
                                             RELIABLE_QOS, SENSOR_QOS, sphere_markers)
 from trunk_kinematics.testing import RosHarness
@@ -19,7 +17,7 @@ from trunk_sim.simulator_node import TrunkSimulator
 from visualization_msgs.msg import MarkerArray
 
 
-ONE_CAMERA = os.path.join(os.path.dirname(default_config_path()), 'one_camera.yaml')
+ONE_CAMERA = one_camera_config_path()
 
 
 def _overrides(path=ONE_CAMERA, **extra):

@@ -10,12 +10,12 @@ import os
 import cv2
 import numpy as np
 import pytest
-from trunk_kinematics import default_config_path, RobotConfig
+from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import TrunkCamera
 from trunk_vision.detection import (DetectionStatus, DICTIONARY_NAMES, MarkerDetector,
                                     refine_corners)
 
-ONE_CAMERA = default_config_path().replace('elephant_trunk.yaml', 'one_camera.yaml')
+ONE_CAMERA = one_camera_config_path()
 
 DATA = os.path.join(os.path.dirname(__file__), 'data', 'real_photos')
 BOARD_PHOTOS = ('choriginal.jpg', 'img_00.jpg', 'img_02.jpg', 'img_03.jpg',

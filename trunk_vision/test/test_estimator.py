@@ -3,13 +3,13 @@
 import numpy as np
 from numpy.testing import assert_allclose
 import pytest
-from trunk_kinematics import default_config_path, RobotConfig
+from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_vision import (EstimateStatus, Method, plate_points_jacobian, points_jacobian,
                           ShapeEstimator)
 from trunk_vision.reference import load_reference, save_reference
 
 
-ONE_CAMERA = default_config_path().replace('elephant_trunk.yaml', 'one_camera.yaml')
+ONE_CAMERA = one_camera_config_path()
 
 
 @pytest.fixture(scope='module')

@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
-from trunk_kinematics import default_config_path, RobotConfig
+from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import TrunkCamera
 from trunk_vision import ShapeEstimator
 from trunk_vision.detection import corner_sigmas, MarkerDetector, refine_corners
 
-ONE_CAMERA = default_config_path().replace('elephant_trunk.yaml', 'one_camera.yaml')
+ONE_CAMERA = one_camera_config_path()
 
 
 @pytest.fixture(scope='module')

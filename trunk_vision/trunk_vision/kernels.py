@@ -551,15 +551,6 @@ def quad_problem(c, width, height, min_side):
 
 
 @njit(cache=True)
-def _wrap(a):
-    """Wrap an angle to (-pi, pi] (as trunk_kinematics.wrap_angle)."""
-    w = a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
-    if w <= -math.pi:
-        w += 2.0 * math.pi
-    return w
-
-
-@njit(cache=True)
 def kalman_update(q_p, P_p, idx, z, R, phi_rows):
     """
     Return the Kalman correction of (q_p, P_p) by z, a measurement of q_p[idx].
@@ -593,7 +584,7 @@ def kalman_update(q_p, P_p, idx, z, R, phi_rows):
     for i in range(m):
         nu[i] = z[i] - q_p[idx[i]]
         if phi_rows[i]:
-            nu[i] = _wrap(nu[i])
+            nu[i] = _kin.wrap_scalar(nu[i])
     # w = L^-1 nu; d2 = |w|^2
     w = np.empty(m)
     for i in range(m):
@@ -620,7 +611,7 @@ def kalman_update(q_p, P_p, idx, z, R, phi_rows):
     K = X.T.copy()
     q_c = q_p + K @ nu
     for j in range(0, n, 2):
-        q_c[j] = _wrap(q_c[j])
+        q_c[j] = _kin.wrap_scalar(q_c[j])
     A = np.eye(n)
     for i in range(m):
         for r in range(n):

@@ -355,20 +355,16 @@ class ShapeEstimatorNode(Node):
         """
         Take K, D and the size from camera_info; a bad one never replaces a good one.
 
-        ``raw``: the serialised message (or a CameraInfo). One whose bytes after the
-        stamp equal those of the one last taken is the same camera: not deserialised
-        or checked again.
+        ``raw``: the serialised message. One whose bytes after the stamp equal those of
+        the one last taken is the same camera: not deserialised or checked again.
         """
         slot = self.slots[name]
         try:
-            if isinstance(raw, CameraInfo):
-                msg, key = raw, None
-            else:
-                # CDR: 4 bytes of encapsulation, then the stamp (8), then the rest
-                key = bytes(raw[:4]) + bytes(raw[12:])
-                if key == slot.info_key:
-                    return
-                msg = deserialize_message(raw, CameraInfo)
+            # CDR: 4 bytes of encapsulation, then the stamp (8), then the rest
+            key = bytes(raw[:4]) + bytes(raw[12:])
+            if key == slot.info_key:
+                return
+            msg = deserialize_message(raw, CameraInfo)
             camera, reason = camera_from_info(msg, slot.model)
             if camera is None:
                 slot.info_drops.drop(reason)

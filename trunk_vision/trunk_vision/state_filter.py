@@ -195,6 +195,8 @@ class StateFilter:
         # frame's unit axes (their derivatives give the tip's angular Jacobian)
         self._sections = np.concatenate([np.arange(1, n + 1), np.full(3, n)])
         self._local = np.vstack([np.zeros((n, 3)), np.eye(3)])
+        self._commands: List[Tuple[float, np.ndarray]] = []
+        self._stamps: List[float] = []        # the commands' stamps, for bisect
         self.reset()
 
     # ------------------------------------------------------------ state
@@ -205,9 +207,9 @@ class StateFilter:
         ``keep_commands``: keep the command history (a restart from a cold start's
         fit of an older frame set predicts from it to now with the commands since).
         """
-        if not keep_commands or not hasattr(self, '_commands'):
-            self._commands: List[Tuple[float, np.ndarray]] = []
-            self._stamps: List[float] = []        # the commands' stamps, for bisect
+        if not keep_commands:
+            self._commands.clear()
+            self._stamps.clear()
         self._anchor: Optional[Tuple[float, np.ndarray, np.ndarray]] = None
         self._time: Optional[float] = None
         self._q: Optional[np.ndarray] = None

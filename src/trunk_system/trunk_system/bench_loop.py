@@ -161,7 +161,7 @@ def _row(label: str, r: Dict[str, object]) -> str:
 
 def main(argv=None) -> int:
     """Run the cases and print their figures."""
-    from trunk_kinematics import default_config_path
+    from trunk_kinematics import default_config_path, one_camera_config_path
 
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--rate', type=float, default=955.0, help='camera frame rate (Hz)')
@@ -175,7 +175,7 @@ def main(argv=None) -> int:
     p.add_argument('--out', default=None, help='folder for the logs')
     args = p.parse_args(argv)
     default = default_config_path()
-    one = default.replace('elephant_trunk.yaml', 'one_camera.yaml')
+    one = one_camera_config_path()
     rows = []
     print(f'closed loop in real time, 256 x 256, noise {args.noise:g}; figures after '
           f'{args.warmup:g} s of warm-up; goals 0.22 m (one camera) and 0.38 m (the default '

@@ -20,7 +20,7 @@ import sys
 import time
 
 import numpy as np
-from trunk_kinematics import default_config_path, RobotConfig
+from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import CameraRig
 from trunk_vision.detection import MarkerDetector
 from trunk_vision.pipeline import VisionPipeline
@@ -70,8 +70,7 @@ def main(argv=None) -> int:
     parser.add_argument('--seed', type=int, default=4)
     args = parser.parse_args(argv)
     cfg = RobotConfig.from_yaml()
-    one = RobotConfig.from_yaml(default_config_path().replace('elephant_trunk.yaml',
-                                                              'one_camera.yaml'))
+    one = RobotConfig.from_yaml(one_camera_config_path())
     model = cfg.model()
     print(f'{args.frames} frame sets of a smooth motion at {args.rate:g} Hz through bent '
           'shapes (|kappa l| <= 0.5 rad), 256 x 256, noise 1 grey level; per frame set: '

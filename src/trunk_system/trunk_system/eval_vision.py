@@ -21,7 +21,7 @@ import time
 from typing import Dict, List
 
 import numpy as np
-from trunk_kinematics import default_config_path, RobotConfig
+from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import CameraRig
 from trunk_vision import MultiCameraEstimator
 from trunk_vision.detection import corner_sigmas, MarkerDetector
@@ -94,8 +94,7 @@ def main(argv=None) -> int:
     parser.add_argument('--noise', type=float, default=1.0, help='pixel noise (grey levels)')
     args = parser.parse_args(argv)
     cfg = RobotConfig.from_yaml()
-    one = RobotConfig.from_yaml(default_config_path().replace('elephant_trunk.yaml',
-                                                              'one_camera.yaml'))
+    one = RobotConfig.from_yaml(one_camera_config_path())
     model = cfg.model()
     rng = np.random.default_rng(args.seed)
     qs = [model.sample_q(rng, cfg.workspace_bend) for _ in range(args.n)]

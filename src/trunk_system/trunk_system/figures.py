@@ -24,6 +24,7 @@ import re
 import subprocess
 import sys
 
+from trunk_system.bench_loop import ONE_CAMERA_GOAL_Q
 from trunk_system.workspace import workspace_root
 
 # name -> (python's arguments, run from the workspace root; what it measures)
@@ -49,12 +50,11 @@ BENCHMARKS = {
                        '--mode', 'realtime', '--rate', '100'],
                       'the main job in real time at 100 Hz, default scenario'),
     # the first design's single camera at the paper's 955 Hz, to the goal its flags
-    # stay uncovered on the way to (trunk_system.bench_loop.ONE_CAMERA_GOAL_Q)
+    # stay uncovered on the way to
     'demo_one_camera': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag',
                          '--mode', 'realtime', '--rate', '955',
                          '--params', 'trunk_kinematics/config/one_camera.yaml',
-                         '--no-obstacles', '--goal-q', '-2.22', '1.624', '2.327', '2.034',
-                         '0.033', '-1.586', '2.867', '1.859'],
+                         '--no-obstacles', '--goal-q', *map(str, ONE_CAMERA_GOAL_Q)],
                         'the main job in real time, the single camera at 955 Hz'),
 }
 
