@@ -43,9 +43,8 @@ from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from trunk_kinematics import default_config_path, RobotConfig
-from trunk_kinematics.ros_interface import RELIABLE_QOS, stamp_to_seconds
+from trunk_kinematics.ros_interface import RELIABLE_QOS, stamp_of_raw_header, stamp_to_seconds
 from trunk_system.demo import DEFAULT_GOAL_Q, DEFAULT_OBSTACLE
-from trunk_system.monitor import stamp_of_raw_header
 from trunk_tools.launch import NodeSet
 from trunk_tools.player import Player
 

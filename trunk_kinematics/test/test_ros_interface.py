@@ -48,3 +48,22 @@ def test_pose_quaternion_round_trip():
         o = pose_from_matrix(T).orientation
         assert_allclose(matrix_from_quaternion([o.x, o.y, o.z, o.w]), R, atol=1e-12)
         assert quaternion_from_matrix(R)[3] >= 0.0
+
+
+def test_raw_header_stamp_and_the_bytes_without_it():
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import CameraInfo
+    from trunk_kinematics.ros_interface import raw_without_stamp, stamp_of_raw_header
+
+    def info(sec, nanosec, fx):
+        msg = CameraInfo()
+        msg.header.stamp = Time(sec=sec, nanosec=nanosec)
+        msg.header.frame_id = 'cam0_optical'
+        msg.width, msg.height = 256, 256
+        msg.k = [fx, 0.0, 128.0, 0.0, fx, 128.0, 0.0, 0.0, 1.0]
+        return serialize_message(msg)
+
+    a, b, c = info(7, 123456789, 240.0), info(8, 5, 240.0), info(7, 123456789, 241.0)
+    assert stamp_of_raw_header(a) == (7, 123456789) and stamp_of_raw_header(b) == (8, 5)
+    assert raw_without_stamp(a) == raw_without_stamp(b)      # only the stamps differ
+    assert raw_without_stamp(a) != raw_without_stamp(c)      # K differs

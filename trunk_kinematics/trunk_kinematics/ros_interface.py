@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import enum
 import math
 import os
+import struct
 import sys
 import time
 from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
@@ -322,6 +323,23 @@ def pose_array(frames: Iterable[np.ndarray], stamp: TimeMsg,
     msg.header.frame_id = frame_id
     msg.poses = [pose_from_matrix(T) for T in frames]
     return msg
+
+
+def stamp_of_raw_header(raw: bytes) -> Tuple[int, int]:
+    """Return (sec, nanosec) of a serialized message that starts with a std_msgs/Header."""
+    # CDR: 4-byte encapsulation header, then int32 sec, uint32 nanosec.
+    little = raw[1] == 1
+    return struct.unpack('<iI' if little else '>iI', raw[4:12])
+
+
+def raw_without_stamp(raw: bytes) -> bytes:
+    """
+    Return a serialized message that starts with a std_msgs/Header, without its stamp.
+
+    Two messages that differ only in their stamps give the same bytes (e.g. the same
+    camera_info with every image).
+    """
+    return bytes(raw[:4]) + bytes(raw[12:])
 
 
 def stamp_to_seconds(stamp: TimeMsg) -> float:

@@ -92,8 +92,9 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters
                                             declare_table, diagnostic_array, DropCounter,
                                             joint_state_vector, make_joint_state, pose_array,
                                             pose_from_matrix, pose_stamped,
-                                            refuse_unknown_parameters, RELIABLE_QOS,
-                                            SENSOR_QOS, spin_node, watch_table)
+                                            raw_without_stamp, refuse_unknown_parameters,
+                                            RELIABLE_QOS, SENSOR_QOS, spin_node,
+                                            watch_table)
 
 from .estimator import Method
 from .kernels import warm_up
@@ -360,8 +361,7 @@ class ShapeEstimatorNode(Node):
         """
         slot = self.slots[name]
         try:
-            # CDR: 4 bytes of encapsulation, then the stamp (8), then the rest
-            key = bytes(raw[:4]) + bytes(raw[12:])
+            key = raw_without_stamp(raw)
             if key == slot.info_key:
                 return
             msg = deserialize_message(raw, CameraInfo)

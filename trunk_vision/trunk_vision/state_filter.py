@@ -225,7 +225,12 @@ class StateFilter:
 
     @property
     def corrected_at(self) -> Optional[float]:
-        """Return the time of the last correction (s), None before initialisation."""
+        """
+        Return the time of the filter's anchor (s), None before initialisation.
+
+        The last correction's, or ``max_lag`` behind the filter's time once no fit has
+        corrected it for longer (the anchor is moved up to bound the history).
+        """
         return None if self._anchor is None else self._anchor[0]
 
     @property

@@ -22,7 +22,6 @@ controller HALTED_STALE_INPUT for longer than a bound).
 from dataclasses import dataclass
 import enum
 import math
-import struct
 import threading
 import time
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -37,7 +36,7 @@ from trunk_controller.controller import task_error
 from trunk_kinematics import RobotConfig, rot_x, rot_y
 from trunk_kinematics.ros_interface import (BASE_FRAME, joint_state_vector, LATCHED_QOS,
                                             RELIABLE_QOS, SENSOR_QOS, sphere_markers,
-                                            stamp_to_seconds)
+                                            stamp_of_raw_header, stamp_to_seconds)
 from visualization_msgs.msg import MarkerArray
 
 
@@ -46,13 +45,6 @@ WATCH_QOS = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
 """A watcher must lose nothing: a deep reader queue, so that a thread held up for a
 while (the interpreter lock, a loaded machine) catches up instead of dropping states
 (depth 10 lost ~100 of 600 true states under a CI load)."""
-
-
-def stamp_of_raw_header(raw: bytes) -> Tuple[int, int]:
-    """Return (sec, nanosec) of a serialized message that starts with a std_msgs/Header."""
-    # CDR: 4-byte encapsulation header, then int32 sec, uint32 nanosec.
-    little = raw[1] == 1
-    return struct.unpack('<iI' if little else '>iI', raw[4:12])
 
 
 def goal_pose_msg(p_d: Sequence[float], stamp) -> PoseStamped:
