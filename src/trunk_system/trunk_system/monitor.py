@@ -278,7 +278,7 @@ class LoopMonitor(Node):
                     'commands': len(self.command_wall),
                     'truth': len(self.truth) + len(self._raw_truth)}
 
-    def stage_counts(self) -> Dict[str, float]:
+    def stage_counts(self) -> Dict[str, object]:
         """
         Return the frames at each stage of the loop, from the nodes' last /diagnostics.
 
@@ -287,7 +287,7 @@ class LoopMonitor(Node):
         in its queue of one before the worker took them (dropped: the worker was
         busy), frame sets estimated and estimates published. The controller:
         estimates received, commands answering them, and watchdog zeros. Counts
-        since each node started; nan where a node has not reported.
+        since each node started (int); nan where a node has not reported.
         """
         with self.lock:
             diag = {k: dict(v) for k, v in self.diagnostics.items()}
@@ -306,7 +306,7 @@ class LoopMonitor(Node):
                        0.0) if est else math.nan
 
         commands, watchdog = num(ctl, 'commands'), num(ctl, 'watchdog_commands')
-        return {
+        counts = {
             'simulator frame sets published': num(sim, 'frames'),
             'simulator frames missed (behind the set rate)':
                 num(sim, 'frames missed (real time behind the set rate)'),
@@ -318,6 +318,8 @@ class LoopMonitor(Node):
             'controller commands answering estimates': commands - watchdog,
             'controller watchdog zero commands': watchdog,
         }
+        # counts read as counts (the summary prints floats to 4 digits)
+        return {k: int(v) if math.isfinite(v) else v for k, v in counts.items()}
 
     def latency_stats(self, skip_first: int = 0) -> Dict[str, float]:
         """
