@@ -360,6 +360,26 @@ def test_estimates_going_back_in_time_are_refused(ros):
     assert np.any(np.asarray(cmd.velocity) != 0.0)
 
 
+def test_a_clock_that_goes_back_starts_the_stamps_again(ros):
+    loop = Loop(ros)
+    model = loop.node.model
+    q = model.sample_q(np.random.default_rng(42), bend=0.6)
+    loop.start()
+    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(43), bend=0.6)))
+    assert np.any(np.asarray(loop.send_estimate(q, T0_NS + 3 * 10 ** 7).velocity) != 0.0)
+    # the simulation restarts: its clock and the estimates' stamps begin again at 1 s
+    loop.set_clock(10 ** 9)
+    cmd = loop.send_estimate(q, 10 ** 9 + 10 ** 7)
+    assert loop.node.estimate_drops.counts == {}
+    assert loop.node.clock_restarts == 1
+    assert np.any(np.asarray(cmd.velocity) != 0.0)
+    # within the new run of the clock, going back is refused as before
+    loop.send_estimate(q, 10 ** 9 + 3 * 10 ** 7)
+    cmd = loop.send_estimate(q, 10 ** 9 + 2 * 10 ** 7)
+    assert_array_equal(cmd.velocity, np.zeros(model.n_joints))
+    assert loop.node.estimate_drops.counts == {'stamp before the previous estimate': 1}
+
+
 class _Lines:
     """A logger stand-in that keeps the lines (and passes them on)."""
 

@@ -15,7 +15,9 @@ trunk/joint_states (sensor_msgs/JointState, position = q), reliable depth 10.
     malformed stamp (sec < 0 or nanosec >= 1e9; the zero command then carries the
     clock's now), a stamp later than the node clock by more than future_tolerance
     (once the clock has started),
-    one before the last accepted estimate's, one older than input_timeout.
+    one before the last accepted estimate's (unless the node clock itself went back
+    since: a restarted simulation or bag, after which the stamps start again), one
+    older than input_timeout.
 trunk/goal_pose (geometry_msgs/PoseStamped in trunk_base), transient local depth 1:
     p_d from the position and the z axis of the orientation; non-finite values, a
     zero quaternion, a position beyond goal_max_distance or another frame are
@@ -179,6 +181,8 @@ class ControllerNode(Node):
         self.received = 0
         self.commands = 0
         self.watchdog_commands = 0
+        self.clock_restarts = 0
+        """Times the node clock was found to have gone back (the stamps start again)."""
         self.estimate_drops = DropCounter(self, 'joint_states')
         self.goal_drops = DropCounter(self, 'goal_pose')
         self.obstacle_drops = DropCounter(self, 'obstacle markers')
@@ -350,6 +354,12 @@ class ControllerNode(Node):
         if age > self.input_timeout:
             self.estimate_drops.drop('stale stamp')
             return stale, msg.header.stamp
+        if self.last_receipt is not None and now < self.last_receipt:
+            # the node clock itself went back (a restarted simulation, a bag played
+            # again): the earlier stamps belong to the old run of the clock
+            self.last_stamp = None
+            self.controller.reset()
+            self.clock_restarts += 1
         if self.last_stamp is not None and stamp < self.last_stamp:
             self.estimate_drops.drop('stamp before the previous estimate')
             return invalid, msg.header.stamp
@@ -401,6 +411,7 @@ class ControllerNode(Node):
              'limited_joints': ' '.join(self.names[j] for j in out.limited_joints),
              'estimates': self.received, 'commands': self.commands, 'goals': self.goals,
              'watchdog_commands': self.watchdog_commands,
+             'clock restarts': self.clock_restarts,
              'command mode': self.command_mode, 'estimates skipped (timer)': self.skipped,
              'goal': 'none' if self.goal is None else np.array2string(self.goal,
                                                                       precision=4),
