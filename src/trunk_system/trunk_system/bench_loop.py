@@ -59,7 +59,8 @@ def cpu_seconds(pid: int) -> float:
 
 
 def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, noise: float,
-             command_mode: str = 'estimate', out: Optional[str] = None) -> Dict[str, object]:
+             command_mode: str = 'estimate', out: Optional[str] = None,
+             domain: Optional[int] = None) -> Dict[str, object]:
     """Run the loop in real time at ``rate`` and return its figures (see the module doc)."""
     import math
 
@@ -72,7 +73,7 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
     cfg = RobotConfig.from_yaml(params)
     model = cfg.model()
     p_d = model.task_pose(np.array(goal_q, dtype=float))
-    domain = random.randint(1, 100)
+    domain = random.randint(1, 100) if domain is None else domain
     apply_dds_environment(domain)
     out = out or os.path.join(workspace_root(), 'log', 'bench_loop')
     nodes = NodeSet(out, domain_id=domain)
@@ -173,6 +174,8 @@ def main(argv=None) -> int:
     p.add_argument('--cases', nargs='+', default=['one', 'timer', 'default'],
                    choices=['one', 'timer', 'default'])
     p.add_argument('--out', default=None, help='folder for the logs')
+    p.add_argument('--domain-id', type=int, default=None,
+                   help='ROS_DOMAIN_ID of the runs (default: a random one in 1..100 per case)')
     args = p.parse_args(argv)
     default = default_config_path()
     one = one_camera_config_path()
@@ -183,16 +186,16 @@ def main(argv=None) -> int:
     if 'one' in args.cases:
         rows.append(('one camera, a command per estimate',
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
-                              args.noise, 'estimate', args.out)))
+                              args.noise, 'estimate', args.out, args.domain_id)))
     if 'timer' in args.cases:
         rows.append(('one camera, command timer at the camera rate',
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
-                              args.noise, 'timer', args.out)))
+                              args.noise, 'timer', args.out, args.domain_id)))
     best = None
     if 'default' in args.cases:
         for rate in [r for r in SEARCH_RATES if r <= args.rate]:
             r = run_case(default, DEFAULT_SET_GOAL_Q, rate, args.search_duration, args.warmup,
-                         args.noise, 'estimate', args.out)
+                         args.noise, 'estimate', args.out, args.domain_id)
             rows.append((f'default set (4 cameras) at {rate:g} Hz', r))
             if 'error' not in r and min(r['estimated_share'], r['commanded_share']) >= TARGET:
                 best = rate

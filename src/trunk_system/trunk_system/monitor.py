@@ -7,9 +7,15 @@ the obstacles (MarkerArray, transient local), and watches the loop without takin
 part in it: frames (the first camera's camera_info, published with each image and
 stamped alike; raw, only the header stamp is read), estimates, commands and the
 simulator's ground truth (for evaluation only; nothing it computes is fed back). Per
-frame stamp it keeps the wall time at which the frame, the estimate and the command
+frame stamp it keeps the time at which the frame, the estimate and the command
 answering it arrived here, which gives the end-to-end latency and the drops at each
 stage.
+
+These topics come at the frame rate, so they are not spun by an executor, which
+costs a wake-up per message: a thread takes what has arrived in batches every
+``POLL_PERIOD``, and each message's arrival is the middleware's own time of receipt
+(``received_timestamp``, system clock), set when it arrived whatever the thread was
+doing. Only /diagnostics is on the monitor node's executor.
 
 For a sequence of goals, ``set_goal`` publishes the next one, stamped with the loop's
 clock (the last ground-truth stamp: sim time in lockstep), and ``GoalSequencer``
@@ -35,7 +41,7 @@ from sensor_msgs.msg import CameraInfo, JointState
 from trunk_controller.controller import task_error
 from trunk_kinematics import RobotConfig, rot_x, rot_y
 from trunk_kinematics.ros_interface import (BASE_FRAME, joint_state_vector, LATCHED_QOS,
-                                            RELIABLE_QOS, SENSOR_QOS, sphere_markers,
+                                            RELIABLE_QOS, sphere_markers,
                                             stamp_of_raw_header, stamp_to_seconds)
 from visualization_msgs.msg import MarkerArray
 
@@ -45,6 +51,73 @@ WATCH_QOS = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
 """A watcher must lose nothing: a deep reader queue, so that a thread held up for a
 while (the interpreter lock, a loaded machine) catches up instead of dropping states
 (depth 10 lost ~100 of 600 true states under a CI load)."""
+
+FRAME_WATCH_QOS = QoSProfile(depth=2000, reliability=ReliabilityPolicy.BEST_EFFORT,
+                             history=HistoryPolicy.KEEP_LAST)
+"""The frames' camera_info: best effort like its publisher, deep enough for 2 s at
+955 Hz between two batches."""
+
+POLL_PERIOD = 0.005
+"""Seconds between two batches of the watched topics (their arrival times are the
+middleware's, so this sets only how fresh the monitor's view is)."""
+
+
+class _Poller:
+    """
+    Take the watched topics' messages in batches in a thread, not through an executor.
+
+    The subscriptions belong to a node of their own that no executor spins; every
+    ``period`` the thread takes each one's messages until none is left and hands
+    each to its handler with its arrival (s, the middleware's ``received_timestamp``).
+    """
+
+    def __init__(self, context, period: float = POLL_PERIOD) -> None:
+        self.node = Node('trunk_monitor_watch', context=context,
+                         start_parameter_services=False, enable_rosout=False)
+        self.period = float(period)
+        self._entries: List[tuple] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name='monitor_poll', daemon=True)
+        self._thread.start()
+
+    def add(self, msg_type, topic: str, qos: QoSProfile, handler, raw: bool) -> None:
+        """Watch ``topic``: ``handler(message or bytes, arrival (s))`` for each message."""
+        sub = self.node.create_subscription(msg_type, topic, _never_called, qos, raw=raw)
+        self._entries = self._entries + [(sub, handler)]
+
+    def poll(self) -> int:
+        """Take and hand over every message that has arrived; return how many."""
+        n = 0
+        for sub, handler in self._entries:
+            while True:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is None:
+                    break
+                msg, info = taken
+                received = info.get('received_timestamp') or 0
+                handler(msg, received * 1e-9 if received > 0 else time.time())
+                n += 1
+        return n
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            try:
+                self.poll()
+            except Exception:  # a destroyed handle at shutdown: stop watching
+                if self._stop.is_set():
+                    return
+                raise
+
+    def stop(self) -> None:
+        """Stop the thread (after its current batch) and destroy the node."""
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.node.destroy_node()
+
+
+def _never_called(msg) -> None:
+    """Do nothing: the polled subscriptions' callback (no executor spins their node)."""
 
 
 def goal_pose_msg(p_d: Sequence[float], stamp) -> PoseStamped:
@@ -93,27 +166,27 @@ class LoopMonitor(Node):
         self.goal_pub = self.create_publisher(PoseStamped, 'trunk/goal_pose', LATCHED_QOS)
         self.obstacle_pub = self.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
         self.light = bool(light)
+        self._poller = _Poller(self.context)
+        watch = self._poller.add
         if watch_images:
             # the first camera's frames (every camera's frame of a set has its stamp),
             # timed by their camera_info: published right after the image with its
             # stamp, and no 64 KB copy for the watcher to take at the camera's rate
-            self.create_subscription(CameraInfo, f'{config.camera_names[0]}/camera_info',
-                                     self._on_image, SENSOR_QOS, raw=True)
-        deep = WATCH_QOS
+            watch(CameraInfo, f'{config.camera_names[0]}/camera_info', FRAME_WATCH_QOS,
+                  self._on_image, raw=True)
         self._raw_truth: List[bytes] = []
-        self._truth_sub = None
+        self._watching_truth = False
         if self.light:
-            self.create_subscription(JointState, 'trunk/joint_states', self._on_raw_estimate,
-                                     deep, raw=True)
-            self.create_subscription(JointState, 'trunk/velocity_command',
-                                     self._on_raw_command, deep, raw=True)
+            watch(JointState, 'trunk/joint_states', WATCH_QOS, self._on_raw_estimate,
+                  raw=True)
+            watch(JointState, 'trunk/velocity_command', WATCH_QOS, self._on_raw_command,
+                  raw=True)
         else:
-            self.create_subscription(JointState, 'trunk/joint_states', self._on_estimate,
-                                     deep)
-            self.create_subscription(JointState, 'trunk/velocity_command', self._on_command,
-                                     deep)
-            self.create_subscription(JointState, 'trunk/joint_states_true', self._on_truth,
-                                     deep)
+            watch(JointState, 'trunk/joint_states', WATCH_QOS, self._on_estimate, raw=False)
+            watch(JointState, 'trunk/velocity_command', WATCH_QOS, self._on_command,
+                  raw=False)
+            watch(JointState, 'trunk/joint_states_true', WATCH_QOS, self._on_truth,
+                  raw=False)
         self.diagnostics: Dict[str, Dict[str, str]] = {}
         self.controller_status: List[Tuple[float, str]] = []
         """(stamp (s, the controller's clock), status name) of each controller report."""
@@ -152,36 +225,38 @@ class LoopMonitor(Node):
             self._conv_tol = None
         self.goal_pub.publish(goal_pose_msg(self.p_d, self.loop_stamp()))
 
-    # -- callbacks: cheap, they only note what arrived when
-    def _on_image(self, raw: bytes) -> None:
-        now = time.monotonic()
-        key = stamp_of_raw_header(raw)
-        with self.lock:
-            self.image_wall.setdefault(key, now)
+    def destroy_node(self) -> None:
+        """Stop watching (the polling thread and its node), then destroy the node."""
+        self._poller.stop()
+        super().destroy_node()
 
-    def _on_raw_estimate(self, raw: bytes) -> None:
-        now = time.monotonic()
+    # -- handlers of the polled topics: cheap, they only note what arrived when
+    def _on_image(self, raw: bytes, arrival: float) -> None:
         key = stamp_of_raw_header(raw)
         with self.lock:
-            self.estimate_wall.setdefault(key, now)
+            self.image_wall.setdefault(key, arrival)
+
+    def _on_raw_estimate(self, raw: bytes, arrival: float) -> None:
+        key = stamp_of_raw_header(raw)
+        with self.lock:
+            self.estimate_wall.setdefault(key, arrival)
             self.estimate_times.append(key[0] + 1e-9 * key[1])
 
-    def _on_raw_command(self, raw: bytes) -> None:
-        now = time.monotonic()
+    def _on_raw_command(self, raw: bytes, arrival: float) -> None:
         key = stamp_of_raw_header(raw)
         with self.lock:
-            self.command_wall.setdefault(key, now)
+            self.command_wall.setdefault(key, arrival)
 
-    def _on_raw_truth(self, raw: bytes) -> None:
+    def _on_raw_truth(self, raw: bytes, arrival: float) -> None:
         with self.lock:
             self._raw_truth.append(raw)
 
     def watch_truth(self) -> None:
         """Light mode: subscribe to the true states now (they were not watched so far)."""
-        if self.light and self._truth_sub is None:
-            self._truth_sub = self.create_subscription(
-                JointState, 'trunk/joint_states_true', self._on_raw_truth, WATCH_QOS,
-                raw=True)
+        if self.light and not self._watching_truth:
+            self._watching_truth = True
+            self._poller.add(JointState, 'trunk/joint_states_true', WATCH_QOS,
+                             self._on_raw_truth, raw=True)
 
     def _decode_truth(self) -> None:
         """Decode the true states that came raw (light mode) into ``truth``."""
@@ -197,22 +272,20 @@ class LoopMonitor(Node):
         with self.lock:
             self.truth.extend(decoded)
 
-    def _on_estimate(self, msg: JointState) -> None:
-        now = time.monotonic()
+    def _on_estimate(self, msg: JointState, arrival: float) -> None:
         key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
         q, problem = joint_state_vector(msg, self.names)
         with self.lock:
-            self.estimate_wall.setdefault(key, now)
+            self.estimate_wall.setdefault(key, arrival)
             if problem is None:
                 self.last_estimate = q
                 self.estimate_times.append(stamp_to_seconds(msg.header.stamp))
 
-    def _on_command(self, msg: JointState) -> None:
-        now = time.monotonic()
+    def _on_command(self, msg: JointState, arrival: float) -> None:
         key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
         v, problem = joint_state_vector(msg, self.names, 'velocity')
         with self.lock:
-            self.command_wall.setdefault(key, now)
+            self.command_wall.setdefault(key, arrival)
             if problem is None:
                 self.last_command = v
 
@@ -225,7 +298,7 @@ class LoopMonitor(Node):
                     self.controller_status.append(
                         (stamp_to_seconds(msg.header.stamp), values['status']))
 
-    def _on_truth(self, msg: JointState) -> None:
+    def _on_truth(self, msg: JointState, arrival: float) -> None:
         q, problem = joint_state_vector(msg, self.names)
         if problem is None:
             t = stamp_to_seconds(msg.header.stamp)
@@ -326,8 +399,8 @@ class LoopMonitor(Node):
         Return end-to-end figures per image stamp, in ms and counts.
 
         latency = arrival here of the command answering an image - arrival here of
-        that image (both on this process's monotonic clock); stages count the
-        images that got an estimate and a command.
+        that image (both the middleware's times of receipt here, one clock); stages
+        count the images that got an estimate and a command.
         """
         with self.lock:
             images = dict(self.image_wall)
