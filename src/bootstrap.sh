@@ -81,7 +81,7 @@ _trunk_bootstrap() {
         # no node compiles at start-up after a build: they only load the machine code
         (cd "$root" && _trunk_source "$root/install/setup.bash" && \
             NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$root/build/numba_cache}" python -c \
-            'import trunk_controller, trunk_vision; trunk_vision.warm_up(); trunk_controller.warm_up()' \
+            'import trunk_controller, trunk_sim.kernels, trunk_vision; trunk_vision.warm_up(); trunk_controller.warm_up(); trunk_sim.kernels.warm_up()' \
             >> "$root/log/colcon_build.out" 2>&1) \
             || echo "[bootstrap] compiling the numba kernels failed (log: log/colcon_build.out)" >&2
         echo "$hash" > "$stamp"

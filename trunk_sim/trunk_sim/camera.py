@@ -41,6 +41,8 @@ import numpy as np
 from trunk_kinematics import CameraModel, flag_rig, MarkerSet, square_corners, TrunkModel
 from trunk_kinematics.markers import dictionary_cells
 
+from .kernels import paint_order
+
 _SHIFT = 4
 _SCALE = float(1 << _SHIFT)
 _NEAR = 1e-3  # m: points nearer the camera plane than this are not drawn
@@ -49,6 +51,7 @@ _SPHERE, _SPHERE_LIGHT = 80, 120
 _LABEL_TUBE, _LABEL_SPHERE = 65535, 65534   # marker i has label i + 1
 _LEVELS = (1, 2, 4, 8, 16, 32, 64)          # pattern mip levels (px per cell)
 _AHEAD = np.array([0.0, 0.0, 1.0])         # stands in for points behind the camera
+_SEGMENT_EXTENT = np.array([0, 1, 1, 1])   # a tube segment's bounding points: its ends
 MAX_SPHERE_IMAGES = 64.0
 """A sphere whose image radius exceeds this many image sizes is not drawn."""
 MIN_SPHERE_PX = 0.5
@@ -188,62 +191,18 @@ def _paint_order(depths, extents, pads, planes) -> list:
     """
     Return the indices of the items in painting order (farthest first).
 
-    Depth (descending) decides, except where a plate's plane separates two things:
-    whatever lies wholly on the camera's side of a drawn plate is painted after it,
-    whatever lies wholly behind it before it (exact for the tube sections that end
-    or start at the plate, and for the body inside a collar). The other items go in
-    depth order; each plate, nearest last, is inserted at its depth's place moved just
-    enough to meet its plane's constraints (and those of the plates already placed);
-    where they contradict each other, depth decides.
-
-    Parameters
-    ----------
-    depths : list of float, (n,)
-        Depth of each item (m, camera z).
-    extents : (n, 4, 3)
-        Points bounding each item (camera frame).
-    pads : (n,)
-        Margin around each item's points (m): a sphere's radius.
-    planes : list of (item index, normal (3,), point (3,))
-        The drawn plates' planes, normals towards the camera.
-
+    ``kernels.paint_order`` (its documentation gives the rule) on lists as ``_draw``
+    builds them: ``depths`` (n floats), ``extents`` (n, 4, 3), ``pads`` (n,) and
+    ``planes``, a list of (item index, normal (3,), point (3,)) per drawn plate.
     """
-    n = len(depths)
-    order = sorted(range(n), key=lambda k: -depths[k])
-    if not planes:
-        return order
-    idx = [p[0] for p in planes]
-    normals = np.array([p[1] for p in planes])
-    offsets = np.einsum('pc,pc->p', normals, np.array([p[2] for p in planes]))
-    d = (extents.reshape(-1, 3) @ normals.T - offsets).reshape(n, 4, -1)   # (n, 4, P)
-    pad = pads[:, None]
-    front_np = d.min(axis=1) - pad >= -1e-9
-    behind_np = (d.max(axis=1) + pad <= 1e-9) & ~front_np
-    front, behind = front_np.T.tolist(), behind_np.T.tolist()
-    plates = set(idx)
-    result = [k for k in order if k not in plates]
-    inserted = []  # (row, item) of the plates placed so far
-    for row, item in sorted(enumerate(idx), key=lambda x: -depths[x[1]]):
-        lo, hi = 0, len(result)
-        f_row, b_row = front[row], behind[row]
-        for pos, k in enumerate(result):
-            if b_row[k]:
-                lo = pos + 1          # k lies behind this plate: paint it first
-            elif f_row[k] and hi == len(result):
-                hi = pos              # k lies in front: paint it after
-        for other_row, other in inserted:
-            pos = result.index(other)
-            if front[other_row][item]:
-                lo = max(lo, pos + 1)
-            elif behind[other_row][item]:
-                hi = min(hi, pos)
-        at = next((pos for pos, k in enumerate(result) if depths[k] < depths[item]),
-                  len(result))
-        if lo <= hi:
-            at = min(max(at, lo), hi)
-        result.insert(at, item)       # (contradictory constraints: depth decides)
-        inserted.append((row, item))
-    return result
+    if planes:
+        items = np.array([p[0] for p in planes], np.int64)
+        normals = np.array([p[1] for p in planes], float)
+        points = np.array([p[2] for p in planes], float)
+    else:
+        items, normals, points = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    return paint_order(np.asarray(depths, float), np.ascontiguousarray(extents, float),
+                       np.asarray(pads, float), items, normals, points).tolist()
 
 
 def make_scene(model: TrunkModel, markers: MarkerSet, q, points_per_section: int) -> Scene:
@@ -596,7 +555,7 @@ class TrunkCamera:
         for i in seg.tolist():
             depths.append(depth[i])
             kinds.append((0, (ends[i], ends[i + 1], outer[i], inner[i])))
-        extent = [back[np.stack([seg, seg + 1, seg + 1, seg + 1], axis=1)]]
+        extent = [back[seg[:, None] + _SEGMENT_EXTENT]]
         pads = [np.zeros(seg.size)]
 
         # markers: every marker's 13 points at once, camera frame
@@ -617,9 +576,13 @@ class TrunkCamera:
             (plate_px[..., 0].max(axis=1) <= W - 1.0 - lo) & \
             (plate_px[..., 1].max(axis=1) <= H - 1.0 - lo)
         facing = front & (cos_view > 0.0)
-        codes = np.select(
-            [~front, ~facing, cos_view < self.min_facing_cos, sides < self.min_marker_px,
-             ~inside], [_BEHIND, _FACING_AWAY, _OBLIQUE, _TOO_SMALL, _OUTSIDE], _SEEN)
+        # the first reason that holds, in this order (assigned last to first)
+        codes = np.full(front.shape, _SEEN)
+        codes[~inside] = _OUTSIDE
+        codes[sides < self.min_marker_px] = _TOO_SMALL
+        codes[cos_view < self.min_facing_cos] = _OBLIQUE
+        codes[~facing] = _FACING_AWAY
+        codes[~front] = _BEHIND
         drawn = np.flatnonzero(facing)
         planes = []  # per drawn plate: (item index, normal, point), normal towards camera
         if drawn.size:
@@ -674,11 +637,11 @@ class TrunkCamera:
         level = np.minimum(np.searchsorted(self._cells * np.array(_LEVELS), side),
                            len(_LEVELS) - 1)
         with np.errstate(invalid='ignore'):
-            box = np.stack([np.floor(pp[..., 0].min(axis=1)) - 1,
-                            np.floor(pp[..., 1].min(axis=1)) - 1,
-                            np.ceil(pp[..., 0].max(axis=1)) + 2,
-                            np.ceil(pp[..., 1].max(axis=1)) + 2], axis=1)
-        box = np.clip(np.nan_to_num(box), 0, [self.width, self.height] * 2).astype(int)
+            box = np.concatenate([np.floor(pp.min(axis=1)) - 1, np.ceil(pp.max(axis=1)) + 2],
+                                 axis=1)
+            box = np.clip(box, 0, [self.width, self.height] * 2)   # +-inf to the edges
+        box[np.isnan(box)] = 0
+        box = box.astype(int)
         box[:, 2:] = np.maximum(box[:, 2:], box[:, :2])
         patterns, border = [], []
         for k, lv in zip(drawn.tolist(), level.tolist()):

@@ -93,6 +93,7 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters
 from visualization_msgs.msg import MarkerArray
 
 from .camera import CameraRig, PlateView, Spheres
+from .kernels import warm_up
 from .robot import Clip, TrunkRobot
 
 IMAGE_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE,
@@ -163,6 +164,7 @@ class TrunkSimulator(Node):
         super().__init__('trunk_sim', **kwargs)
         self.config = declare_robot_parameters(self)
         self.model = self.config.model()
+        warm_up()  # load the compiled kernels now, not in the first frames
         self.names = self.model.joint_names()
         n = self.model.n_joints
         # the robot-sized defaults and the camera names come from the robot description
