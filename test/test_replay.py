@@ -42,7 +42,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader
 from sensor_msgs.msg import CameraInfo, Image, JointState
-from trunk_kinematics import default_config_path, RobotConfig
+from trunk_kinematics import default_config_path, diagnostic_names, RobotConfig
 from trunk_kinematics.ros_interface import RELIABLE_QOS, stamp_of_raw_header, stamp_to_seconds
 from trunk_system.demo import DEFAULT_GOAL_Q, DEFAULT_OBSTACLE
 from trunk_tools.launch import NodeSet
@@ -146,7 +146,7 @@ def _read_bag(bag):
             elif conn.topic == DIAGNOSTICS:
                 msg = deserialize_message(bytes(raw), DiagnosticArray)
                 for status in msg.status:
-                    if status.name.startswith('trunk_vision: shape_estimator'):
+                    if status.name == diagnostic_names.ESTIMATOR:
                         counts.append((_ns(msg.header.stamp),
                                        {v.key: v.value for v in status.values}))
     return images, estimates, counts
@@ -274,10 +274,11 @@ def test_replayed_images_give_the_recorded_estimates(tmp_path, measure):
     assert all_images[i_first] == first
     assert np.diff(all_images).max() <= 1.5e9 / FRAME_RATE   # frame after frame
     t_d, diag = next((t, c) for t, c in counts if t > first + 50_000_000)
-    received = int(diag['received'])
+    received = int(diag[diagnostic_names.est_received(cfg.camera_names[0])])
     in_window = int(np.sum((all_images >= first) & (all_images < t_d)))
+    published = int(diag[diagnostic_names.EST_PUBLISHED])
     measure('live_estimator_up_to_t_d', {
-        't_d': t_d * 1e-9, 'received': received, 'published': int(diag['published']),
+        't_d': t_d * 1e-9, 'received': received, 'published': published,
         'bag_images_from_S0_before_t_d': in_window,
         'recorded_estimates_before_t_d': sum(1 for s in stamps if s < t_d)})
     measure('recorded_images_from_S0', int(all_images.size - i_first))
@@ -286,7 +287,7 @@ def test_replayed_images_give_the_recorded_estimates(tmp_path, measure):
     q_rec = np.array([m.position for s, m in recorded if s < t_d])
     # the images of [S0, t_d) without a recorded estimate are the live estimator's
     # failures (received - published, if none came before S0) or were never received
-    failed = received - int(diag['published'])
+    failed = received - published
     lost = in_window - len(window) - failed
     measure('live_images_not_received_S0_to_t_d', lost)
     if lost > 0:

@@ -71,6 +71,7 @@ from rclpy.node import Node
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
+from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
                                             declare_table, diagnostic_array, DropCounter,
@@ -404,13 +405,14 @@ class ControllerNode(Node):
         drops = (self.estimate_drops.key_values() + self.goal_drops.key_values()
                  + self.obstacle_drops.key_values())
         self.diag_pub.publish(diagnostic_array(
-            self, 'trunk_controller: controller', _LEVEL[out.status], out.status.name,
-            {'status': out.status.name, 'error_norm': out.error_norm,
+            self, diagnostic_names.CONTROLLER, _LEVEL[out.status], out.status.name,
+            {diagnostic_names.STATUS: out.status.name, 'error_norm': out.error_norm,
              'condition_number': out.condition_number, 'sigma_min': out.sigma_min,
              'min_clearance': out.min_clearance, 'velocity_scale': out.scale,
              'limited_joints': ' '.join(self.names[j] for j in out.limited_joints),
-             'estimates': self.received, 'commands': self.commands, 'goals': self.goals,
-             'watchdog_commands': self.watchdog_commands,
+             diagnostic_names.CTL_ESTIMATES: self.received,
+             diagnostic_names.CTL_COMMANDS: self.commands, 'goals': self.goals,
+             diagnostic_names.CTL_WATCHDOG_COMMANDS: self.watchdog_commands,
              'clock restarts': self.clock_restarts,
              'command mode': self.command_mode, 'estimates skipped (timer)': self.skipped,
              'goal': 'none' if self.goal is None else np.array2string(self.goal,

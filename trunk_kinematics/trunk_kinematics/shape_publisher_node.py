@@ -36,6 +36,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import MarkerArray
 
+from . import diagnostic_names
 from .kernels import warm_up
 from .params import ParamSpec, ParamTable, ParamType
 from .ros_interface import (declare_robot_parameters, declare_table, diagnostic_array,
@@ -118,7 +119,7 @@ class ShapePublisher(Node):
         """Publish counts of messages in, published and dropped."""
         level = DiagnosticStatus.OK if self.drops.total == 0 else DiagnosticStatus.WARN
         self.diag_pub.publish(diagnostic_array(
-            self, 'trunk_kinematics: shape_publisher', level,
+            self, diagnostic_names.SHAPE_PUBLISHER, level,
             'ok' if self.drops.total == 0 else 'malformed joint states dropped',
             {'received': self.received, 'published': self.published},
             extra=self.drops.key_values()))

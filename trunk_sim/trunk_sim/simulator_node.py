@@ -82,6 +82,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, JointState
+from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_info_msg, image_msg
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
@@ -210,7 +211,7 @@ class TrunkSimulator(Node):
         self.counts = {'commands received': 0, 'frames with stale command': 0,
                        'steps clipped velocity': 0, 'steps clipped curvature': 0,
                        'lockstep timeouts': 0, 'obstacles ignored (over max_obstacles)': 0,
-                       'frames missed (real time behind the set rate)': 0}
+                       diagnostic_names.SIM_FRAMES_MISSED: 0}
         self.drops = DropCounter(self, 'velocity commands')
         self.marker_drops = DropCounter(self, 'obstacle markers')
         self._render_times = {name: [] for name in self.rig.names}
@@ -368,7 +369,7 @@ class TrunkSimulator(Node):
                 # periods that passed without a frame: the node could not keep the rate
                 late = int((now - self._last_tick) * self.frame_rate + 0.5) - 1
                 if late > 0:
-                    self.counts['frames missed (real time behind the set rate)'] += late
+                    self.counts[diagnostic_names.SIM_FRAMES_MISSED] += late
                 dt = min(now - self._last_tick, MAX_REALTIME_STEP)
                 if dt > 0.0:
                     self._step(self.current_command(), dt)
@@ -456,7 +457,8 @@ class TrunkSimulator(Node):
         level = DiagnosticStatus.OK if dropped == 0 else DiagnosticStatus.WARN
         message = 'ok' if dropped == 0 else 'malformed input dropped'
         values = {'clock mode': self.mode, 'frame rate set (Hz)': self.frame_rate,
-                  'frame rate achieved (Hz)': rate, 'frames': self.frame,
+                  diagnostic_names.SIM_FRAME_RATE: rate,
+                  diagnostic_names.SIM_FRAMES: self.frame,
                   'cameras': len(self.rig),
                   'blank cameras': ' '.join(sorted(self.blank_cameras)),
                   'silent cameras': ' '.join(sorted(self.silent_cameras)),
@@ -465,7 +467,7 @@ class TrunkSimulator(Node):
         values.update(render)
         values.update(self.counts)
         self.diag_pub.publish(diagnostic_array(
-            self, 'trunk_sim: simulator', level, message, values,
+            self, diagnostic_names.SIMULATOR, level, message, values,
             extra=self.drops.key_values() + self.marker_drops.key_values()))
 
 

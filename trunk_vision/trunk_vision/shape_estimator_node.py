@@ -86,6 +86,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
+from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_from_info, image_to_mono
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
@@ -235,9 +236,9 @@ class ShapeEstimatorNode(Node):
         self._lock = threading.Lock()        # estimator, filter, counters
         self._running = True
         self.capture_pending = False
-        self.counts = {'frame sets': 0, 'published': 0, 'cold starts': 0,
-                       'cold starts ok': 0, 'cold starts overtaken': 0,
-                       'sets incomplete': 0}
+        self.counts = {diagnostic_names.EST_FRAME_SETS: 0, diagnostic_names.EST_PUBLISHED: 0,
+                       diagnostic_names.EST_COLD_STARTS: 0, 'cold starts ok': 0,
+                       'cold starts overtaken': 0, diagnostic_names.EST_SETS_INCOMPLETE: 0}
         self.no_estimate: Dict[str, int] = {}
         self.frame_times: List[float] = []
         self.last_rms = math.nan
@@ -424,7 +425,7 @@ class ShapeEstimatorNode(Node):
                         for n in members:
                             self.slots[n].latest = None
                         if not complete:
-                            self.counts['sets incomplete'] += 1
+                            self.counts[diagnostic_names.EST_SETS_INCOMPLETE] += 1
                         return members
                     self._cond.wait(timeout=max(1e-4, first + timeout - now))
                 else:
@@ -460,7 +461,7 @@ class ShapeEstimatorNode(Node):
         stamp_ns = max(f.stamp_ns for f in frames.values())
         stamp = next(f.stamp for f in frames.values() if f.stamp_ns == stamp_ns)
         t = stamp_ns * 1e-9
-        self.counts['frame sets'] += 1
+        self.counts[diagnostic_names.EST_FRAME_SETS] += 1
         with self._lock:
             prior = self.pipeline.prior(t)
         expected = None if prior is None else self.pipeline.expected(prior)
@@ -523,7 +524,7 @@ class ShapeEstimatorNode(Node):
             if self._cold_busy or not any(observations.values()):
                 return
             self._cold_busy = True
-        self.counts['cold starts'] += 1
+        self.counts[diagnostic_names.EST_COLD_STARTS] += 1
         self._cold_pool.submit(self._cold, t, observations, sigmas)
 
     def _cold(self, t: float, observations, sigmas) -> None:
@@ -629,16 +630,16 @@ class ShapeEstimatorNode(Node):
             message = 'malformed input dropped'
         values = dict(self.counts)
         values.update({
-            'time per frame set median (ms)': float(np.median(times)) if times.size else 0.0,
-            'time per frame set p99 (ms)': float(np.percentile(times, 99))
+            diagnostic_names.EST_TIME_MEDIAN: float(np.median(times)) if times.size else 0.0,
+            diagnostic_names.EST_TIME_P99: float(np.percentile(times, 99))
             if times.size else 0.0,
             'reprojection RMS (px)': self.last_rms,
-            'sections valid (1..N)': self.last_valid, 'status': self.last_status,
+            'sections valid (1..N)': self.last_valid, diagnostic_names.STATUS: self.last_status,
             'method': self.values['method'],
         })
         for name, slot in self.slots.items():
-            values[f'{name} received'] = slot.received
-            values[f'{name} replaced before use'] = slot.replaced
+            values[diagnostic_names.est_received(name)] = slot.received
+            values[diagnostic_names.est_replaced(name)] = slot.replaced
             values[f'{name} markers tracked'] = slot.tracked
             values[f'{name} markers lost'] = slot.lost
         for k, v in sorted(self.no_estimate.items()):
@@ -647,7 +648,7 @@ class ShapeEstimatorNode(Node):
         for slot in self.slots.values():
             extra += slot.drops.key_values() + slot.info_drops.key_values()
         self.diag_pub.publish(diagnostic_array(
-            self, 'trunk_vision: shape_estimator', level, message, values, extra=extra))
+            self, diagnostic_names.ESTIMATOR, level, message, values, extra=extra))
 
 
 def main(args=None) -> int:

@@ -32,6 +32,7 @@ import threading
 import time
 from typing import Dict, Optional
 
+from trunk_kinematics import diagnostic_names
 from trunk_system import bench_link
 from trunk_system.workspace import workspace_root
 from trunk_tools.dds import apply_dds_environment
@@ -133,8 +134,8 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
             'cpu': {n: 100.0 * (cpu1[n] - cpu0[n]) / span for n in cpu1},
             'tip_error_mm': math.nan if err is None else err[1] * 1e3,
             'direction_error_deg': math.nan if err is None else math.degrees(err[2]),
-            'estimator': diagnostics.get('trunk_vision: shape_estimator', {}),
-            'simulator': diagnostics.get('trunk_sim: simulator', {}),
+            'estimator': diagnostics.get(diagnostic_names.ESTIMATOR, {}),
+            'simulator': diagnostics.get(diagnostic_names.SIMULATOR, {}),
         })
         n = max(1, stats.get('images', 0))
         result['estimated_share'] = stats.get('estimated', 0) / n
@@ -212,8 +213,9 @@ def main(argv=None) -> int:
                                          + ', '.join(f'{r:g}' for r in SEARCH_RATES)))
     print("\n| case | what the estimator's /diagnostics said last |")
     print('|---|---|')
-    keys = ('time per frame set median (ms)', 'time per frame set p99 (ms)', 'status',
-            'cold starts', 'sets incomplete')
+    keys = (diagnostic_names.EST_TIME_MEDIAN, diagnostic_names.EST_TIME_P99,
+            diagnostic_names.STATUS, diagnostic_names.EST_COLD_STARTS,
+            diagnostic_names.EST_SETS_INCOMPLETE)
     for label, r in rows:
         said = '; '.join(f'{k}: {v}' for k, v in r.get('estimator', {}).items() if k in keys)
         print(f'| {label} | {said} |')

@@ -22,7 +22,7 @@ import sys
 import time
 
 import numpy as np
-from trunk_kinematics import default_config_path, RobotConfig
+from trunk_kinematics import default_config_path, diagnostic_names, RobotConfig
 from trunk_sim import TrunkCamera
 
 
@@ -89,9 +89,9 @@ def bench_node_realtime(seconds: float) -> None:
 
     def on_diag(msg):
         for status in msg.status:
-            if status.name == 'trunk_sim: simulator':
+            if status.name == diagnostic_names.SIMULATOR:
                 for kv in status.values:
-                    if kv.key == 'frame rate achieved (Hz)':
+                    if kv.key == diagnostic_names.SIM_FRAME_RATE:
                         rates.append(float(kv.value))
 
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, RELIABLE_QOS)

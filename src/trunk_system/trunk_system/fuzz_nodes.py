@@ -49,6 +49,7 @@ import time
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+from trunk_kinematics import diagnostic_names
 from trunk_tools.launch import wait_until
 
 # The simulator's frame rate during the campaign (Hz): low, so that the 2-core machine
@@ -166,10 +167,10 @@ def subscriptions(camera_names: Sequence[str]) -> List[Subscription]:
 
 
 DIAGNOSTIC_NAMES = {
-    'simulator': 'trunk_sim: simulator',
-    'shape_estimator': 'trunk_vision: shape_estimator',
-    'controller': 'trunk_controller: controller',
-    'shape_publisher': 'trunk_kinematics: shape_publisher',
+    'simulator': diagnostic_names.SIMULATOR,
+    'shape_estimator': diagnostic_names.ESTIMATOR,
+    'controller': diagnostic_names.CONTROLLER,
+    'shape_publisher': diagnostic_names.SHAPE_PUBLISHER,
 }
 """Node (child) name -> the name of its /diagnostics status."""
 

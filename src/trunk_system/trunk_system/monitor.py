@@ -39,7 +39,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, JointState
 from trunk_controller.controller import task_error
-from trunk_kinematics import RobotConfig, rot_x, rot_y
+from trunk_kinematics import diagnostic_names, RobotConfig, rot_x, rot_y
 from trunk_kinematics.ros_interface import (BASE_FRAME, joint_state_vector, LATCHED_QOS,
                                             RELIABLE_QOS, sphere_markers,
                                             stamp_of_raw_header, stamp_to_seconds)
@@ -294,9 +294,10 @@ class LoopMonitor(Node):
             for status in msg.status:
                 values = {kv.key: kv.value for kv in status.values}
                 self.diagnostics[status.name] = {'message': status.message, **values}
-                if status.name.startswith('trunk_controller') and 'status' in values:
+                status_key = diagnostic_names.STATUS
+                if status.name == diagnostic_names.CONTROLLER and status_key in values:
                     self.controller_status.append(
-                        (stamp_to_seconds(msg.header.stamp), values['status']))
+                        (stamp_to_seconds(msg.header.stamp), values[status_key]))
 
     def _on_truth(self, msg: JointState, arrival: float) -> None:
         q, problem = joint_state_vector(msg, self.names)
@@ -364,9 +365,9 @@ class LoopMonitor(Node):
         """
         with self.lock:
             diag = {k: dict(v) for k, v in self.diagnostics.items()}
-        sim = diag.get('trunk_sim: simulator', {})
-        est = diag.get('trunk_vision: shape_estimator', {})
-        ctl = diag.get('trunk_controller: controller', {})
+        sim = diag.get(diagnostic_names.SIMULATOR, {})
+        est = diag.get(diagnostic_names.ESTIMATOR, {})
+        ctl = diag.get(diagnostic_names.CONTROLLER, {})
 
         def num(d: Dict[str, str], key: str) -> float:
             try:
@@ -374,20 +375,20 @@ class LoopMonitor(Node):
             except (KeyError, ValueError):
                 return math.nan
 
-        def total(suffix: str) -> float:
-            return sum((num(est, f'{c} {suffix}') for c in self.config.camera_names),
+        def total(key) -> float:
+            return sum((num(est, key(c)) for c in self.config.camera_names),
                        0.0) if est else math.nan
 
-        commands, watchdog = num(ctl, 'commands'), num(ctl, 'watchdog_commands')
+        d = diagnostic_names
+        commands, watchdog = num(ctl, d.CTL_COMMANDS), num(ctl, d.CTL_WATCHDOG_COMMANDS)
         counts = {
-            'simulator frame sets published': num(sim, 'frames'),
-            'simulator frames missed (behind the set rate)':
-                num(sim, 'frames missed (real time behind the set rate)'),
-            'estimator images received': total('received'),
-            'estimator images dropped (replaced before use)': total('replaced before use'),
-            'estimator frame sets estimated': num(est, 'frame sets'),
-            'estimator estimates published': num(est, 'published'),
-            'controller estimates received': num(ctl, 'estimates'),
+            'simulator frame sets published': num(sim, d.SIM_FRAMES),
+            'simulator frames missed (behind the set rate)': num(sim, d.SIM_FRAMES_MISSED),
+            'estimator images received': total(d.est_received),
+            'estimator images dropped (replaced before use)': total(d.est_replaced),
+            'estimator frame sets estimated': num(est, d.EST_FRAME_SETS),
+            'estimator estimates published': num(est, d.EST_PUBLISHED),
+            'controller estimates received': num(ctl, d.CTL_ESTIMATES),
             'controller commands answering estimates': commands - watchdog,
             'controller watchdog zero commands': watchdog,
         }
