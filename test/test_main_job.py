@@ -31,7 +31,7 @@ from trunk_controller.controller_node import ControllerNode
 from trunk_kinematics import default_config_path, load_parameters
 from trunk_kinematics.testing import RosHarness
 
-TIMEOUT = 900.0  # s; the bound of a stuck run, not a timing assertion
+TIMEOUT = 2100.0  # s; the bound of a stuck run (run_demo's wall limit + 5 min), not timing
 PLOTS = ['error_norm.png', 'task_pose.png', 'joints.png', 'estimation_error.png',
          'backbone_3d.png', 'clearance.png']
 PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'

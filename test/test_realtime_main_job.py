@@ -1,7 +1,7 @@
 """
 The main job in real time at a modest rate: a goal across the workspace converges.
 
-``src/run_demo --mode realtime --rate 100`` from the repository root, on the default
+``src/run_demo --mode realtime --rate 30`` from the repository root, on the default
 camera set, with the goal of the workspace loop test (the tip 0.38 m from home's) and
 no obstacle, images left out of the bag to keep CI short. The simulator runs on the
 wall clock: nothing waits for the estimator, frames the estimator cannot take are
@@ -11,6 +11,14 @@ the frames at each stage: what the simulator published, what the estimator recei
 dropped, estimated and published, and what the controller answered, each stage no
 more than the one before it. No timing is asserted: the share of frames estimated on a
 loaded machine is a figure (``src/bench_loop.py``), not a test.
+
+The rate is one that a slow 2-core machine carries with a CPU-bound process beside
+the tests: four cameras cost the simulator about 7 ms and the estimator about 9 ms
+per frame set on the slowest machine seen here (2026-12-17; 3.5 times the render time
+of 2026-12-15 for the same code), so 100 Hz asked for 1.6 cores. Starved, the
+estimates arrived older than the controller's input_timeout and were refused, the
+robot stood still and the controller reported GOAL_UNREACHABLE (safe, but no test of
+convergence). At 30 Hz the loop needs about half a core.
 """
 
 import json
@@ -21,7 +29,7 @@ import pytest
 from trunk_kinematics import RobotConfig
 from trunk_system.bench_link import GOAL_Q
 
-RATE = 100.0
+RATE = 30.0
 TIMEOUT = 600.0  # s; the bound of a stuck run, not a timing assertion
 
 

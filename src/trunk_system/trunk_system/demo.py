@@ -95,8 +95,10 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     p.add_argument('--controller-param', action='append', default=[], metavar='NAME:=VALUE',
                    help='override a controller parameter (repeatable), e.g. '
                         "subtask:=none; the model-only comparison keeps the YAML's")
-    p.add_argument('--wall-limit', type=float, default=600.0,
-                   help="wall-clock limit (s) whatever the loop's clock says")
+    p.add_argument('--wall-limit', type=float, default=1800.0,
+                   help="wall-clock limit (s) whatever the loop's clock says: the bound "
+                        'of a stuck run, not of a slow machine (in lockstep the loop only '
+                        'takes longer there)')
     p.add_argument('--position-tol', type=float, default=1e-3,
                    help='converged: true tip position error below this (m) ...')
     p.add_argument('--angle-tol', type=float, default=0.5,
