@@ -1,6 +1,7 @@
 """The shape_estimator node in-process: several cameras' rendered images in, q out."""
 
 import threading
+import time
 
 from builtin_interfaces.msg import Time
 import numpy as np
@@ -150,6 +151,36 @@ def test_a_cold_start_does_not_block_the_image_callback(ros):
         feed.frame(Q, 30, 1000 * k)
         ros.spin_for(0.05)
     assert ros.spin_until(lambda: len(feed.got) >= 1, 10.0)
+
+
+def test_the_search_for_lost_markers_runs_at_most_every_search_period(ros):
+    cfg = _config()
+    period = 0.4
+    t_start = time.monotonic()
+    node = ros.add(ShapeEstimatorNode(context=ros.context,
+                                      parameter_overrides=_overrides(search_period=period)))
+    searches = []
+    node.pipeline.search = lambda name, img: searches.append((name, time.monotonic()))
+    real_track = node._track
+
+    def track_losing(name, frame, expected):
+        det = real_track(name, frame, expected)
+        node.slots[name].search_image = frame.image    # as if a marker were lost each time
+        return det
+
+    node._track = track_losing
+    feed = _Feed(ros, cfg)
+    feed.wait_matched()
+    for k in range(40):
+        feed.frame(Q, 40, 1000 * k)
+        ros.spin_for(0.02)
+    t_end = time.monotonic()
+    done = [s for s in searches if s[1] <= t_end]
+    assert node.counts['frame sets'] >= 10
+    assert {name for name, _ in done} == set(THREE)
+    # once per camera per period at most, whatever the frame rate (it was woken by
+    # every image before, and searched at the frame rate)
+    assert len(done) <= len(THREE) * ((t_end - t_start) / period + 1)
 
 
 def test_malformed_images_and_camera_info_survived(ros):

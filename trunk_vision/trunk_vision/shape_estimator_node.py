@@ -235,6 +235,7 @@ class ShapeEstimatorNode(Node):
         self._cond = threading.Condition()
         self._lock = threading.Lock()        # estimator, filter, counters
         self._running = True
+        self._stopping = threading.Event()   # the search thread's wake-up at shutdown
         self.capture_pending = False
         self.counts = {diagnostic_names.EST_FRAME_SETS: 0, diagnostic_names.EST_PUBLISHED: 0,
                        diagnostic_names.EST_COLD_STARTS: 0, 'cold starts ok': 0,
@@ -294,6 +295,7 @@ class ShapeEstimatorNode(Node):
         with self._cond:
             self._running = False
             self._cond.notify_all()
+        self._stopping.set()
         self._worker.join(timeout=2.0)
         self._searcher.join(timeout=2.0)
         self._cold_pool.shutdown(wait=False, cancel_futures=True)
@@ -542,13 +544,9 @@ class ShapeEstimatorNode(Node):
 
     def _search(self) -> None:
         """Search the newest image of each camera for its lost markers, off the tracking path."""
-        while True:
-            with self._cond:
-                if not self._running:
-                    return
-                self._cond.wait(timeout=float(self.values['search_period']))
-                if not self._running:
-                    return
+        # its own event, not the frames' condition: that one is notified on every
+        # image, which made the search run at the frame rate instead of search_period
+        while not self._stopping.wait(timeout=float(self.values['search_period'])):
             for name, slot in self.slots.items():
                 img, slot.search_image = slot.search_image, None
                 if img is None:

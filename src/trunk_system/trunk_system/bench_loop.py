@@ -47,7 +47,7 @@ ONE_CAMERA_GOAL_Q = [-2.22, 1.624, 2.327, 2.034, 0.033, -1.586, 2.867, 1.859]
 # For the default set, the workspace goal of the link benchmark and the workspace loop
 # test: the tip 0.38 m from home's.
 DEFAULT_SET_GOAL_Q = bench_link.GOAL_Q
-SEARCH_RATES = (955.0, 700.0, 500.0, 400.0, 300.0, 200.0, 100.0)
+SEARCH_RATES = (955.0, 700.0, 500.0, 400.0, 300.0, 200.0, 100.0, 50.0, 30.0)
 TARGET = 0.99
 
 
