@@ -98,15 +98,17 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
                                  'command_mode': command_mode}
     try:
         nodes.start()
+        # the loop is closed once an estimate has come (the controller's watchdog
+        # publishes zero commands before that)
         deadline = time.monotonic() + 60.0
-        while monitor.counts()['commands'] == 0 and time.monotonic() < deadline:
+        while monitor.counts()['estimates'] == 0 and time.monotonic() < deadline:
             dead = nodes.poll()
             if dead is not None:
                 result['error'] = dead.describe()
                 return result
             time.sleep(0.1)
-        if monitor.counts()['commands'] == 0:
-            result['error'] = 'no command within 60 s; logs in ' + out
+        if monitor.counts()['estimates'] == 0:
+            result['error'] = 'no estimate within 60 s; logs in ' + out
             return result
         time.sleep(warmup)
         with monitor.lock:

@@ -98,9 +98,10 @@ def run(args) -> Dict[str, object]:
             result['first_estimate_stamp_s'] = _first_estimate_stamp(monitor)
             result['log_error_slope'] = _fit_slope(monitor)
         else:
-            while monitor.counts()['commands'] == 0 and time.monotonic() < deadline:
+            # closed once an estimate has come (watchdog zeros come before that)
+            while monitor.counts()['estimates'] == 0 and time.monotonic() < deadline:
                 time.sleep(0.05)
-            if monitor.counts()['commands'] == 0:
+            if monitor.counts()['estimates'] == 0:
                 result['wall_limit_passed'] = True
             else:
                 time.sleep(args.warmup)
