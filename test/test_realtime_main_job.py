@@ -13,12 +13,13 @@ more than the one before it. No timing is asserted: the share of frames estimate
 loaded machine is a figure (``src/bench_loop.py``), not a test.
 
 The rate is one that a slow 2-core machine carries with a CPU-bound process beside
-the tests: four cameras cost the simulator about 7 ms and the estimator about 9 ms
-per frame set on the slowest machine seen here (2026-12-17; 3.5 times the render time
-of 2026-12-15 for the same code), so 100 Hz asked for 1.6 cores. Starved, the
+the tests. On the slowest machine seen here (2026-12-17: 3.5 times the render time of
+2026-12-15 for the same code) the simulator rendered each camera's frame in about
+2.3 ms, four per frame set, and the estimator took 13 ms per frame set in the node
+(bench_loop at 30 Hz), so 100 Hz asked for more than the two cores. Starved, the
 estimates arrived older than the controller's input_timeout and were refused, the
 robot stood still and the controller reported GOAL_UNREACHABLE (safe, but no test of
-convergence). At 30 Hz the loop needs about half a core.
+convergence). bench_loop found 30 Hz the highest rate held at 99 % on that machine.
 """
 
 import json
