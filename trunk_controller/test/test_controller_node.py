@@ -360,6 +360,33 @@ def test_estimates_going_back_in_time_are_refused(ros):
     assert np.any(np.asarray(cmd.velocity) != 0.0)
 
 
+def test_time_held_for_stale_input_is_not_a_stall_of_the_goal(ros):
+    loop = Loop(ros, stall_time=0.5)
+    model = loop.node.model
+    q = model.sample_q(np.random.default_rng(42), bend=0.6)
+    loop.start()
+    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(43), bend=0.6)))
+    loop.send_estimate(q, T0_NS + 10 ** 7)
+    assert loop.node.last.status.name != 'GOAL_UNREACHABLE'
+    # no estimate for 1 s (twice stall_time): the watchdog holds the robot
+    watchdog = loop.node.watchdog_commands
+    t = loop.now_ns
+    while t < T0_NS + 11 * 10 ** 8:
+        t += 5 * 10 ** 7
+        loop.set_clock(t)
+        ros.spin_for(0.02)
+    assert loop.node.watchdog_commands > watchdog
+    # estimates come back with the same q: the stall window starts again here
+    loop.send_estimate(q, loop.now_ns)
+    assert loop.node.last.status.name != 'GOAL_UNREACHABLE'
+    # ... and a real stall, the error not falling while commanded, is still found
+    statuses = []
+    for _ in range(14):
+        loop.send_estimate(q, loop.now_ns + 5 * 10 ** 7)
+        statuses.append(loop.node.last.status.name)
+    assert statuses[0] != 'GOAL_UNREACHABLE' and statuses[-1] == 'GOAL_UNREACHABLE'
+
+
 def test_a_clock_that_goes_back_starts_the_stamps_again(ros):
     loop = Loop(ros)
     model = loop.node.model

@@ -616,6 +616,18 @@ class SetpointController:
         self._stalled = False
         self._given_up = False
 
+    def restart_progress_window(self, t: float) -> None:
+        """
+        Start step()'s stall window afresh at ``t`` (s), keeping the best ||e|| so far.
+
+        For a caller whose robot was held still for lack of input (no fresh estimate):
+        the error could not fall then, which says nothing about the goal. A goal
+        already found unreachable stays so.
+        """
+        if self._goal is not None:
+            self._ref_time = float(t)
+            self._t = float(t)
+
     # ------------------------------------------------------------- the law
     def velocity(self, q: ArrayLike, p_d: ArrayLike, obstacles: Obstacles = ()
                  ) -> np.ndarray:

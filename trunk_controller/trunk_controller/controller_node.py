@@ -6,7 +6,9 @@ estimate) gives one velocity command at once, stamped with the estimate's stamp,
 computed by ``SetpointController.step`` (paper [34] with a filtered pseudoinverse,
 limits and null-space subtasks). With ``command_mode: timer`` a timer at
 ``command_rate`` answers the newest estimate instead (src/bench_loop.py compares the
-two). A watchdog zeroes the command when estimates stop.
+two). A watchdog zeroes the command when estimates stop. The time the robot is held
+so (or by stale estimates) does not count towards GOAL_UNREACHABLE: the core's stall
+window starts again with the next accepted estimate.
 
 Subscriptions
 -------------
@@ -182,6 +184,8 @@ class ControllerNode(Node):
         self.received = 0
         self.commands = 0
         self.watchdog_commands = 0
+        self._held = False
+        """A zero command went out for stale input since the last accepted estimate."""
         self.clock_restarts = 0
         """Times the node clock was found to have gone back (the stamps start again)."""
         self.estimate_drops = DropCounter(self, 'joint_states')
@@ -354,6 +358,7 @@ class ControllerNode(Node):
             return invalid, msg.header.stamp
         if age > self.input_timeout:
             self.estimate_drops.drop('stale stamp')
+            self._held = True
             return stale, msg.header.stamp
         if self.last_receipt is not None and now < self.last_receipt:
             # the node clock itself went back (a restarted simulation, a bag played
@@ -366,6 +371,11 @@ class ControllerNode(Node):
             return invalid, msg.header.stamp
         self.last_stamp = stamp
         self.last_receipt = now
+        if self._held:
+            # the robot was held (stale input): the time it stood still is not a
+            # stall of the goal's progress
+            self.controller.restart_progress_window(stamp.nanoseconds * 1e-9)
+            self._held = False
         if self.goal is None:
             return ControllerOutput(np.zeros(n), ControllerStatus.NO_GOAL), msg.header.stamp
         out = self.controller.step(q, self.goal, self.obstacles, t=stamp.nanoseconds * 1e-9)
@@ -385,6 +395,7 @@ class ControllerNode(Node):
             if 0.0 <= age <= self.input_timeout:
                 return
         self.watchdog_commands += 1
+        self._held = True
         out = ControllerOutput(np.zeros(self.model.n_joints),
                                ControllerStatus.HALTED_STALE_INPUT)
         self._publish(out, now.to_msg())
