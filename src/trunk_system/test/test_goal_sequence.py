@@ -65,6 +65,17 @@ def test_sequencer_stops_when_the_robot_is_lost_longer_than_the_bound():
     seq.update(0.1, None, [(0.1, 'HALTED_STALE_INPUT')], None, 1.0)
     seq.update(0.2, None, [], None, 21.5)
     assert seq.stop_reason() is GoalOutcome.ROBOT_LOST
+    # before the first estimate (the estimator starting) the loop clock's bound waits;
+    # a real-time clock runs on meanwhile, and only the wall bound ends the wait
+    seq = GoalSequencer(GOALS, goal_time=50.0, hold=0.2, stale_limit=2.0, stale_wall=20.0)
+    seq.start(t=0.0, wall=0.0)
+    seq.update(0.1, None, [(0.1, 'HALTED_STALE_INPUT')], None, 0.1)
+    seq.update(5.0, None, [(5.0, 'HALTED_STALE_INPUT')], None, 5.0)
+    assert not seq.finished
+    seq.update(6.0, None, [(6.0, 'CONVERGING')], 6.0, 6.0)
+    seq.update(7.0, None, [(7.0, 'HALTED_STALE_INPUT')], 6.0, 7.0)
+    seq.update(9.1, None, [], 6.0, 9.1)              # 2.1 s since it reported stale input
+    assert seq.stop_reason() is GoalOutcome.ROBOT_LOST
 
 
 @pytest.fixture(scope='module')

@@ -471,7 +471,9 @@ class GoalSequencer:
     when there has been no valid estimate, with the controller reporting
     HALTED_STALE_INPUT, for ``stale_limit`` s of the loop clock or ``stale_wall``
     s of the wall clock (ROBOT_LOST; in lockstep the loop clock itself slows down
-    when nothing answers the frames, hence the wall bound). The last two stop the
+    when nothing answers the frames, hence the wall bound; before the first valid
+    estimate of the run only the wall bound applies, since the estimator may still
+    be starting while a real-time loop clock runs on). The last two stop the
     sequence, as does ``wall_limit``.
     """
 
@@ -557,7 +559,10 @@ class GoalSequencer:
         if self._stale_since is not None:
             since = max(self._stale_since[0],
                         -math.inf if last_estimate is None else last_estimate)
-            if t - since >= self.stale_limit or wall - self._stale_since[1] >= self.stale_wall:
+            # before the first estimate the estimator may still be starting (its
+            # kernels, its first cold start): only the wall bound applies then
+            lost_by_loop = last_estimate is not None and t - since >= self.stale_limit
+            if lost_by_loop or wall - self._stale_since[1] >= self.stale_wall:
                 return self._end(goal, t, held, GoalOutcome.ROBOT_LOST, stop=True)
         if t - goal.start >= self.goal_time:
             return self._end(goal, t, held, GoalOutcome.TIME_LIMIT)
