@@ -74,6 +74,20 @@ class Loop:
         assert self.ros.spin_until(lambda: self.node.watchdog_commands >= 1, timeout=5.0)
         assert all(np.all(np.asarray(c.velocity) == 0.0) for c in self.commands)
 
+    def start_with_goal(self, seed: int) -> np.ndarray:
+        """
+        Start the clock, send the goal of a random shape, return another shape's q.
+
+        q is ``sample_q(default_rng(seed), 0.6)``, the goal the tip of the shape of
+        ``seed + 1``.
+        """
+        model = self.node.model
+        q = model.sample_q(np.random.default_rng(seed), bend=0.6)
+        self.start()
+        self.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(seed + 1),
+                                                      bend=0.6)))
+        return q
+
     def send_goal(self, T: np.ndarray) -> None:
         """Publish a goal frame and wait until the node has it."""
         self.goal_pub.publish(pose_stamped(T, _stamp(self.now_ns)))
@@ -146,9 +160,7 @@ def test_one_command_per_estimate_with_its_stamp(ros):
 def test_watchdog_zeroes_within_input_timeout_and_the_loop_resumes(ros):
     loop = Loop(ros)
     model = loop.node.model
-    q = model.sample_q(np.random.default_rng(4), bend=0.6)
-    loop.start()
-    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(5), bend=0.6)))
+    q = loop.start_with_goal(seed=4)
     step = 10 ** 7  # 10 ms of sim time
     for k in range(5):
         cmd = loop.send_estimate(q, T0_NS + k * step)
@@ -316,9 +328,7 @@ def _stamp_after(loop, kind: str) -> TimeMsg:
 def test_one_bad_stamp_neither_kills_nor_silences_the_watchdog(ros, kind):
     loop = Loop(ros)
     model = loop.node.model
-    q = model.sample_q(np.random.default_rng(40), bend=0.6)
-    loop.start()
-    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(41), bend=0.6)))
+    q = loop.start_with_goal(seed=40)
     step = 10 ** 7
     for k in range(3):
         loop.send_estimate(q, T0_NS + k * step)
@@ -349,9 +359,7 @@ def test_one_bad_stamp_neither_kills_nor_silences_the_watchdog(ros, kind):
 def test_estimates_going_back_in_time_are_refused(ros):
     loop = Loop(ros)
     model = loop.node.model
-    q = model.sample_q(np.random.default_rng(42), bend=0.6)
-    loop.start()
-    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(43), bend=0.6)))
+    q = loop.start_with_goal(seed=42)
     loop.send_estimate(q, T0_NS + 3 * 10 ** 7)
     cmd = loop.send_estimate(q, T0_NS + 2 * 10 ** 7)   # 10 ms earlier than the last
     assert_array_equal(cmd.velocity, np.zeros(model.n_joints))
@@ -362,10 +370,7 @@ def test_estimates_going_back_in_time_are_refused(ros):
 
 def test_time_held_for_stale_input_is_not_a_stall_of_the_goal(ros):
     loop = Loop(ros, stall_time=0.5)
-    model = loop.node.model
-    q = model.sample_q(np.random.default_rng(42), bend=0.6)
-    loop.start()
-    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(43), bend=0.6)))
+    q = loop.start_with_goal(seed=42)
     loop.send_estimate(q, T0_NS + 10 ** 7)
     assert loop.node.last.status.name != 'GOAL_UNREACHABLE'
     # no estimate for 1 s (twice stall_time): the watchdog holds the robot
@@ -390,9 +395,7 @@ def test_time_held_for_stale_input_is_not_a_stall_of_the_goal(ros):
 def test_a_clock_that_goes_back_starts_the_stamps_again(ros):
     loop = Loop(ros)
     model = loop.node.model
-    q = model.sample_q(np.random.default_rng(42), bend=0.6)
-    loop.start()
-    loop.send_goal(model.tip_frame(model.sample_q(np.random.default_rng(43), bend=0.6)))
+    q = loop.start_with_goal(seed=42)
     assert np.any(np.asarray(loop.send_estimate(q, T0_NS + 3 * 10 ** 7).velocity) != 0.0)
     # the simulation restarts: its clock and the estimates' stamps begin again at 1 s
     loop.set_clock(10 ** 9)
