@@ -20,6 +20,14 @@ the tests. On the slowest machine seen here (2026-12-17: 3.5 times the render ti
 estimates arrived older than the controller's input_timeout and were refused, the
 robot stood still and the controller reported GOAL_UNREACHABLE (safe, but no test of
 convergence). bench_loop found 30 Hz the highest rate held at 99 % on that machine.
+
+The main job at 30 Hz uses about the two cores (the recorder and the monitor beside
+the loop), so a starved run still converges, but slower: estimates older than
+input_timeout are refused and the robot waits for a fresh one. On that machine, with
+a CPU-bound process beside it, the goal converged 5 to 16 s of loop time after it was
+set (a healthy run: 4 to 10 s), and CI's run of cbde45f was at 69 mm and closing when
+a 20 s bound stopped it. DURATION is the bound of a goal that does not converge, not a
+timing requirement.
 """
 
 import json
@@ -31,6 +39,7 @@ from trunk_kinematics import RobotConfig
 from trunk_system.bench_link import GOAL_Q
 
 RATE = 30.0
+DURATION = 60.0  # s of loop time for the goal
 TIMEOUT = 600.0  # s; the bound of a stuck run, not a timing assertion
 
 
@@ -40,7 +49,7 @@ def run(tmp_path_factory):
     out = tmp_path_factory.mktemp('realtime') / 'run'
     command = ['src/run_demo', '--mode', 'realtime', '--rate', str(RATE), '--out', str(out),
                '--domain-id', env['ROS_DOMAIN_ID'], '--no-images-in-bag', '--no-obstacles',
-               '--goal-q', *map(str, GOAL_Q), '--duration', '20']
+               '--goal-q', *map(str, GOAL_Q), '--duration', str(DURATION)]
     proc = subprocess.run(command, cwd=ROOT, env=env, stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT, text=True, timeout=TIMEOUT)
     with open(out / 'summary.json', encoding='utf-8') as f:

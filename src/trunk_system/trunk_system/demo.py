@@ -55,6 +55,9 @@ DEFAULT_OBSTACLE = [0.094, -0.1815, 0.4143, 0.04]
 DEFAULT_GOAL_Q = DEFAULT_GOALS_Q[0]
 """One goal for the single-goal runs (bench_loop, the workspace tests): the first of the
 sequence, 0.41 m from home with |kappa l| up to 0.46 rad, the obstacle beside its way."""
+REALTIME_DEBUG_PERIOD = 0.1
+"""Least time (s) between two debug images in real time (the report's video repeats
+frames between them)."""
 
 
 def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
@@ -193,10 +196,18 @@ def main(argv: Optional[List[str]] = None) -> int:
     nodes = NodeSet(os.path.join(out, 'logs'), domain_id=domain)
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params,
                    parameters=sim_params)
+    # Diagnostics every 0.05 s like the other nodes': at 0.01 s the estimator's (some 45
+    # values and the percentiles of its frame times) and their decoding by the recorder
+    # and the monitor starved the real-time loop of a 2-core machine (30 Hz: 0 of 3
+    # runs converged, 3 of 3 at 0.05 s). A debug image per video frame in lockstep; in
+    # real time at most REALTIME_DEBUG_PERIOD apart (the video repeats frames), since
+    # the image costs the estimator's worker and the recorder a 786 KB copy each.
+    debug_period = 1.0 / VIDEO_FPS
+    if not lockstep:
+        debug_period = max(debug_period, REALTIME_DEBUG_PERIOD)
     nodes.add_node('shape_estimator', 'trunk_vision', 'shape_estimator', params_file=params,
-                   parameters={**common, 'method': args.method, 'diagnostics_period': 0.01,
-                               # One debug image per video frame of the report's video.
-                               'debug_period': 1.0 / VIDEO_FPS})
+                   parameters={**common, 'method': args.method, 'diagnostics_period': 0.05,
+                               'debug_period': debug_period})
     # frequent controller diagnostics: the sequencer watches its status
     nodes.add_node('controller', 'trunk_controller', 'controller', params_file=params,
                    parameters={**common, 'diagnostics_period': 0.05, **overrides})
