@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 import math
 import os
 import signal
+import struct
 import sys
 import threading
 import time
@@ -59,6 +60,9 @@ WATCHDOG_ALLOWANCE = 0.25
 """Scheduling allowance (s) on top of input_timeout + watchdog_period on a loaded machine."""
 DRAIN_TIMEOUT = 30.0
 """Wall seconds to wait for the fuzzer's end-of-topic sentinel to come back."""
+CHECK_TIMEOUT = 300.0
+"""Wall seconds the output checks may take to catch up after the campaign (a loaded
+machine; a bound of a stuck checker, not a timing assertion)."""
 SENTINEL_FRAME = 'fuzz_end'
 """frame_id of the JointState that ends a fuzzed JointState topic (refused: no values)."""
 START_TIMEOUT = 120.0
@@ -436,6 +440,10 @@ class FuzzMaker:
 
 
 # ------------------------------------------------------------------ watching
+_FIELDS: Dict[type, Tuple[str, ...]] = {}
+"""Field names of each message class met (``numbers`` walks a message's fields)."""
+
+
 def numbers(msg) -> np.ndarray:
     """Return every float of a message (recursively), as one array."""
     out: List[float] = []
@@ -453,27 +461,60 @@ def numbers(msg) -> np.ndarray:
             if v.dtype.kind == 'f':
                 out.extend(v.ravel().tolist())
         elif hasattr(v, 'get_fields_and_field_types'):
-            for name in v.get_fields_and_field_types():
+            cls = type(v)
+            names = _FIELDS.get(cls)
+            if names is None:
+                names = _FIELDS[cls] = tuple(cls.get_fields_and_field_types())
+            for name in names:
                 walk(getattr(v, name))
 
     walk(msg)
     return np.asarray(out, dtype=float)
 
 
+def raw_stamp(topic: str, raw: bytes) -> float:
+    """
+    Return the stamp (s) of a serialized output message, read from its bytes.
+
+    Every output starts with a std_msgs/Header except the MarkerArray, whose markers'
+    stamp is read from its first marker (nan when it has none).
+    """
+    from trunk_kinematics.ros_interface import stamp_of_raw_header
+
+    if topic == 'trunk/markers':
+        # CDR: encapsulation (4 bytes), the sequence's length, then the first Header
+        (count,) = struct.unpack('<I' if raw[1] == 1 else '>I', raw[4:8])
+        if count == 0:
+            return math.nan
+        sec, nanosec = stamp_of_raw_header(raw[:4] + raw[8:16])
+    else:
+        sec, nanosec = stamp_of_raw_header(raw)
+    return sec + 1e-9 * nanosec
+
+
 class Watch:
-    """The campaign's ROS side: fuzz publishers, output checks and the diagnostics read."""
+    """
+    The campaign's ROS side: fuzz publishers, output checks and the diagnostics read.
+
+    The outputs are taken raw, in batches (``trunk_system.monitor.Poller``), and each
+    message's arrival is the middleware's time of receipt. The poll thread reads only
+    what the campaign waits on (stamps, the joint vectors, the sentinel); every number
+    of every output is checked by a thread of its own, which may lag behind a flood of
+    answers on a loaded machine without delaying those waits (a MarkerArray takes
+    milliseconds to deserialize and walk). ``wait_checked`` waits for it to catch up.
+    """
 
     def __init__(self, domain: int, config, topics: Sequence[str], velocity_limits) -> None:
-        """Start a private context, publishers, watchers and a spinning thread."""
+        """Start a private context, publishers, the polled watchers and the checker."""
+        from collections import deque
+
         import rclpy
         from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
         from sensor_msgs.msg import CameraInfo, Image, JointState
-        from trunk_kinematics.ros_interface import (LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS,
-                                                    stamp_to_seconds)
-        from trunk_system.monitor import WATCH_QOS
+        from trunk_kinematics.ros_interface import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS
+        from trunk_system.monitor import Poller, WATCH_QOS
         from visualization_msgs.msg import MarkerArray
 
         self.config = config
@@ -488,7 +529,10 @@ class Watch:
         self.diagnostics: Dict[str, Dict[str, str]] = {}
         self.diagnostics_at: Dict[str, float] = {}
         self.sentinel_seen = threading.Event()
-        self._stamp = stamp_to_seconds
+        self._unchecked = deque()               # (topic, message class, raw bytes)
+        self._checking = threading.Condition(self.lock)
+        self._in_check = 0                      # messages taken by the checker, not done
+        self._stopping = False
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain)
         self.node = rclpy.create_node('fuzzer', context=self.context)
@@ -506,56 +550,111 @@ class Watch:
                      'trunk/tip_pose_covariance': PoseWithCovarianceStamped,
                      'trunk/section_poses': PoseArray, 'trunk/markers': MarkerArray,
                      'trunk/joint_states_true': JointState}
+        self._checker = threading.Thread(target=self._check_loop, name='fuzz_check',
+                                         daemon=True)
+        self._checker.start()
+        self.poller = Poller(self.context, name='fuzzer_watch')
         for topic, kind in out_types.items():
-            self.node.create_subscription(kind, topic,
-                                          lambda msg, t=topic: self._on_output(t, msg),
-                                          WATCH_QOS)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
-                                      WATCH_QOS)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
+            self.poller.add(kind, topic, WATCH_QOS,
+                            lambda raw, arrival, t=topic, k=kind: self._on_output(
+                                t, k, raw, arrival), raw=True)
+        self.poller.add(DiagnosticArray, '/diagnostics', WATCH_QOS, self._on_diagnostics,
+                        raw=False)
 
     def close(self) -> None:
-        """Stop spinning and shut the context down."""
+        """Stop the poll and check threads and shut the context down."""
         import rclpy
-        self.executor.shutdown(timeout_sec=2.0)
-        self.thread.join(timeout=5.0)
+        with self._checking:
+            self._stopping = True
+            self._checking.notify_all()
+        self.poller.stop()
+        self._checker.join(timeout=5.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
 
-    def _on_output(self, topic: str, msg) -> None:
-        now = time.monotonic()
+    @staticmethod
+    def _monotonic(arrival: float) -> float:
+        # the middleware's receipt (s since the epoch) on the campaign's clock
+        return arrival - (time.time() - time.monotonic())
+
+    def _on_output(self, topic: str, kind, raw: bytes, arrival: float) -> None:
+        from rclpy.serialization import deserialize_message
+
+        now = self._monotonic(arrival)
         with self.lock:
             own = self.fuzzing == topic
-        if hasattr(msg, 'header'):
-            stamp = self._stamp(msg.header.stamp)
-        else:   # a MarkerArray: its markers' stamp
-            stamp = self._stamp(msg.markers[0].header.stamp) if msg.markers else math.nan
-        value = None
-        if topic == 'trunk/velocity_command' or topic == 'trunk/joint_states':
-            value = np.asarray(msg.velocity if topic == 'trunk/velocity_command'
-                               else msg.position, dtype=float)
-        with self.lock:
-            if own:
-                # the fuzzer's own messages are on this topic too: not checked
-                if getattr(msg, 'header', None) is not None and \
-                        msg.header.frame_id == SENTINEL_FRAME:
+        if own:
+            # the fuzzer's own messages are on this topic too: not checked; only the
+            # sentinel that ends them is looked for
+            if SENTINEL_FRAME.encode() in raw:
+                try:
+                    msg = deserialize_message(raw, kind)
+                except Exception:  # a bit-flipped message of the fuzzer's: not it
+                    return
+                if msg.header.frame_id == SENTINEL_FRAME:
                     self.sentinel_seen.set()
-                return
+            return
+        value, stamp = None, math.nan
+        try:
+            if kind.__name__ == 'JointState':
+                # the vectors the campaign reads (watchdog zeros): cheap to deserialize
+                msg = deserialize_message(raw, kind)
+                value = np.asarray(msg.velocity if topic == 'trunk/velocity_command'
+                                   else msg.position, dtype=float)
+                stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+            else:
+                stamp = raw_stamp(topic, raw)
+        except Exception:  # undecodable: the checker counts it as bad
+            pass
+        with self._checking:
             self.events[topic].append((now, (stamp, value)))
             self.watched[topic] += 1
-            values = numbers(msg)
-            if not np.all(np.isfinite(values)):
-                self.bad[topic]['non-finite'] += 1
-            elif topic == 'trunk/velocity_command' and (
-                    value.size != self.limits.size
-                    or np.any(np.abs(value) > self.limits * (1.0 + 1e-9))):
-                self.bad[topic]['out of limit'] += 1
+            self._unchecked.append((topic, kind, raw))
+            self._checking.notify()
 
-    def _on_diagnostics(self, msg) -> None:
-        now = time.monotonic()
+    def _check_loop(self) -> None:
+        from rclpy.serialization import deserialize_message
+
+        while True:
+            with self._checking:
+                while not self._unchecked and not self._stopping:
+                    self._checking.wait()
+                if self._stopping:
+                    return
+                topic, kind, raw = self._unchecked.popleft()
+                self._in_check += 1
+            try:
+                msg = deserialize_message(raw, kind)
+            except Exception:  # an output that does not decode counts as a bad one
+                msg = None
+            finite, out_of_limit = msg is not None, False
+            if finite:
+                finite = bool(np.all(np.isfinite(numbers(msg))))
+            if finite and topic == 'trunk/velocity_command':
+                v = np.asarray(msg.velocity, dtype=float)
+                out_of_limit = bool(v.size != self.limits.size or np.any(
+                    np.abs(v) > self.limits * (1.0 + 1e-9)))
+            with self._checking:
+                self._in_check -= 1
+                if not finite:
+                    self.bad[topic]['non-finite'] += 1
+                elif out_of_limit:
+                    self.bad[topic]['out of limit'] += 1
+                self._checking.notify_all()
+
+    def wait_checked(self, timeout: float) -> int:
+        """Wait until every output taken so far is checked; return how many are left."""
+        deadline = time.monotonic() + timeout
+        with self._checking:
+            while self._unchecked or self._in_check:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._checking.wait(min(left, 1.0))
+            return len(self._unchecked) + self._in_check
+
+    def _on_diagnostics(self, msg, arrival: float) -> None:
+        now = self._monotonic(arrival)
         with self.lock:
             for status in msg.status:
                 self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
@@ -726,6 +825,10 @@ def run_campaign(output_dir: str, domain: int, per_topic: int = 2000, rate: floa
         _answers(watch, result, t_end)
         _watchdog_and_restarts(nodes, watch, result, input_timeout, watchdog_period, log)
         check_alive()
+        left = watch.wait_checked(CHECK_TIMEOUT)
+        if left:
+            result.problems.append(f'{left} outputs were not checked within '
+                                   f'{CHECK_TIMEOUT:g} s')
         for topic, publishers in OUTPUTS.items():
             for node in publishers:
                 result.nodes[node].non_finite += watch.bad[topic]['non-finite']

@@ -62,17 +62,19 @@ POLL_PERIOD = 0.005
 middleware's, so this sets only how fresh the monitor's view is)."""
 
 
-class _Poller:
+class Poller:
     """
     Take the watched topics' messages in batches in a thread, not through an executor.
 
     The subscriptions belong to a node of their own that no executor spins; every
     ``period`` the thread takes each one's messages until none is left and hands
-    each to its handler with its arrival (s, the middleware's ``received_timestamp``).
+    each to its handler with its arrival (s since the epoch, the middleware's
+    ``received_timestamp``). The loop monitor and the fuzz campaign's watch use it.
     """
 
-    def __init__(self, context, period: float = POLL_PERIOD) -> None:
-        self.node = Node('trunk_monitor_watch', context=context,
+    def __init__(self, context, period: float = POLL_PERIOD,
+                 name: str = 'trunk_monitor_watch') -> None:
+        self.node = Node(name, context=context,
                          start_parameter_services=False, enable_rosout=False)
         self.period = float(period)
         self._entries: List[tuple] = []
@@ -166,7 +168,7 @@ class LoopMonitor(Node):
         self.goal_pub = self.create_publisher(PoseStamped, 'trunk/goal_pose', LATCHED_QOS)
         self.obstacle_pub = self.create_publisher(MarkerArray, 'trunk/obstacles', LATCHED_QOS)
         self.light = bool(light)
-        self._poller = _Poller(self.context)
+        self._poller = Poller(self.context)
         watch = self._poller.add
         if watch_images:
             # the first camera's frames (every camera's frame of a set has its stamp),
