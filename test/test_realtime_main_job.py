@@ -24,10 +24,9 @@ convergence). bench_loop found 30 Hz the highest rate held at 99 % on that machi
 The main job at 30 Hz uses about the two cores (the recorder and the monitor beside
 the loop), so a starved run still converges, but slower: estimates older than
 input_timeout are refused and the robot waits for a fresh one. On that machine, with
-a CPU-bound process beside it, the goal converged 5 to 16 s of loop time after it was
-set (a healthy run: 4 to 10 s), and CI's run of cbde45f was at 69 mm and closing when
-a 20 s bound stopped it. DURATION is the bound of a goal that does not converge, not a
-timing requirement.
+a CPU-bound process beside it, this test's goal converged in 5.3 s and in 21.9 s of
+loop time, and CI's run of cbde45f was at 69 mm and closing when a 20 s bound stopped
+it. DURATION is the bound of a goal that does not converge, not a timing requirement.
 """
 
 import json
