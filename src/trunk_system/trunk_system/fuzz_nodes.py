@@ -865,6 +865,22 @@ def _answers(watch: Watch, result: CampaignResult, t_end: float) -> None:
     result.answers['controller commands'] = wait_until(
         lambda: answered('trunk/velocity_command'), 20.0)
     result.answers['shape_publisher markers'] = wait_until(lambda: answered('trunk/markers'), 20.0)
+    if not result.answers['estimator estimates']:
+        result.problems.append('the estimator answered no image: ' + _why_no_estimate(watch))
+
+
+def _why_no_estimate(watch: Watch) -> str:
+    """Tell what the estimator and the simulator last reported, and the true joints."""
+    d = diagnostic_names
+    with watch.lock:
+        est = dict(watch.diagnostics.get(d.ESTIMATOR, {}))
+        sim = dict(watch.diagnostics.get(d.SIMULATOR, {}))
+        truth = watch.events['trunk/joint_states_true'][-1:]
+    said = {k: v for k, v in est.items()
+            if k.startswith('no estimate') or k.startswith('cold starts') or k == d.STATUS}
+    q = np.array2string(truth[0][1][1], precision=3) if truth else 'none received'
+    return (f'its last diagnostics {said or "none"}; the simulator draws '
+            f'{sim.get("obstacles", "?")} obstacles; the true q {q}')
 
 
 def _watchdog_and_restarts(nodes, watch: Watch, result: CampaignResult, input_timeout: float,
