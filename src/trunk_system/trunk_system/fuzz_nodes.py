@@ -529,7 +529,7 @@ class Watch:
         self.diagnostics: Dict[str, Dict[str, str]] = {}
         self.diagnostics_at: Dict[str, float] = {}
         self.sentinel_seen = threading.Event()
-        self._unchecked = deque()               # (topic, message class, raw bytes)
+        self._unchecked = deque()               # (topic, message class, bytes or message)
         self._checking = threading.Condition(self.lock)
         self._in_check = 0                      # messages taken by the checker, not done
         self._stopping = False
@@ -594,10 +594,11 @@ class Watch:
                 if msg.header.frame_id == SENTINEL_FRAME:
                     self.sentinel_seen.set()
             return
-        value, stamp = None, math.nan
+        value, stamp, msg = None, math.nan, None
         try:
             if kind.__name__ == 'JointState':
-                # the vectors the campaign reads (watchdog zeros): cheap to deserialize
+                # the vectors the campaign reads (watchdog zeros): cheap to deserialize,
+                # and handed to the checker as they are
                 msg = deserialize_message(raw, kind)
                 value = np.asarray(msg.velocity if topic == 'trunk/velocity_command'
                                    else msg.position, dtype=float)
@@ -609,7 +610,7 @@ class Watch:
         with self._checking:
             self.events[topic].append((now, (stamp, value)))
             self.watched[topic] += 1
-            self._unchecked.append((topic, kind, raw))
+            self._unchecked.append((topic, kind, raw if msg is None else msg))
             self._checking.notify()
 
     def _check_loop(self) -> None:
@@ -621,12 +622,14 @@ class Watch:
                     self._checking.wait()
                 if self._stopping:
                     return
-                topic, kind, raw = self._unchecked.popleft()
+                topic, kind, item = self._unchecked.popleft()
                 self._in_check += 1
-            try:
-                msg = deserialize_message(raw, kind)
-            except Exception:  # an output that does not decode counts as a bad one
-                msg = None
+            msg = item
+            if isinstance(item, bytes):
+                try:
+                    msg = deserialize_message(item, kind)
+                except Exception:  # an output that does not decode counts as a bad one
+                    msg = None
             finite, out_of_limit = msg is not None, False
             if finite:
                 finite = bool(np.all(np.isfinite(numbers(msg))))
