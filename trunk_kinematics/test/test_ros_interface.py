@@ -1,4 +1,7 @@
-"""Message adapters shared by the nodes: obstacles, joint states, poses."""
+"""Message adapters shared by the nodes: obstacles, joint states, poses, the intake."""
+
+import threading
+import time
 
 from builtin_interfaces.msg import Time
 import numpy as np
@@ -67,3 +70,47 @@ def test_raw_header_stamp_and_the_bytes_without_it():
     assert stamp_of_raw_header(a) == (7, 123456789) and stamp_of_raw_header(b) == (8, 5)
     assert raw_without_stamp(a) == raw_without_stamp(b)      # only the stamps differ
     assert raw_without_stamp(a) != raw_without_stamp(c)      # K differs
+
+
+def test_direct_intake_takes_in_the_waiting_thread_not_the_executor():
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+    from trunk_kinematics.ros_interface import DirectIntake, RELIABLE_QOS
+    from trunk_kinematics.testing import RosHarness
+
+    with RosHarness() as ros:
+        node = ros.node('intake_owner')
+        intake = DirectIntake(node)
+        got, raw = [], []
+        intake.subscribe(JointState, 'intake_test', lambda m: got.append(
+            (m.position[0], threading.current_thread().name)), RELIABLE_QOS)
+        intake.subscribe(JointState, 'intake_test', raw.append, RELIABLE_QOS, raw=True)
+        pub = ros.node('intake_probe').create_publisher(JointState, 'intake_test',
+                                                        RELIABLE_QOS)
+        assert ros.wait_for_subscribers(pub, 2, 10.0)
+        for k in range(3):
+            pub.publish(make_joint_state(['a'], Time(sec=1, nanosec=k), position=[float(k)]))
+        # the executor spins and never hands the intake's messages over
+        ros.spin_for(0.3)
+        assert got == [] and raw == []
+
+        def worker():
+            deadline = time.monotonic() + 10.0
+            while len(got) < 3 and time.monotonic() < deadline:
+                intake.wait(0.5)
+
+        thread = threading.Thread(target=worker, name='intake_worker')
+        thread.start()
+        thread.join(15.0)
+        assert got == [(0.0, 'intake_worker'), (1.0, 'intake_worker'), (2.0, 'intake_worker')]
+        assert [deserialize_message(r, JointState).position[0] for r in raw] == [0.0, 1.0, 2.0]
+        # nothing to take: wait runs out its time; wake() ends a wait at once
+        t0 = time.monotonic()
+        assert intake.wait(0.2) == 0
+        assert time.monotonic() - t0 >= 0.15
+        waker = threading.Timer(0.1, intake.wake)
+        waker.start()
+        t0 = time.monotonic()
+        assert intake.wait(30.0) == 0
+        assert time.monotonic() - t0 < 20.0
+        waker.join()

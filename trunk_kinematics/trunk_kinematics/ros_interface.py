@@ -6,6 +6,7 @@ cores never import it. Nodes of the other packages use it so that they declare t
 shared robot description, check JointStates and count bad input the same way.
 """
 
+from contextlib import ExitStack
 from dataclasses import dataclass
 import enum
 import math
@@ -22,8 +23,10 @@ import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 import rclpy
+from rclpy.callback_groups import CallbackGroup
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
@@ -345,6 +348,102 @@ def raw_without_stamp(raw: bytes) -> bytes:
 def stamp_to_seconds(stamp: TimeMsg) -> float:
     """Return a builtin_interfaces/Time as float seconds."""
     return stamp.sec + 1e-9 * stamp.nanosec
+
+
+# ------------------------------------------------------------------ intake in a thread
+class _NotSpun(CallbackGroup):
+    """A callback group that no executor runs: its entities are a DirectIntake's."""
+
+    def can_execute(self, entity) -> bool:
+        """Never: the executor leaves these entities out of its wait set."""
+        return False
+
+    def beginning_execution(self, entity) -> bool:
+        """Never begin (no executor ever asks, since can_execute says no)."""
+        return False
+
+    def ending_execution(self, entity) -> None:
+        """Nothing to end."""
+
+
+def _never_called(msg) -> None:
+    """Do nothing: a DirectIntake's subscriptions are taken, never called back."""
+
+
+class DirectIntake:
+    """
+    Subscriptions of a node that a thread of the node's own waits on and takes.
+
+    rclpy's executor rebuilds its wait set in Python for every callback it runs; at a
+    camera's rate that costs more of the interpreter than the work itself (py-spy,
+    one camera at 955 Hz: 79 % of the shape estimator's GIL samples were in the
+    executor). These subscriptions belong to a callback group no executor runs, and
+    the thread that calls ``wait`` (the node's worker) blocks in rcl_wait with the
+    interpreter released, then takes every message that came and hands each to its
+    handler, in that thread. The node's other entities (parameters, services,
+    timers) stay with the executor.
+    """
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self.group = _NotSpun()
+        self._entries: List[tuple] = []      # (subscription, handler, with_info)
+        self._wait_set = None                # (entries, WaitSet), rebuilt when they change
+        self._wake = node.create_guard_condition(_never_called, callback_group=self.group)
+
+    def subscribe(self, msg_type, topic: str, handler: Callable[..., None],
+                  qos: QoSProfile, raw: bool = False, with_info: bool = False):
+        """
+        Subscribe as ``create_subscription``: the messages (or bytes) go to ``handler``.
+
+        With ``with_info`` the handler also takes the message info (a dict with the
+        middleware's ``source_timestamp`` and ``received_timestamp``, ns).
+        """
+        sub = self.node.create_subscription(msg_type, topic, _never_called, qos,
+                                            callback_group=self.group, raw=raw)
+        self._entries = self._entries + [(sub, handler, bool(with_info))]
+        return sub
+
+    def wake(self) -> None:
+        """Make the current (or next) ``wait`` return at once."""
+        self._wake.trigger()
+
+    def take(self) -> int:
+        """Hand every message that has arrived to its handler; return how many."""
+        n = 0
+        for sub, handler, with_info in self._entries:
+            while True:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is None:
+                    break
+                if with_info:
+                    handler(*taken)
+                else:
+                    handler(taken[0])
+                n += 1
+        return n
+
+    def wait(self, timeout: float) -> int:
+        """
+        Wait up to ``timeout`` s for a message (or ``wake``), then ``take``.
+
+        Returns how many messages were handed over (0 when the time ran out).
+        """
+        entries = self._entries
+        if self._wait_set is None or self._wait_set[0] != len(entries):
+            self._wait_set = (len(entries), _rclpy.WaitSet(
+                len(entries), 1, 0, 0, 0, 0, self.node.context.handle))
+        wait_set = self._wait_set[1]
+        wait_set.clear_entities()
+        with ExitStack() as handles:
+            for sub, _, _ in entries:
+                handles.enter_context(sub.handle)
+                wait_set.add_subscription(sub.handle)
+            handles.enter_context(self._wake.handle)
+            wait_set.add_guard_condition(self._wake.handle)
+            wait_set.wait(max(0, int(timeout * 1e9)))
+        return self.take()
 
 
 # ------------------------------------------------------------------ bad input

@@ -1,22 +1,25 @@
 """
 shape_estimator: the shape of the trunk (q) from the images of every fixed camera.
 
-Structure (real time at the camera's rate, and lockstep): image callbacks only keep
-the newest frame of each camera (a drop-oldest queue of one) and wake the estimation
-worker. The worker groups the cameras' frames by stamp (exactly equal stamps, or
-within ``sync_window`` for unsynchronised cameras: the newest complete set, or what has
-come when ``set_timeout`` passes; a camera silent for ``silent_after`` is not waited
-for), tracks each camera's markers from corners predicted at the frame's stamp
-(``MarkerDetector.track``: windows around the prediction, no search; one camera after
-another), undistorts them through each camera's
-model, and fits q to every camera's corners at once (``MultiCameraEstimator``, a warm
-start). The state filter (``StateFilter``) predicts q from the commanded q dot
-(``trunk/velocity_command``) and corrects it with each fit: a section unseen for some
-frames keeps its predicted value while its uncertainty grows, and the estimate is
-published while every section end's position std stays within ``max_position_std``.
-Cold starts (no prior yet, or a warm fit that does not reach the data) and the
-full-frame search for lost markers run in threads of their own, never in a callback
-and never in the tracking path; until a cold start succeeds the estimate is withheld.
+Structure (real time at the camera's rate, and lockstep): the estimation worker
+takes the images, camera_info and velocity commands itself, between frame sets
+(``DirectIntake``: not through the executor, whose Python wait-set rebuild per
+callback cost more than the estimation at the camera's rate), and keeps the newest
+frame of each camera (a drop-oldest queue of one). It groups the cameras' frames by
+stamp (exactly equal stamps, or within ``sync_window`` for unsynchronised cameras:
+the newest complete set, or what has come when ``set_timeout`` passes; a camera
+silent for ``silent_after`` is not waited for), tracks each camera's markers from
+corners predicted at the frame's stamp (``MarkerDetector.track``: windows around the
+prediction, no search; one camera after another), undistorts them through each
+camera's model, and fits q to every camera's corners at once
+(``MultiCameraEstimator``, a warm start). The state filter (``StateFilter``)
+predicts q from the commanded q dot (``trunk/velocity_command``) and corrects it
+with each fit: a section unseen for some frames keeps its predicted value while its
+uncertainty grows, and the estimate is published while every section end's position
+std stays within ``max_position_std``. Cold starts (no prior yet, or a warm fit that
+does not reach the data) and the full-frame search for lost markers run in threads
+of their own, never in the intake and never in the tracking path; until a cold start
+succeeds the estimate is withheld.
 
 Subscriptions
 -------------
@@ -90,7 +93,8 @@ from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_from_info, image_to_mono
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
-                                            declare_table, diagnostic_array, DropCounter,
+                                            declare_table, diagnostic_array, DirectIntake,
+                                            DropCounter,
                                             joint_state_vector, make_joint_state, pose_array,
                                             pose_from_matrix, pose_stamped,
                                             raw_without_stamp, refuse_unknown_parameters,
@@ -232,7 +236,6 @@ class ShapeEstimatorNode(Node):
         self.command_drops = DropCounter(self, 'velocity commands')
 
         # state shared by the threads
-        self._cond = threading.Condition()
         self._lock = threading.Lock()        # estimator, filter, counters
         self._running = True
         self._stopping = threading.Event()   # the search thread's wake-up at shutdown
@@ -257,15 +260,18 @@ class ShapeEstimatorNode(Node):
                                                   RELIABLE_QOS)
         self.debug_pub = self.create_publisher(Image, 'vision/debug_image', SENSOR_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
+        # images, camera_info and commands are taken by the worker itself, between frame
+        # sets, not through the executor (see DirectIntake)
+        self.intake = DirectIntake(self)
         for name in self.slots:
-            self.create_subscription(Image, f'{name}/image_raw',
-                                     lambda msg, n=name: self.on_image(n, msg), NEWEST_ONLY)
+            self.intake.subscribe(Image, f'{name}/image_raw',
+                                  lambda msg, n=name: self.on_image(n, msg), NEWEST_ONLY)
             # raw: the same camera_info comes with every image, and is compared as bytes
-            self.create_subscription(CameraInfo, f'{name}/camera_info',
-                                     lambda raw, n=name: self.on_camera_info(n, raw),
-                                     SENSOR_QOS, raw=True)
-        self.create_subscription(JointState, 'trunk/velocity_command', self.on_command,
-                                 RELIABLE_QOS)
+            self.intake.subscribe(CameraInfo, f'{name}/camera_info',
+                                  lambda raw, n=name: self.on_camera_info(n, raw),
+                                  SENSOR_QOS, raw=True)
+        self.intake.subscribe(JointState, 'trunk/velocity_command', self.on_command,
+                              RELIABLE_QOS)
         self.create_service(Trigger, 'capture_reference', self.on_capture_reference)
         self.create_timer(p('diagnostics_period'), self.publish_diagnostics)
 
@@ -292,9 +298,8 @@ class ShapeEstimatorNode(Node):
 
     def destroy_node(self) -> bool:
         """Stop the worker threads, then destroy the node."""
-        with self._cond:
-            self._running = False
-            self._cond.notify_all()
+        self._running = False
+        self.intake.wake()
         self._stopping.set()
         self._worker.join(timeout=2.0)
         self._searcher.join(timeout=2.0)
@@ -348,12 +353,10 @@ class ShapeEstimatorNode(Node):
             with self._lock:
                 self.pipeline.reset()
         slot.last_stamp_ns = frame.stamp_ns
-        with self._cond:
-            if slot.latest is not None:
-                slot.replaced += 1
-            slot.latest = frame
-            slot.last_rx = frame.received
-            self._cond.notify_all()
+        if slot.latest is not None:
+            slot.replaced += 1
+        slot.latest = frame
+        slot.last_rx = frame.received
 
     def on_camera_info(self, name: str, raw) -> None:
         """
@@ -408,37 +411,50 @@ class ShapeEstimatorNode(Node):
 
     # ------------------------------------------------------------ frame sets
     def _take_set(self) -> Optional[Dict[str, _Frame]]:
-        """Wait for the newest complete frame set (or what came by set_timeout)."""
+        """
+        Wait for the newest complete frame set (or what came by set_timeout).
+
+        Takes what has arrived first (images, camera_info, commands: the intake's
+        handlers, in this thread), so that a set is built from the newest frames.
+        """
         window_ns = int(self.values['sync_window'] * 1e9)
         timeout = self.values['set_timeout']
         silent = self.values['silent_after']
-        with self._cond:
-            while self._running:
-                now = time.monotonic()
-                pending = {n: s.latest for n, s in self.slots.items() if s.latest is not None}
-                if pending:
-                    newest = max(f.stamp_ns for f in pending.values())
-                    members = {n: f for n, f in pending.items()
-                               if abs(f.stamp_ns - newest) <= window_ns}
-                    active = [n for n, s in self.slots.items() if now - s.last_rx <= silent]
-                    first = min(f.received for f in members.values())
-                    complete = all(n in members for n in active)
-                    if complete or now - first >= timeout:
-                        for n in members:
-                            self.slots[n].latest = None
-                        if not complete:
-                            self.counts[diagnostic_names.EST_SETS_INCOMPLETE] += 1
-                        return members
-                    self._cond.wait(timeout=max(1e-4, first + timeout - now))
-                else:
-                    self._cond.wait(timeout=0.1)
+        self.intake.take()
+        while self._running:
+            now = time.monotonic()
+            pending = {n: s.latest for n, s in self.slots.items() if s.latest is not None}
+            wait = 0.1
+            if pending:
+                newest = max(f.stamp_ns for f in pending.values())
+                members = {n: f for n, f in pending.items()
+                           if abs(f.stamp_ns - newest) <= window_ns}
+                active = [n for n, s in self.slots.items() if now - s.last_rx <= silent]
+                first = min(f.received for f in members.values())
+                complete = all(n in members for n in active)
+                if complete or now - first >= timeout:
+                    for n in members:
+                        self.slots[n].latest = None
+                    if not complete:
+                        self.counts[diagnostic_names.EST_SETS_INCOMPLETE] += 1
+                    return members
+                wait = max(1e-4, first + timeout - now)
+            self.intake.wait(wait)
         return None
 
     # ------------------------------------------------------------ the worker
     def _run(self) -> None:
         """Estimate each frame set: track, fit, filter, publish (never raises)."""
         while True:
-            frames = self._take_set()
+            try:
+                frames = self._take_set()
+            except Exception as err:  # noqa: B902 - the worker must survive anything
+                if not self._running or not self.context.ok():
+                    return                      # the handles went with the node
+                self.get_logger().error(f'taking images failed: {err}',
+                                        throttle_duration_sec=2.0)
+                self._stopping.wait(0.01)
+                continue
             if frames is None:
                 return
             try:

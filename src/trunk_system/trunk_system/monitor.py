@@ -40,8 +40,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, JointState
 from trunk_controller.controller import task_error
 from trunk_kinematics import diagnostic_names, RobotConfig, rot_x, rot_y
-from trunk_kinematics.ros_interface import (BASE_FRAME, joint_state_vector, LATCHED_QOS,
-                                            RELIABLE_QOS, sphere_markers,
+from trunk_kinematics.ros_interface import (BASE_FRAME, DirectIntake, joint_state_vector,
+                                            LATCHED_QOS, RELIABLE_QOS, sphere_markers,
                                             stamp_of_raw_header, stamp_to_seconds)
 from visualization_msgs.msg import MarkerArray
 
@@ -66,10 +66,11 @@ class Poller:
     """
     Take the watched topics' messages in batches in a thread, not through an executor.
 
-    The subscriptions belong to a node of their own that no executor spins; every
-    ``period`` the thread takes each one's messages until none is left and hands
-    each to its handler with its arrival (s since the epoch, the middleware's
-    ``received_timestamp``). The loop monitor and the fuzz campaign's watch use it.
+    The subscriptions belong to a node of their own (a ``DirectIntake``'s, which no
+    executor runs); every ``period`` the thread takes each one's messages until none
+    is left and hands each to its handler with its arrival (s since the epoch, the
+    middleware's ``received_timestamp``). The loop monitor and the fuzz campaign's
+    watch use it.
     """
 
     def __init__(self, context, period: float = POLL_PERIOD,
@@ -77,30 +78,22 @@ class Poller:
         self.node = Node(name, context=context,
                          start_parameter_services=False, enable_rosout=False)
         self.period = float(period)
-        self._entries: List[tuple] = []
+        self._intake = DirectIntake(self.node)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name='monitor_poll', daemon=True)
         self._thread.start()
 
     def add(self, msg_type, topic: str, qos: QoSProfile, handler, raw: bool) -> None:
         """Watch ``topic``: ``handler(message or bytes, arrival (s))`` for each message."""
-        sub = self.node.create_subscription(msg_type, topic, _never_called, qos, raw=raw)
-        self._entries = self._entries + [(sub, handler)]
+        def hand_over(msg, info) -> None:
+            received = info.get('received_timestamp') or 0
+            handler(msg, received * 1e-9 if received > 0 else time.time())
+
+        self._intake.subscribe(msg_type, topic, hand_over, qos, raw=raw, with_info=True)
 
     def poll(self) -> int:
         """Take and hand over every message that has arrived; return how many."""
-        n = 0
-        for sub, handler in self._entries:
-            while True:
-                with sub.handle:
-                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                if taken is None:
-                    break
-                msg, info = taken
-                received = info.get('received_timestamp') or 0
-                handler(msg, received * 1e-9 if received > 0 else time.time())
-                n += 1
-        return n
+        return self._intake.take()
 
     def _run(self) -> None:
         while not self._stop.wait(self.period):
@@ -116,10 +109,6 @@ class Poller:
         self._stop.set()
         self._thread.join(timeout=2.0)
         self.node.destroy_node()
-
-
-def _never_called(msg) -> None:
-    """Do nothing: the polled subscriptions' callback (no executor spins their node)."""
 
 
 def goal_pose_msg(p_d: Sequence[float], stamp) -> PoseStamped:
