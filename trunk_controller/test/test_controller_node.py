@@ -62,11 +62,13 @@ class Loop:
         self.names = self.node.model.joint_names()
 
     def set_clock(self, ns: int) -> None:
-        """Publish /clock and spin until the node's clock shows it."""
+        """Publish /clock and spin until the node's clock shows it (also going back)."""
         self.now_ns = ns
         self.clock_pub.publish(Clock(clock=_stamp(ns)))
+        # exactly: the estimates are taken in a thread of their own, so one sent next
+        # must not meet the clock before this /clock
         assert self.ros.spin_until(
-            lambda: self.node.get_clock().now().nanoseconds >= ns, timeout=5.0)
+            lambda: self.node.get_clock().now().nanoseconds == ns, timeout=5.0)
 
     def start(self) -> None:
         """Set the clock to T0 and wait for the watchdog's zeros (no estimate yet)."""

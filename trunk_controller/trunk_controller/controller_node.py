@@ -6,7 +6,10 @@ estimate) gives one velocity command at once, stamped with the estimate's stamp,
 computed by ``SetpointController.step`` (paper [34] with a filtered pseudoinverse,
 limits and null-space subtasks). With ``command_mode: timer`` a timer at
 ``command_rate`` answers the newest estimate instead (src/bench_loop.py compares the
-two). A watchdog zeroes the command when estimates stop. The time the robot is held
+two). The estimates are taken and answered by a thread of the node's own
+(``DirectIntake``), not through the executor; the watchdog, goal, obstacle,
+parameter and diagnostics callbacks run in the executor, all under one lock. A
+watchdog zeroes the command when estimates stop. The time the robot is held
 so (or by stale estimates) does not count towards GOAL_UNREACHABLE: the core's stall
 window starts again with the next accepted estimate.
 
@@ -62,6 +65,7 @@ The node clock may be simulated time (use_sim_time); every age and timer uses it
 """
 
 import math
+import threading
 import time
 from typing import Optional, Tuple
 
@@ -76,8 +80,9 @@ from std_msgs.msg import Float64MultiArray
 from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
-                                            declare_table, diagnostic_array, DropCounter,
-                                            joint_state_vector, LATCHED_QOS,
+                                            declare_table, diagnostic_array, DirectIntake,
+                                            DropCounter, holding, joint_state_vector,
+                                            LATCHED_QOS,
                                             make_joint_state, refuse_unknown_parameters,
                                             RELIABLE_QOS, spheres_from_markers, spin_node,
                                             watch_table)
@@ -167,7 +172,10 @@ class ControllerNode(Node):
         self.max_obstacles = values['max_obstacles']
         self.obstacle_max_distance = values['obstacle_max_distance']
         self.goal_max_distance = values['goal_max_distance']
-        watch_table(self, self.table, self._apply, validate=self._validate)
+        # the estimates are answered in a thread of their own (the intake below); every
+        # other callback runs in the executor, and each holds this lock throughout
+        self._lock = threading.Lock()
+        watch_table(self, self.table, self._locked(self._apply), validate=self._validate)
         refuse_unknown_parameters(self)
 
         self.goal: Optional[np.ndarray] = None
@@ -197,22 +205,46 @@ class ControllerNode(Node):
         self.group_pub = self.create_publisher(Float64MultiArray,
                                                'velocity_controller/commands', RELIABLE_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
-        self.create_subscription(JointState, 'trunk/joint_states', self.on_estimate,
-                                 RELIABLE_QOS)
-        self.create_subscription(PoseStamped, 'trunk/goal_pose', self.on_goal, LATCHED_QOS)
-        self.create_subscription(MarkerArray, 'trunk/obstacles', self.on_obstacles,
+        # the estimates are taken by a thread of the node's own, not through the executor
+        # (whose Python wait-set rebuild per callback cost as much as the answer)
+        self.intake = DirectIntake(self)
+        self.intake.subscribe(JointState, 'trunk/joint_states', self._locked(self.on_estimate),
+                              RELIABLE_QOS)
+        self.create_subscription(PoseStamped, 'trunk/goal_pose', self._locked(self.on_goal),
                                  LATCHED_QOS)
+        self.create_subscription(MarkerArray, 'trunk/obstacles',
+                                 self._locked(self.on_obstacles), LATCHED_QOS)
         self.command_mode = values['command_mode']
         self._pending: Optional[JointState] = None
         self.skipped = 0
         if self.command_mode == 'timer':
-            self.create_timer(1.0 / values['command_rate'], self._on_command_timer)
-        self.create_timer(values['watchdog_period'], self.watchdog)
-        self.create_timer(values['diagnostics_period'], self.publish_diagnostics)
+            self.create_timer(1.0 / values['command_rate'], self._locked(self._on_command_timer))
+        self.create_timer(values['watchdog_period'], self._locked(self.watchdog))
+        self.create_timer(values['diagnostics_period'], self._locked(self.publish_diagnostics))
+        self._running = True
+        self._worker = threading.Thread(target=self._take_estimates, name='estimates',
+                                        daemon=True)
+        self._worker.start()
         self.get_logger().info(
             f'trunk_controller: {self.model.n_sections} sections, lambda = '
             f'{self.controller.lam:g} 1/s, subtask {self.controller.subtask}, '
             f'input_timeout {self.input_timeout:g} s')
+
+    def _locked(self, callback):
+        """Return ``callback`` made to hold the node's lock while it runs."""
+        return holding(self._lock, callback)
+
+    def _take_estimates(self) -> None:
+        """Answer the estimates as they come (the intake's thread; never raises)."""
+        while self._running and self.intake.serve(0.1, 'estimates'):
+            pass
+
+    def destroy_node(self) -> bool:
+        """Stop the estimates' thread, then destroy the node."""
+        self._running = False
+        self.intake.wake()
+        self._worker.join(timeout=2.0)
+        return super().destroy_node()
 
     # ------------------------------------------------------------- parameters
     @staticmethod

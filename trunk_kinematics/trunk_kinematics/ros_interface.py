@@ -445,6 +445,31 @@ class DirectIntake:
             wait_set.wait(max(0, int(timeout * 1e9)))
         return self.take()
 
+    def serve(self, timeout: float, what: str) -> bool:
+        """
+        ``wait(timeout)`` for a node's thread: errors are logged, not raised.
+
+        Returns False once the node is being destroyed or its context shut down (the
+        thread should end), True otherwise.
+        """
+        try:
+            self.wait(timeout)
+            return True
+        except Exception as err:  # noqa: B902 - the node's thread must survive anything
+            if not self.node.context.ok() or self.node.handle is None:
+                return False
+            self.node.get_logger().error(f'taking {what} failed: {err}',
+                                         throttle_duration_sec=2.0)
+            return True
+
+
+def holding(lock, callback: Callable[..., Any]) -> Callable[..., Any]:
+    """Return ``callback`` made to hold ``lock`` while it runs (an executor's callback)."""
+    def run(*args):
+        with lock:
+            return callback(*args)
+    return run
+
 
 # ------------------------------------------------------------------ bad input
 @dataclass

@@ -420,7 +420,8 @@ class ShapeEstimatorNode(Node):
         window_ns = int(self.values['sync_window'] * 1e9)
         timeout = self.values['set_timeout']
         silent = self.values['silent_after']
-        self.intake.take()
+        if not self.intake.serve(0.0, 'images'):
+            return None
         while self._running:
             now = time.monotonic()
             pending = {n: s.latest for n, s in self.slots.items() if s.latest is not None}
@@ -439,22 +440,15 @@ class ShapeEstimatorNode(Node):
                         self.counts[diagnostic_names.EST_SETS_INCOMPLETE] += 1
                     return members
                 wait = max(1e-4, first + timeout - now)
-            self.intake.wait(wait)
+            if not self.intake.serve(wait, 'images'):
+                return None                     # the node is going
         return None
 
     # ------------------------------------------------------------ the worker
     def _run(self) -> None:
         """Estimate each frame set: track, fit, filter, publish (never raises)."""
         while True:
-            try:
-                frames = self._take_set()
-            except Exception as err:  # noqa: B902 - the worker must survive anything
-                if not self._running or not self.context.ok():
-                    return                      # the handles went with the node
-                self.get_logger().error(f'taking images failed: {err}',
-                                        throttle_duration_sec=2.0)
-                self._stopping.wait(0.01)
-                continue
+            frames = self._take_set()
             if frames is None:
                 return
             try:
