@@ -109,6 +109,10 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
             time.sleep(0.1)
         if monitor.counts()['estimates'] == 0:
             result['error'] = 'no estimate within 60 s; logs in ' + out
+            with monitor.lock:
+                # the estimator's last word goes to the table below: why it withheld
+                result['estimator'] = dict(monitor.diagnostics.get(
+                    diagnostic_names.ESTIMATOR, {diagnostic_names.STATUS: 'no /diagnostics came'}))
             return result
         time.sleep(warmup)
         with monitor.lock:
@@ -219,7 +223,11 @@ def main(argv=None) -> int:
             diagnostic_names.STATUS, diagnostic_names.EST_COLD_STARTS,
             diagnostic_names.EST_SETS_INCOMPLETE)
     for label, r in rows:
-        said = '; '.join(f'{k}: {v}' for k, v in r.get('estimator', {}).items() if k in keys)
+        # a case that failed also says what the estimator withheld its estimates for
+        said = '; '.join(f'{k}: {v}' for k, v in r.get('estimator', {}).items()
+                         if k in keys or ('error' in r and (
+                             k.startswith('no estimate') or k.startswith('cold starts')
+                             or k.endswith('received'))))
         print(f'| {label} | {said} |')
     return 0
 
