@@ -661,9 +661,10 @@ class ShapeEstimatorNode(Node):
 
 def main(args=None) -> int:
     """Run the node (ros2 run trunk_vision shape_estimator)."""
-    # the image callbacks and the worker share the interpreter: hand it over every
-    # 0.5 ms, not Python's 5 ms, so that a frame is taken while the worker fits (with
-    # one camera at 955 Hz: 52-60 % of the frames estimated against 40-44 %)
+    # the worker, the cold start, the search and the executor share the interpreter:
+    # hand it over every 0.5 ms, not Python's 5 ms (measured when image callbacks ran
+    # in the executor beside the worker, one camera at 955 Hz: 52-60 % of the frames
+    # estimated against 40-44 %; not measured again since the worker takes the images)
     sys.setswitchinterval(5e-4)
     return spin_node(ShapeEstimatorNode, args)
 
