@@ -449,14 +449,14 @@ class DirectIntake:
         """
         ``wait(timeout)`` for a node's thread: errors are logged, not raised.
 
-        Returns False once the node is being destroyed or its context shut down (the
-        thread should end), True otherwise.
+        Returns False once the node's context is shut down (the thread should end),
+        True otherwise; a node stops its thread by its own flag before it is destroyed.
         """
         try:
             self.wait(timeout)
             return True
         except Exception as err:  # noqa: B902 - the node's thread must survive anything
-            if not self.node.context.ok() or self.node.handle is None:
+            if not self.node.context.ok():
                 return False
             self.node.get_logger().error(f'taking {what} failed: {err}',
                                          throttle_duration_sec=2.0)
