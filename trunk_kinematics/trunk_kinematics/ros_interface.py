@@ -428,8 +428,12 @@ class DirectIntake:
         """
         Wait up to ``timeout`` s for a message (or ``wake``), then ``take``.
 
-        Returns how many messages were handed over (0 when the time ran out).
+        Returns how many messages were handed over (0 when the time ran out). A
+        timeout of 0 only takes: no wait set is built (the estimator's worker does so
+        before every frame set).
         """
+        if timeout <= 0.0:
+            return self.take()
         entries = self._entries
         if self._wait_set is None or self._wait_set[0] != len(entries):
             self._wait_set = (len(entries), _rclpy.WaitSet(
