@@ -109,7 +109,7 @@ def test_one_camera_keeps_estimating_with_two_flags_unseen_in_a_row():
             published += 1
             ends = model.frames(out.q)[1:, :3, 3] - model.frames(q)[1:, :3, 3]
             errors.append(np.linalg.norm(ends, axis=1))
-    # before: withheld from 0.05 s after the flags hid, for good
+    # (the code before published 12 of these 200)
     assert published >= 0.9 * hold, published
     errors = np.array(errors)
     assert errors.max() < 5e-3                      # within the filter's bound, in truth
