@@ -82,35 +82,3 @@ def test_a_cold_start_of_an_older_frame_set_is_predicted_forward_with_the_comman
     assert pipeline.filter.corrected_at == 0.0
     assert not pipeline.restart_from(-0.05, fit)
     assert pipeline.filter.corrected_at == 0.0
-
-
-def test_one_camera_keeps_estimating_with_two_flags_unseen_in_a_row():
-    # A pose that lost the robot in a real-time run of bench_loop (one camera at
-    # 955 Hz): flags 1 and 2 hidden behind the trunk, 3 and 4 seen. Sections 1-3 hang
-    # under one observed end; the images determine them only together (the fit alone
-    # says 12-25 mm), so the filter must carry them from its prediction.
-    from trunk_kinematics import one_camera_config_path
-    config = RobotConfig.from_yaml(one_camera_config_path())
-    model = config.model()
-    hidden = np.array([0.03, -0.21, -0.46, 0.2, -0.5, 0.4, 0.24, -0.56])
-    rig = CameraRig.from_config(config, noise_sigma=1.0, seed=2)
-    assert {m: v.name for m, v in rig.render_all(hidden)['camera'].view.items()} == \
-        {1: 'HIDDEN', 2: 'HIDDEN', 3: 'SEEN', 4: 'SEEN'}
-    pipeline = VisionPipeline.from_config(config)
-    dt, steps, hold = 0.005, 100, 200       # home to the pose in 0.5 s, then 1 s still
-    qs = [hidden * (0.5 - 0.5 * np.cos(np.pi * k / steps)) for k in range(steps + 1)]
-    qs += [hidden] * hold
-    published, errors = 0, []
-    for k, q in enumerate(qs):
-        if k:
-            pipeline.add_command((k - 1) * dt, (q - qs[k - 1]) / dt)
-        out = pipeline.step(k * dt, {'camera': rig.render_all(q, labels=False)['camera'].image})
-        if k > steps and out.q is not None:
-            published += 1
-            ends = model.frames(out.q)[1:, :3, 3] - model.frames(q)[1:, :3, 3]
-            errors.append(np.linalg.norm(ends, axis=1))
-    # (the code before published 12 of these 200)
-    assert published >= 0.9 * hold, published
-    errors = np.array(errors)
-    assert errors.max() < 5e-3                      # within the filter's bound, in truth
-    assert np.median(errors[:, 2:]) < 5e-4          # the seen ends stay sub-millimetre

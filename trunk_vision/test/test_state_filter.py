@@ -335,33 +335,3 @@ def test_max_lag_bounds_the_history_without_changing_the_state(model):
                 CorrectionStatus.TOO_OLD
     assert_allclose(states[0].q, states[1].q, atol=1e-15)
     assert_allclose(states[0].covariance, states[1].covariance, rtol=1e-12)
-
-
-def test_constrained_sections_are_measured_unless_that_fails_the_gate(model):
-    f = StateFilter(model, process_std=0.0)
-    f.correct(0.0, fit(Q_BENT, 1e-4 * np.eye(8)))
-    # sections 1-3 under one observed end: constrained, not valid; section 4 valid
-    valid = [False, False, False, True]
-    near = Q_BENT + np.array([1e-3, -1e-3, 0.0, 1e-3, 0.0, 0.0, 0.0, 0.0])
-    est = fit(near, 1e-4 * np.eye(8), valid)
-    est.constrained = np.ones(4, bool)
-    result = f.correct(0.1, est)
-    assert result.status == CorrectionStatus.APPLIED
-    assert result.measured_sections == (1, 2, 3, 4) and result.dof == 8
-    # equal weights: halfway to the fit, and the variance halved, in every joint
-    assert_allclose(f.current().q, 0.5 * (Q_BENT + near), atol=1e-9)
-    assert_allclose(np.diag(f.current().covariance), np.full(8, 0.5e-4), rtol=1e-6)
-    # a constrained section far off (another branch): the valid section alone
-    far = Q_BENT.copy()
-    far[0] += 1.0
-    est = fit(far, 1e-4 * np.eye(8), valid)
-    est.constrained = np.ones(4, bool)
-    result = f.correct(0.2, est)
-    assert result.status == CorrectionStatus.APPLIED
-    assert result.measured_sections == (4,) and result.dof == 2
-    assert abs(f.current().q[0] - 0.5 * (Q_BENT[0] + near[0])) < 1e-9
-    # without a prediction (the first fit) only the valid sections are taken
-    g = StateFilter(model)
-    est = fit(Q_BENT, 1e-4 * np.eye(8), valid)
-    est.constrained = np.ones(4, bool)
-    assert g.correct(0.0, est).measured_sections == (4,)

@@ -103,13 +103,6 @@ class ShapeEstimate:
     outliers: Tuple[Tuple[str, int], ...] = ()
     """(camera, marker id) left out of the fit: their corners disagree with the rest
     (a marker partly covered, a misread); their marker_rms is at the final q."""
-    constrained: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-    """Per section (N,): the images constrain its joints, though perhaps not enough for
-    ``valid``: it lies before an observed anchor (refined fits; a superset of the
-    valid sections, less the ambiguous ones). Two section ends unseen in a row leave
-    three sections under one observed end's pose: ``valid`` says no, yet with a
-    prediction to weigh them against, their joints are measured all the same (the
-    state filter, through the fit's covariance)."""
 
 
 # ---------------------------------------------------------------- kinematics of points
@@ -486,19 +479,15 @@ class MultiCameraEstimator:
             flagged = self._ambiguity_cache[1]
         for s in flagged:
             best.valid[s - 1] = False
-            if best.constrained.size:
-                best.constrained[s - 1] = False
         best.end_valid &= np.logical_and.accumulate(best.valid)
         if not best.converged or not self._reaches_data(best):
             best.status = EstimateStatus.NOT_CONVERGED
             best.valid[:] = False
             best.end_valid[:] = False
-            best.constrained[:] = False
         elif best.reprojection_rms > self.max_rms_px:
             best.status = EstimateStatus.FAILED
             best.valid[:] = False
             best.end_valid[:] = False
-            best.constrained[:] = False
         else:
             best.status = EstimateStatus.OK if best.valid.all() else (
                 EstimateStatus.PARTIAL if best.valid.any() else EstimateStatus.FAILED)
@@ -778,7 +767,6 @@ class MultiCameraEstimator:
         chord_std = np.full(n, np.inf)
         valid = np.zeros(n, bool)
         end_valid = np.zeros(n, bool)
-        constrained = np.zeros(n, bool)
         cov_full = np.full((2 * n, 2 * n), 0.0)
         cov_full[np.diag_indices(2 * n)] = np.inf
         JtJ = Jr.T @ Jr + np.diag((prior_w * scale) ** 2)
@@ -799,15 +787,12 @@ class MultiCameraEstimator:
                 valid[s - 1] = b is not None and b - a <= 2 and \
                     chord_std[s - 1] <= self.max_chord_std
             end_valid[:] = np.logical_and.accumulate(valid) & (pos_std <= self.max_position_std)
-            if pack.anchors:
-                constrained[:pack.n_active] = np.arange(1, pack.n_active + 1) <= \
-                    max(pack.anchors)
         status = EstimateStatus.OK if valid.all() else (
             EstimateStatus.PARTIAL if valid.any() else EstimateStatus.FAILED)
         return ShapeEstimate(q, valid, rms, Method.REFINED, status,
                              tuple(sorted({k[1] for k in pack.keys})), int(iterations),
                              pos_std, chord_std, end_valid, cov_full, bool(converged),
-                             marker_rms, constrained=constrained)
+                             marker_rms)
 
     def _levenberg_marquardt(self, x0, q_work, pack, lo, hi, prior_scale, x_prior,
                              max_iterations: int):
@@ -816,21 +801,17 @@ class MultiCameraEstimator:
 
         Iteratively reweighted normal equations (Huber of scale ``f_scale`` px per
         corner), a weak prior, curvature bounds. Converged when a step lowers the cost
-        by less than 1e-10 of it, or by less than (0.01 corner_sigma)^2 (a change of
-        the fit's chi-square of 1e-4: where the data leave a valley of shapes almost
-        undetermined, as under three sections with one end seen, the steps crawl along
-        it at about that rate, and every point of it fits as well), or moves q by less
-        than 1e-10 (rad, and kappa l), or when no step lowers it at all (a stationary
-        point); not converged when the iterations run out. Returns ``(x, iterations,
-        converged)``. The whole fit is one compiled kernel (kernels.levenberg_marquardt).
+        by less than 1e-10 of it or moves q by less than 1e-10 (rad, and kappa l), or
+        when no step lowers it at all (a stationary point); not converged when the
+        iterations run out. Returns ``(x, iterations, converged)``. The whole fit is
+        one compiled kernel (kernels.levenberg_marquardt).
         """
         x, iterations, converged = _kernels.levenberg_marquardt(
             np.ascontiguousarray(x0, dtype=float), q_work, self.model.section_lengths,
             pack.sections, pack.local, pack.meas, pack.KR, pack.Kx, pack.weight,
             np.ascontiguousarray(lo, dtype=float), np.ascontiguousarray(hi, dtype=float),
             np.ascontiguousarray(prior_scale, dtype=float),
-            np.ascontiguousarray(x_prior, dtype=float), self.f_scale,
-            (0.01 * self.corner_sigma) ** 2, int(max_iterations))
+            np.ascontiguousarray(x_prior, dtype=float), self.f_scale, int(max_iterations))
         return x, int(iterations), bool(converged)
 
 

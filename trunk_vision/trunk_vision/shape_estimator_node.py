@@ -247,7 +247,6 @@ class ShapeEstimatorNode(Node):
         self.frame_times: List[float] = []
         self.last_rms = math.nan
         self.last_valid = ''
-        self.last_constrained = ''
         self.last_debug_ns = None
         self.last_status = 'waiting for images'
         self._cold_busy = False
@@ -495,7 +494,6 @@ class ShapeEstimatorNode(Node):
             fit = self.pipeline.fit(observations, sigmas, prior, method)
         self.last_rms = fit.reprojection_rms
         self.last_valid = ''.join('1' if v else '0' for v in fit.valid)
-        self.last_constrained = ''.join('1' if v else '0' for v in fit.constrained)
         if self.pipeline.needs_cold_start(fit):
             self._start_cold(t, observations, sigmas)
         with self._lock:
@@ -644,10 +642,7 @@ class ShapeEstimatorNode(Node):
             diagnostic_names.EST_TIME_P99: float(np.percentile(times, 99))
             if times.size else 0.0,
             'reprojection RMS (px)': self.last_rms,
-            'sections valid (1..N)': self.last_valid,
-            # measured by the filter though not valid alone: two ends unseen in a row
-            'sections constrained (1..N)': self.last_constrained,
-            diagnostic_names.STATUS: self.last_status,
+            'sections valid (1..N)': self.last_valid, diagnostic_names.STATUS: self.last_status,
             'method': self.values['method'],
         })
         for name, slot in self.slots.items():

@@ -20,11 +20,7 @@ however an interval is split.
 Correction (``correct(t, estimate)``): the vision fit is a measurement of the joints of
 its valid sections, with the fit's covariance (the marginal block of those joints);
 sections not valid are left out and keep their predicted value (they change only
-through their correlation with measured joints), while their uncertainty grows. Those
-the images constrain without determining them alone (``ShapeEstimate.constrained``: two
-section ends unseen in a row, under an observed one) are measured too, with the fit's
-covariance, once there is a prediction to weigh them against; if that wider measurement
-fails the gate, the valid sections alone are measured. The
+through their correlation with measured joints), while their uncertainty grows. The
 innovations of phi are wrapped to (-pi, pi], and so is the state's phi. A measurement
 whose squared Mahalanobis distance exceeds the chi-square quantile ``gate_probability``
 is refused (OUTLIER); after ``max_outliers`` refusals in a row the measured joints are
@@ -421,9 +417,6 @@ class StateFilter:
             q_p, P_p = self._q, self._P      # predicted for this frame set's prior
         else:
             q_p, P_p = self._propagate(self._anchor[1], self._anchor[2], self._anchor[0], t)
-        wider = self._constrained_update(t, estimate, valid, q_p, P_p, t_later)
-        if wider is not None:
-            return wider
         # the gain through the Cholesky factor of the innovation covariance; Joseph
         # form keeps P symmetric positive semi-definite (one compiled kernel)
         q_c, P_c, d2, ok = _kernels.kalman_update(q_p, P_p, idx.astype(np.int64), z, R,
@@ -445,36 +438,6 @@ class StateFilter:
         return CorrectionResult(CorrectionStatus.APPLIED, d2, idx.size, sections)
 
     # ------------------------------------------------------------ helpers
-    def _constrained_update(self, t, estimate: ShapeEstimate, valid, q_p, P_p,
-                            t_later) -> Optional[CorrectionResult]:
-        """
-        Measure the constrained sections too (``ShapeEstimate.constrained``), if any.
-
-        Sections the images constrain without determining them on their own (two ends
-        unseen in a row) are measured with the fit's covariance, weighed against the
-        prediction. Returns None, and changes nothing, when there are none or when that
-        wider measurement fails the gate (a fit on another branch, say): the valid
-        sections alone are then measured as before, outlier counting included.
-        """
-        wide = np.asarray(estimate.constrained, dtype=bool).reshape(-1)
-        if wide.size != valid.size or not np.any(wide & ~valid):
-            return None
-        wide = wide | valid
-        idx = np.flatnonzero(np.repeat(wide, 2))
-        z = self.model.check_q(estimate.q)[idx]
-        R = np.asarray(estimate.covariance, dtype=float)[np.ix_(idx, idx)]
-        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(z))):
-            return None
-        phi_rows = idx % 2 == 0
-        z[phi_rows] = wrap_angle(z[phi_rows])
-        q_c, P_c, d2, ok = _kernels.kalman_update(q_p, P_p, idx.astype(np.int64), z,
-                                                  0.5 * (R + R.T), phi_rows)
-        if not ok or float(d2) > self._gate[idx.size]:
-            return None
-        self._set_anchor(t, q_c, P_c, t_later)
-        return CorrectionResult(CorrectionStatus.APPLIED, float(d2), idx.size,
-                                tuple(int(k) + 1 for k in np.flatnonzero(wide)))
-
     def _initialise(self, t, q, P, idx, z, R, sections, status, t_later) -> CorrectionResult:
         """Take the measured joints from the fit (value and covariance), keep the rest."""
         q = q.copy()
