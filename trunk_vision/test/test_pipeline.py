@@ -82,3 +82,30 @@ def test_a_cold_start_of_an_older_frame_set_is_predicted_forward_with_the_comman
     assert pipeline.filter.corrected_at == 0.0
     assert not pipeline.restart_from(-0.05, fit)
     assert pipeline.filter.corrected_at == 0.0
+
+
+def test_a_warm_fit_under_two_unseen_flags_converges_and_claims_only_what_it_sees():
+    # A pose that lost the robot in a real-time run of bench_loop (one camera at
+    # 955 Hz): flags 1 and 2 hidden behind the trunk, 3 and 4 seen. Sections 1-3 hang
+    # under one observed end, and a valley of shapes fits the two seen flags alike:
+    # the fit used to crawl along it until its iterations ran out (NOT_CONVERGED,
+    # a cold start every frame set). It stops once a step no longer matters, and
+    # says that only section 4 is determined.
+    from trunk_kinematics import one_camera_config_path
+    from trunk_vision import EstimateStatus
+    config = RobotConfig.from_yaml(one_camera_config_path())
+    hidden = np.array([0.03, -0.21, -0.46, 0.2, -0.5, 0.4, 0.24, -0.56])
+    pipeline = VisionPipeline.from_config(config)
+    for seed in range(5):
+        frame = CameraRig.from_config(config, noise_sigma=1.0, seed=seed).render_all(
+            hidden, labels=True)['camera']
+        assert {m: v.name for m, v in frame.view.items()} == \
+            {1: 'HIDDEN', 2: 'HIDDEN', 3: 'SEEN', 4: 'SEEN'}
+        det = pipeline.track('camera', frame.image, pipeline.expected(hidden)['camera'])
+        obs, sigmas = pipeline.observations({'camera': det})
+        fit = pipeline.fit(obs, sigmas, hidden)
+        assert fit.converged and fit.iterations < pipeline.estimator.max_iterations
+        assert fit.status is EstimateStatus.PARTIAL
+        assert not pipeline.needs_cold_start(fit)
+        assert fit.valid.tolist() == [False, False, False, True]
+        assert max(fit.marker_rms.values()) < 0.3      # the seen flags fit

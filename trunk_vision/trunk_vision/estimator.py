@@ -801,17 +801,21 @@ class MultiCameraEstimator:
 
         Iteratively reweighted normal equations (Huber of scale ``f_scale`` px per
         corner), a weak prior, curvature bounds. Converged when a step lowers the cost
-        by less than 1e-10 of it or moves q by less than 1e-10 (rad, and kappa l), or
-        when no step lowers it at all (a stationary point); not converged when the
-        iterations run out. Returns ``(x, iterations, converged)``. The whole fit is
-        one compiled kernel (kernels.levenberg_marquardt).
+        by less than 1e-10 of it, or by less than (0.03 corner_sigma)^2 (a change of
+        the fit's chi-square of 1e-3: where the data leave a valley of shapes almost
+        undetermined, as under three sections with one end seen, the steps crawl along
+        it at 1e-4 to 3e-4 a step, and every point of it fits as well), or moves q by less
+        than 1e-10 (rad, and kappa l), or when no step lowers it at all (a stationary
+        point); not converged when the iterations run out. Returns ``(x, iterations,
+        converged)``. The whole fit is one compiled kernel (kernels.levenberg_marquardt).
         """
         x, iterations, converged = _kernels.levenberg_marquardt(
             np.ascontiguousarray(x0, dtype=float), q_work, self.model.section_lengths,
             pack.sections, pack.local, pack.meas, pack.KR, pack.Kx, pack.weight,
             np.ascontiguousarray(lo, dtype=float), np.ascontiguousarray(hi, dtype=float),
             np.ascontiguousarray(prior_scale, dtype=float),
-            np.ascontiguousarray(x_prior, dtype=float), self.f_scale, int(max_iterations))
+            np.ascontiguousarray(x_prior, dtype=float), self.f_scale,
+            (0.03 * self.corner_sigma) ** 2, int(max_iterations))
         return x, int(iterations), bool(converged)
 
 

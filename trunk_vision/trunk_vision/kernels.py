@@ -120,16 +120,17 @@ def _solve(A, b):
 
 @njit(cache=True)
 def levenberg_marquardt(x0, q_work, lengths, sections, local, meas, KR, Kx, weight, lo, hi,
-                        prior_scale, x_prior, fs, max_iterations):
+                        prior_scale, x_prior, fs, min_drop, max_iterations):
     """
     Minimise the Huber-weighted corner error over the first x0.size joints of q.
 
     Iteratively reweighted normal equations (Huber of scale ``fs`` px per corner), the
     weak prior ``prior_scale`` (px per unit of x) about ``x_prior``, bounds lo..hi;
     the other joints keep their values in ``q_work``. Converged when a step lowers the
-    cost by less than 1e-10 of it or moves x by less than 1e-10 (rad, and kappa l), or
-    when no step lowers it at all (a stationary point); not converged when the
-    iterations run out. Returns ``(x, iterations, converged)``; ``q_work`` holds x.
+    cost (px^2) by less than 1e-10 of it or by less than ``min_drop``, or moves x by
+    less than 1e-10 (rad, and kappa l), or when no step lowers it at all (a stationary
+    point); not converged when the iterations run out. Returns ``(x, iterations,
+    converged)``; ``q_work`` holds x.
     """
     na = x0.shape[0]
     P2 = prior_scale * prior_scale
@@ -190,7 +191,8 @@ def levenberg_marquardt(x0, q_work, lengths, sections, local, meas, KR, Kx, weig
         drop = cost - c_new
         x, cost, r, J = x_new, c_new, r_new, J_new
         lam = max(lam * 0.1, 1e-12)
-        if moved < 1e-10 or drop <= 1e-10 * max(cost, 1e-300) or cost < 1e-18:
+        if moved < 1e-10 or drop <= 1e-10 * max(cost, 1e-300) or drop <= min_drop or \
+                cost < 1e-18:
             converged = True
             break
     q_work[:na] = x
@@ -684,4 +686,5 @@ def warm_up() -> None:
     read_errors(img, quad, np.full((4, 2), 0.5), np.array([100.0]), np.ones((1, 4), np.bool_))
     x0 = q.copy()
     levenberg_marquardt(x0, q.copy(), lengths, sections, local, meas, KR, Kx, weight,
-                        np.full(4, -np.inf), np.full(4, np.inf), np.full(4, 1e-3), x0, 1.0, 3)
+                        np.full(4, -np.inf), np.full(4, np.inf), np.full(4, 1e-3), x0, 1.0,
+                        1e-6, 3)
