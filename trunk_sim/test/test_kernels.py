@@ -1,8 +1,9 @@
-"""The renderer's compiled painting order: depth, corrected by the plates' planes."""
+"""The renderer's compiled kernels: the painting order (depth, plates' planes), painting."""
 
+import cv2
 import numpy as np
 from numpy.testing import assert_array_equal
-from trunk_sim.kernels import paint_order, warm_up
+from trunk_sim.kernels import paint, paint_order, warm_up
 
 
 def _boxes(zs):
@@ -57,3 +58,50 @@ def test_two_plates_keep_each_others_sides():
                         np.array([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]]),
                         np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 3.0]])).tolist()
     assert order == [2, 1, 0]
+
+
+def _paint(img, segments=(), thickness=(), spheres=(), plate=None):
+    """Paint with kernels.paint: segments, then the plate (H, texture), then spheres."""
+    n_seg, n_sph = len(segments), len(spheres)
+    h, atlas, side = (np.zeros((0, 3, 3)), np.zeros(0, np.uint8), 0) if plate is None else \
+        (plate[0][None], plate[1].ravel(), plate[1].shape[0])
+    n_plates = h.shape[0]
+    box = np.array([[0, 0, img.shape[1], img.shape[0]]] * n_plates, np.int64).reshape(-1, 4)
+    paint(img, np.zeros((0, 0), np.uint16), np.arange(n_seg + n_plates + n_sph),
+          np.array(segments, float).reshape(-1, 4),
+          np.array(thickness, np.int64).reshape(-1, 2), h, box,
+          np.zeros((n_plates, 4, 2)), np.ones(n_plates, np.int64), atlas,
+          np.array([[0, side]] * n_plates, np.int64).reshape(-1, 2),
+          np.array(spheres, float).reshape(-1, 3), np.array([105, 150, 80, 120]),
+          np.array([65535, 65534]))
+
+
+def test_a_plate_is_warped_exactly_as_opencv_warps_it():
+    warm_up()
+    texture = np.random.default_rng(1).integers(0, 256, (24, 24)).astype(np.uint8)
+    H = np.array([[1.1, 0.2, 20.0], [-0.1, 0.9, 25.0], [0.002, -0.001, 1.0]])
+    expected = np.full((64, 64), 60, np.uint8)
+    cv2.warpPerspective(texture, H, (64, 64), dst=expected, flags=cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_TRANSPARENT)
+    img = np.full((64, 64), 60, np.uint8)
+    _paint(img, plate=(H, texture))
+    assert_array_equal(img, expected)
+
+
+def test_tube_segments_and_spheres_are_opencvs_shapes_but_at_their_edges():
+    warm_up()
+    ends = [20.3125, 18.75, 41.0625, 47.5]
+    img = np.full((64, 64), 60, np.uint8)
+    _paint(img, [ends], [[11, 5]], [[30.0, 30.0, 9.5]])
+    expected = np.full((64, 64), 60, np.uint8)
+    a, b = (325, 300), (657, 760)          # the ends in 1/16 px
+    cv2.line(expected, a, b, 105, 11, cv2.LINE_8, 4)
+    cv2.line(expected, a, b, 150, 5, cv2.LINE_8, 4)
+    cv2.circle(expected, (480, 480), 152, 80, -1, cv2.LINE_8, 4)
+    cv2.circle(expected, (442, 442), 76, 120, -1, cv2.LINE_8, 4)
+    differ = img != expected
+    assert differ.mean() < 0.03
+    # every pixel that differs lies on an edge of OpenCV's shapes
+    kernel = np.ones((3, 3), np.uint8)
+    edges = cv2.dilate(expected, kernel) != cv2.erode(expected, kernel)
+    assert not np.any(differ & ~edges)

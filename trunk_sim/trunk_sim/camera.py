@@ -1,11 +1,12 @@
 """
 The simulated fixed cameras: they render the trunk and its markers as 8-bit grey images.
 
-ROS-free (numpy and OpenCV only). A camera is a trunk_kinematics ``CameraModel``
-(intrinsics with skew, plumb_bob distortion, image size, pose ``m = R0 X + x0``); the
-markers are a trunk_kinematics ``MarkerSet`` (any rig: flags, collars, custom). Every
-projection goes through the CameraModel, every marker pose through
-``TrunkModel.frames`` and the MarkerSet: nothing here re-derives them.
+ROS-free (numpy, OpenCV and the compiled kernels of ``kernels``). A camera is a
+trunk_kinematics ``CameraModel`` (intrinsics with skew, plumb_bob distortion, image
+size, pose ``m = R0 X + x0``); the markers are a trunk_kinematics ``MarkerSet`` (any
+rig: flags, collars, custom). Every projection goes through the CameraModel, every
+marker pose through ``TrunkModel.frames`` and the MarkerSet: nothing here re-derives
+them.
 
 An image shows, on a plain background, the trunk's body as a shaded tube along the
 backbone (``TrunkModel.backbone``), obstacle spheres, and every marker that faces the
@@ -14,7 +15,7 @@ carrying the marker's ArUco pattern from the MarkerSet's dictionary, warped in
 perspective from the marker's own pose. A collar is drawn as its plates only: the
 faces turned away from the camera are not drawn, and the front faces of a convex collar
 hide its back ones anyway. Nearer things are painted over farther ones (painter's order
-by depth, corrected by the drawn plates' planes, see ``_paint_order``).
+by depth, corrected by the drawn plates' planes, see ``kernels.paint_order``).
 
 With distortion the scene is rendered in the ideal (undistorted) pinhole image and
 then remapped through maps precomputed with ``CameraModel.undistort_pixels``, so the
@@ -34,21 +35,21 @@ values never raise.
 from dataclasses import dataclass
 import enum
 import functools
-from typing import Dict, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Dict, Iterator, Optional, Sequence, Tuple, Union
 
 import cv2
 import numpy as np
 from trunk_kinematics import CameraModel, flag_rig, MarkerSet, square_corners, TrunkModel
 from trunk_kinematics.markers import dictionary_cells
 
-from .kernels import paint_order
+from . import kernels
 
 _SHIFT = 4
 _SCALE = float(1 << _SHIFT)
 _NEAR = 1e-3  # m: points nearer the camera plane than this are not drawn
-_TUBE, _TUBE_LIGHT = 105, 150
-_SPHERE, _SPHERE_LIGHT = 80, 120
-_LABEL_TUBE, _LABEL_SPHERE = 65535, 65534   # marker i has label i + 1
+_SHADES = np.array([105, 150, 80, 120], np.int64)    # tube, highlight; sphere, highlight
+_LABELS = np.array([65535, 65534], np.int64)         # tube, sphere; marker i: i + 1
+_NO_LABELS = np.zeros((0, 0), np.uint16)            # kernels.paint's "no label image"
 _LEVELS = (1, 2, 4, 8, 16, 32, 64)          # pattern mip levels (px per cell)
 _AHEAD = np.array([0.0, 0.0, 1.0])         # stands in for points behind the camera
 _SEGMENT_EXTENT = np.array([0, 1, 1, 1])   # a tube segment's bounding points: its ends
@@ -187,24 +188,6 @@ def one_camera(K, width: int, height: int, R0, x0, marker_size: float,
     return camera, MarkerSet(flag_rig(n_sections, marker_size, marker_offset), n_sections)
 
 
-def _paint_order(depths, extents, pads, planes) -> list:
-    """
-    Return the indices of the items in painting order (farthest first).
-
-    ``kernels.paint_order`` (its documentation gives the rule) on lists as ``_draw``
-    builds them: ``depths`` (n floats), ``extents`` (n, 4, 3), ``pads`` (n,) and
-    ``planes``, a list of (item index, normal (3,), point (3,)) per drawn plate.
-    """
-    if planes:
-        items = np.array([p[0] for p in planes], np.int64)
-        normals = np.array([p[1] for p in planes], float)
-        points = np.array([p[2] for p in planes], float)
-    else:
-        items, normals, points = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
-    return paint_order(np.asarray(depths, float), np.ascontiguousarray(extents, float),
-                       np.asarray(pads, float), items, normals, points).tolist()
-
-
 def make_scene(model: TrunkModel, markers: MarkerSet, q, points_per_section: int) -> Scene:
     """Return the shape of q that the cameras share (backbone, marker poses in base)."""
     q = model.check_q(q)
@@ -325,7 +308,12 @@ class TrunkCamera:
             square_corners(size), square_corners(size + 2.0 * g),
             square_corners(size + 2.0 * self.occlusion_margin * g), np.zeros((1, 3))])
             for size, g in zip(self._sizes, grow)])                        # (M, 13, 3)
-        self._patterns: Dict[Tuple[int, int], Tuple[np.ndarray, float]] = {}
+        # every plate texture drawn so far, one after another (kernels.paint's atlas), and
+        # per marker and level (_LEVELS) its offset there, side and border (side 0: not
+        # made yet)
+        self._atlas = np.zeros(0, np.uint8)
+        self._textures = np.zeros((len(markers.markers), len(_LEVELS), 3), np.int64)
+        self._cell_px = self._cells * np.array(_LEVELS, np.int64)   # marker side per level
         self._maps = self._distortion_maps() if camera.has_distortion else None
 
     # -------------------------------------------------------------- construction
@@ -407,15 +395,12 @@ class TrunkCamera:
         down = np.clip(-noise, 0, 255).astype(np.uint8)
         return up, down
 
-    def _pattern(self, index: int, cell: int) -> Tuple[np.ndarray, float, int]:
-        """Return marker ``index``'s plate at ``cell`` px per cell (cached), its border."""
-        key = (index, cell)
-        if key not in self._patterns:
-            self._patterns[key] = marker_pattern(self.markers.markers[index].id, cell,
-                                                 self.quiet_zone,
-                                                 dictionary=self.markers.dictionary)
-        plate, b = self._patterns[key]
-        return plate, b, cell
+    def _make_texture(self, index: int, level: int) -> None:
+        """Append marker ``index``'s plate at level ``level`` (``_LEVELS``) to the atlas."""
+        plate, b = marker_pattern(self.markers.markers[index].id, _LEVELS[level],
+                                  self.quiet_zone, dictionary=self.markers.dictionary)
+        self._textures[index, level] = self._atlas.size, plate.shape[0], int(b)
+        self._atlas = np.concatenate([self._atlas, plate.ravel()])
 
     def _distortion_maps(self) -> Tuple[np.ndarray, np.ndarray]:
         """Return remap maps: for each distorted pixel, where it lies in the ideal image."""
@@ -529,32 +514,34 @@ class TrunkCamera:
         Returns the image, the label image (or None), each marker's view code (index
         into _VIEWS, before occlusion), its raw pixel corners (M, 4, 2) and its ideal
         pixel occlusion-check quad (M, 4, 2).
+
+        The items, in ``kernels.paint_order``'s order, are painted by ``kernels.paint``
+        as OpenCV's LINE_8 shapes with 1/16 px ends would be: each tube segment a thick
+        line with round ends (``_SHADES``) and a thinner highlight along it, each plate
+        its texture warped in perspective (bilinear, cv2.warpPerspective's), each
+        sphere a disc with a highlight; in the label image the tube, the spheres and
+        each plate's quad.
         """
         cam = self.camera
         K = cam.K
         W, H = cam.width, cam.height
         img = np.full((H, W), self.background, np.uint8)
         lab = np.zeros((H, W), np.uint16) if labels else None
-        depths: List[float] = []
-        kinds: List[Tuple[int, object]] = []   # (kind, payload) per item
 
-        # tube segments: endpoints in 1/16 px and thickness, as Python ints at once
+        # tube segments: ends (px, rounded to 1/16 px) and thicknesses
         back = cam.to_camera(scene.backbone)
         z = back[:, 2]
         ok = z > _NEAR
         safe = np.where(ok, z, 1.0)
         ends = np.rint(cam.pixels_of_normalised(back[:, :2] / safe[:, None]) * _SCALE)
-        ends = np.clip(ends, -2.0 ** 30, 2.0 ** 30).astype(np.int64)
+        ends = np.clip(ends, -2.0 ** 30, 2.0 ** 30) / _SCALE
         r_seg = 0.5 * K[0, 0] * self.body_radius * (1.0 / safe[1:] + 1.0 / safe[:-1])
         r_seg = np.minimum(r_seg, 1e5)
-        outer = np.maximum(1, np.rint(2.0 * r_seg)).astype(np.int64).tolist()
-        inner = np.maximum(1, np.rint(0.9 * r_seg)).astype(np.int64).tolist()
-        depth = (0.5 * (z[1:] + z[:-1])).tolist()
-        ends = [tuple(e) for e in ends.tolist()]
         seg = np.flatnonzero(ok[1:] & ok[:-1])
-        for i in seg.tolist():
-            depths.append(depth[i])
-            kinds.append((0, (ends[i], ends[i + 1], outer[i], inner[i])))
+        segments = np.concatenate([ends[seg], ends[seg + 1]], axis=1)
+        thickness = np.maximum(1, np.rint(np.stack([2.0 * r_seg[seg], 0.9 * r_seg[seg]],
+                                                   axis=1))).astype(np.int64)
+        depths = [0.5 * (z[seg + 1] + z[seg])]
         extent = [back[seg[:, None] + _SEGMENT_EXTENT]]
         pads = [np.zeros(seg.size)]
 
@@ -584,96 +571,50 @@ class TrunkCamera:
         codes[~facing] = _FACING_AWAY
         codes[~front] = _BEHIND
         drawn = np.flatnonzero(facing)
-        planes = []  # per drawn plate: (item index, normal, point), normal towards camera
-        if drawn.size:
-            first = len(depths)
-            planes = [(first + j, normal[k], t[k]) for j, k in enumerate(drawn.tolist())]
-            depths += t[drawn, 2].tolist()
-            kinds += [(1, j) for j in range(drawn.size)]
-            extent.append(pts[drawn, 4:8])
-            pads.append(np.zeros(drawn.size))
-            plates = self._plate_warps(drawn, R, t, ideal, labels)
+        depths.append(t[drawn, 2])
+        extent.append(pts[drawn, 4:8])
+        pads.append(np.zeros(drawn.size))
+        plate_h, boxes, quads, textures = self._plate_warps(drawn, R, t, ideal)
 
-        # obstacles that can appear in the image
+        # obstacles that can appear in the image: centre and radius (px, to 1/16 px)
         mc, radii, r_px = self._spheres_in_view(spheres)
+        depths.append(mc[:, 2])
+        extent.append(np.broadcast_to(mc[:, None, :], (radii.size, 4, 3)))
+        pads.append(radii)
+        disc = np.empty((radii.size, 3))
         if radii.size:
-            depths += mc[:, 2].tolist()
-            kinds += [(2, j) for j in range(radii.size)]
-            extent.append(np.broadcast_to(mc[:, None, :], (radii.size, 4, 3)))
-            pads.append(radii)
+            disc[:, :2] = cam.pixels_of_normalised(mc[:, :2] / mc[:, 2:])
+        disc[:, 2] = r_px
+        disc = np.rint(disc * _SCALE) / _SCALE
 
-        order = _paint_order(depths, np.concatenate(extent), np.concatenate(pads), planes)
-        for index in order:
-            kind, payload = kinds[index]
-            if kind == 0:
-                a, b, thick, thin = payload
-                cv2.line(img, a, b, _TUBE, thick, cv2.LINE_8, _SHIFT)
-                cv2.line(img, a, b, _TUBE_LIGHT, thin, cv2.LINE_8, _SHIFT)
-                if labels:
-                    cv2.line(lab, a, b, _LABEL_TUBE, thick, cv2.LINE_8, _SHIFT)
-            elif kind == 1:
-                pattern, Hj, (x0, y0, x1, y1), quad, label = plates[payload]
-                cv2.warpPerspective(pattern, Hj, (x1 - x0, y1 - y0), dst=img[y0:y1, x0:x1],
-                                    flags=cv2.INTER_LINEAR,
-                                    borderMode=cv2.BORDER_TRANSPARENT)
-                if labels:
-                    cv2.fillConvexPoly(lab, quad, label, cv2.LINE_8, _SHIFT)
-            else:
-                self._draw_sphere(img, lab, mc[payload], r_px[payload])
+        # the plates' planes (normal towards the camera, a point) order them, see
+        # kernels.paint_order; the plates are the items after the segments
+        order = kernels.paint_order(np.concatenate(depths), np.concatenate(extent),
+                                    np.concatenate(pads), seg.size + np.arange(drawn.size),
+                                    normal[drawn], t[drawn])
+        kernels.paint(img, _NO_LABELS if lab is None else lab, order, segments, thickness,
+                      plate_h, boxes, quads, drawn + 1, self._atlas, textures, disc,
+                      _SHADES, _LABELS)
         return img, lab, codes.tolist(), marker_px, ideal[:, 8:12]
 
     def _plate_warps(self, drawn: np.ndarray, R: np.ndarray, t: np.ndarray,
-                     ideal: np.ndarray, labels: bool) -> list:
+                     ideal: np.ndarray) -> Tuple[np.ndarray, ...]:
         """
-        Return, per drawn marker, what drawing its plate takes.
+        Return, per drawn marker, what ``kernels.paint`` takes to draw its plate.
 
-        Each entry: (pattern, homography texture -> image ROI (3, 3), ROI (x0, y0, x1,
-        y1), plate quad in 1/16 px for the label image (or None), label); empty ROIs
-        (plates wholly off the image) get a zero-size ROI that draws nothing.
+        ``kernels.plate_warps``' homographies, boxes, quads and textures; the textures
+        a frame uses first are made here (and the kernel run again).
         """
-        mp = ideal[drawn, :4]
-        pp = ideal[drawn, 4:8]
-        side = np.maximum(np.abs(mp[:, [1, 2, 3, 0]] - mp).max(axis=(1, 2)), 1.0)
-        level = np.minimum(np.searchsorted(self._cells * np.array(_LEVELS), side),
-                           len(_LEVELS) - 1)
-        with np.errstate(invalid='ignore'):
-            box = np.concatenate([np.floor(pp.min(axis=1)) - 1, np.ceil(pp.max(axis=1)) + 2],
-                                 axis=1)
-            box = np.clip(box, 0, [self.width, self.height] * 2)   # +-inf to the edges
-        box[np.isnan(box)] = 0
-        box = box.astype(int)
-        box[:, 2:] = np.maximum(box[:, 2:], box[:, :2])
-        patterns, border = [], []
-        for k, lv in zip(drawn.tolist(), level.tolist()):
-            pattern, b, _ = self._pattern(k, _LEVELS[lv])
-            patterns.append(pattern)
-            border.append(b)
-        # texture px -> marker plane (x, y, 1) -> ideal image: G = K [r1 r2 t] A
-        size = self._sizes[drawn]
-        step = size / (self._cells * np.array(_LEVELS)[level])
-        off = 0.5 * size + (np.array(border) - 0.5) * step
-        A = np.zeros((drawn.size, 3, 3))
-        A[:, 0, 0], A[:, 0, 2] = step, -off
-        A[:, 1, 1], A[:, 1, 2] = -step, off
-        A[:, 2, 2] = 1.0
-        P = np.concatenate([R[drawn][:, :, :2], t[drawn][:, :, None]], axis=2)
-        G = np.matmul(self.camera.K, np.matmul(P, A))
-        G[:, 0] -= box[:, 0:1] * G[:, 2]          # into the ROI's pixel coordinates
-        G[:, 1] -= box[:, 1:2] * G[:, 2]
-        quads = np.rint(np.clip(pp, -1e6, 1e6) * _SCALE).astype(np.int32) if labels else \
-            [None] * drawn.size
-        return [(patterns[j], G[j], tuple(box[j].tolist()), quads[j], k + 1)
-                for j, k in enumerate(drawn.tolist())]
-
-    def _draw_sphere(self, img, lab, centre_cam, r_px) -> None:
-        uv = self.camera.pixels_of_normalised(centre_cam[:2] / centre_cam[2])
-        c = (int(round(uv[0] * _SCALE)), int(round(uv[1] * _SCALE)))
-        r = int(round(r_px * _SCALE))
-        cv2.circle(img, c, r, _SPHERE, -1, cv2.LINE_8, _SHIFT)
-        hc = (c[0] - r // 4, c[1] - r // 4)
-        cv2.circle(img, hc, r // 2, _SPHERE_LIGHT, -1, cv2.LINE_8, _SHIFT)
-        if lab is not None:
-            cv2.circle(lab, c, r, _LABEL_SPHERE, -1, cv2.LINE_8, _SHIFT)
+        cam = self.camera
+        args = (cam.K, R, t, ideal, drawn, self._sizes, self._cell_px, self._textures,
+                cam.width, cam.height)
+        level, plate_h, boxes, quads, tex = kernels.plate_warps(*args)
+        missing = np.flatnonzero(tex[:, 1] == 0)
+        if missing.size:
+            for j in missing.tolist():
+                self._make_texture(int(drawn[j]), int(level[j]))
+            level, plate_h, boxes, quads, tex = kernels.plate_warps(*args)
+        return plate_h, boxes, quads, tex
 
     def _uncovered(self, lab, quad, label) -> bool:
         x0 = max(int(np.floor(quad[:, 0].min())) - 1, 0)
