@@ -326,6 +326,7 @@ def warm_up() -> None:
     lengths = np.array([0.2, 0.2])
     wrap_scalar(4.0)
     arc_f(q), arc_g(q), arc_df(q), arc_dg(q)
+    section_transforms(q, lengths)             # called from Python too (the cold start)
     T = chain_frames(q, lengths)
     task_pose_and_jacobian(q, lengths)
     sections = np.array([1, 2])

@@ -45,3 +45,46 @@ def test_quad_problems_are_named_in_order():
     assert kernels.quad_problem(good * 0.2 + 10.0, 64, 64, 6.0) == 2
     assert kernels.quad_problem(good[[0, 2, 1, 3]], 64, 64, 6.0) == 3
     assert kernels.quad_problem(good + 40.0, 64, 64, 6.0) == 4
+
+
+def _signatures():
+    """Return every compiled kernel's signatures (this package's and trunk_kinematics')."""
+    import numba
+    from trunk_kinematics import kernels as kin
+    out = {}
+    for module in (kernels, kin):
+        for name in dir(module):
+            f = getattr(module, name)
+            if isinstance(f, numba.core.registry.CPUDispatcher):
+                out[f'{module.__name__}.{name}'] = set(map(str, f.signatures))
+    return out
+
+
+def test_after_warm_up_the_node_s_frames_compile_nothing():
+    # The shape estimator node warms up at start; its images then come from ROS
+    # messages, read-only views of their bytes, which numba types apart from writable
+    # arrays: a kind warm_up() missed is compiled in the first frames, seconds each.
+    from builtin_interfaces.msg import Time
+    from trunk_kinematics import RobotConfig
+    from trunk_kinematics.ros_camera import image_msg, image_to_mono
+    from trunk_sim.camera import CameraRig
+    from trunk_vision.pipeline import VisionPipeline
+    warm_up()
+    before = _signatures()
+    config = RobotConfig.from_yaml()
+    model = config.model()
+    rig = CameraRig.from_config(config, noise_sigma=1.0, seed=3)
+    pipeline = VisionPipeline.from_config(config)
+    q = model.sample_q(np.random.default_rng(3), bend=0.3)
+    for k in range(4):
+        images = {}
+        for name, frame in rig.render_all(q, labels=False).items():
+            images[name], problem = image_to_mono(image_msg(frame.image, Time(), name))
+            assert problem is None and not images[name].flags.writeable
+        pipeline.add_command(0.01 * k, np.zeros(model.n_joints))
+        pipeline.step(0.01 * k, images)
+        for name, image in images.items():
+            pipeline.search(name, image)
+    after = _signatures()
+    new = {k: v - before.get(k, set()) for k, v in after.items() if v - before.get(k, set())}
+    assert not new

@@ -680,10 +680,17 @@ def warm_up() -> None:
     img = np.zeros((32, 32), np.uint8)
     img[8:24, 8:24] = 200
     quad = np.array([[[8.0, 8.0], [23.0, 8.0], [23.0, 23.0], [8.0, 23.0]]])
-    c, prof, off_line, w, length, det = edge_pass(img, quad, 1.75, 0.25, 1.5, 12)
+    # an image taken from a ROS message is a read-only view of its bytes, one rendered
+    # in-process is writable: numba compiles each kind apart, so both now
+    read_only = img.copy()
+    read_only.setflags(write=False)
+    for image in (img, read_only):
+        c, prof, off_line, w, length, det = edge_pass(image, quad, 1.75, 0.25, 1.5, 12)
+        read_errors(image, quad, np.full((4, 2), 0.5), np.array([100.0]),
+                    np.ones((1, 4), np.bool_))
+        sample_bilinear(image, np.array([8.5, 20.25]), np.array([9.0, 15.5]))
     quad_checks(prof, off_line, w, length, det, c, quad, 1.5, 10.0, 0.5, 0.6, 0.15, 0.5, 3.0)
     quad_problem(quad[0], 32, 32, 6.0)
-    read_errors(img, quad, np.full((4, 2), 0.5), np.array([100.0]), np.ones((1, 4), np.bool_))
     x0 = q.copy()
     levenberg_marquardt(x0, q.copy(), lengths, sections, local, meas, KR, Kx, weight,
                         np.full(4, -np.inf), np.full(4, np.inf), np.full(4, 1e-3), x0, 1.0,
