@@ -133,7 +133,15 @@ def test_stale_command_stops_the_robot(ros):
     fresh = int(np.floor(timeout / dt + 1e-9)) + 1   # steps with age 0, dt, ... <= timeout
     last = probe.q(len(probe.truth) - 1)
     assert_allclose(last - probe.q(answered), fresh * dt * qdot, rtol=0, atol=1e-12)
-    assert_array_equal(probe.q(answered + fresh + 1), last)
+    # the command's age counts from its arrival: the robot moves for `fresh` frames in a
+    # row, then stands still. They start once the answer arrived, which on a loaded
+    # machine can be after the answered frame's lockstep timeout (the frames that timed
+    # out before it step with no command).
+    moved = [i for i in range(len(probe.truth) - 1)
+             if np.any(probe.q(i + 1) != probe.q(i))]
+    assert moved and moved[0] >= answered
+    assert moved == list(range(moved[0], moved[0] + fresh))
+    assert_array_equal(probe.q(moved[-1] + 1), last)
     assert_array_equal(probe.truth[-1].velocity, np.zeros(node.model.n_joints))
     assert node.counts['frames with stale command'] > 0
 
