@@ -1,10 +1,16 @@
 """The compiled detection kernels against direct computations."""
 
+from builtin_interfaces.msg import Time
 import cv2
+import numba
 import numpy as np
 from numpy.testing import assert_allclose
+from trunk_kinematics import kernels as kin, RobotConfig
+from trunk_kinematics.ros_camera import image_msg, image_to_mono
+from trunk_sim.camera import CameraRig
 from trunk_vision import kernels, warm_up
 from trunk_vision.detection import MarkerDetector, refine_quads
+from trunk_vision.pipeline import VisionPipeline
 
 
 def test_bilinear_sampling_at_pixels_between_them_and_beyond_the_border():
@@ -49,8 +55,6 @@ def test_quad_problems_are_named_in_order():
 
 def _signatures():
     """Return every compiled kernel's signatures (this package's and trunk_kinematics')."""
-    import numba
-    from trunk_kinematics import kernels as kin
     out = {}
     for module in (kernels, kin):
         for name in dir(module):
@@ -64,11 +68,6 @@ def test_after_warm_up_the_node_s_frames_compile_nothing():
     # The shape estimator node warms up at start; its images then come from ROS
     # messages, read-only views of their bytes, which numba types apart from writable
     # arrays: a kind warm_up() missed is compiled in the first frames, seconds each.
-    from builtin_interfaces.msg import Time
-    from trunk_kinematics import RobotConfig
-    from trunk_kinematics.ros_camera import image_msg, image_to_mono
-    from trunk_sim.camera import CameraRig
-    from trunk_vision.pipeline import VisionPipeline
     warm_up()
     before = _signatures()
     config = RobotConfig.from_yaml()

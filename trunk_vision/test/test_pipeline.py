@@ -2,8 +2,9 @@
 
 import numpy as np
 import pytest
-from trunk_kinematics import RobotConfig
+from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import CameraRig
+from trunk_vision import EstimateStatus
 from trunk_vision.pipeline import VisionPipeline
 
 
@@ -91,8 +92,6 @@ def test_a_warm_fit_under_two_unseen_flags_converges_and_claims_only_what_it_see
     # the fit used to crawl along it until its iterations ran out (NOT_CONVERGED,
     # a cold start every frame set). It stops once a step no longer matters, and
     # says that only section 4 is determined.
-    from trunk_kinematics import one_camera_config_path
-    from trunk_vision import EstimateStatus
     config = RobotConfig.from_yaml(one_camera_config_path())
     hidden = np.array([0.03, -0.21, -0.46, 0.2, -0.5, 0.4, 0.24, -0.56])
     pipeline = VisionPipeline.from_config(config)
