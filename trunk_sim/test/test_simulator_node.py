@@ -1,5 +1,7 @@
 """The simulator node in-process: lockstep integration, watchdog, bad input, parameters."""
 
+import time
+
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
@@ -8,7 +10,8 @@ import pytest
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
-from trunk_kinematics import load_parameters, one_camera_config_path, RobotConfig
+from trunk_kinematics import (diagnostic_names, load_parameters, one_camera_config_path,
+                              RobotConfig)
 from trunk_kinematics.ros_interface import (joint_state_vector, LATCHED_QOS, make_joint_state,
                                             RELIABLE_QOS, SENSOR_QOS, sphere_markers)
 from trunk_kinematics.testing import RosHarness
@@ -194,6 +197,29 @@ def test_obstacles_and_realtime_frames(ros):
     assert ros.spin_until(lambda: any(i.header.stamp == img.header.stamp
                                       for i in probe.infos), timeout=2.0)
     assert info.distortion_model == 'plumb_bob' and info.header.frame_id == img.header.frame_id
+
+
+def test_realtime_commands_are_taken_when_every_frame_is_late(ros):
+    # realtime: the frame thread takes the commands while it waits for the next
+    # period; a node too slow for its rate has no time to wait, and must take them all
+    # the same (rendering made to take two periods here)
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(
+        frame_rate=500.0, command_timeout=1.0)))
+    for cam in node.rig:
+        def slow(*args, render=cam.render_scene, **kwargs):
+            time.sleep(0.004)
+            return render(*args, **kwargs)
+        cam.render_scene = slow
+    names = node.model.joint_names()
+    probe = Probe(ros, names)
+    assert ros.wait_for_subscribers(probe.pub)
+    q0 = node.robot.q.copy()
+    qdot = np.zeros(node.model.n_joints)
+    qdot[1::2] = 0.5
+    probe.pub.publish(make_joint_state(names, Time(), velocity=qdot))
+    assert ros.spin_until(lambda: node.counts['commands received'] == 1, timeout=5.0)
+    assert ros.spin_until(lambda: node.robot.q[1] - q0[1] > 0.02, timeout=5.0)
+    assert node.counts[diagnostic_names.SIM_FRAMES_MISSED] > 0      # the frames were late
 
 
 def test_parameters_are_checked(ros):

@@ -6,9 +6,15 @@ robot description (CameraRig: one TrunkCamera per camera, all from one scene), w
 one of two clocks. Each frame is a frame set: every camera's image and camera_info
 carry the same stamp.
 
-- ``realtime``: a steady timer at ``frame_rate`` integrates the latest command over
-  the measured time since the previous frame (at most 0.1 s), renders and publishes,
-  stamped with the node's clock. The frame rate achieved is in /diagnostics.
+- ``realtime``: a thread of the node's own publishes a frame every 1 / ``frame_rate``
+  s of the steady clock: it integrates the latest command over the measured time since
+  the previous frame (at most 0.1 s), renders and publishes, stamped with the node's
+  clock. When the node falls more than a period behind (rendering takes longer than
+  a period), the next frame comes at once and the missed ones are not made up. The
+  same thread takes the velocity commands (trunk_kinematics.ros_interface.DirectIntake)
+  while it waits for the next period and before each frame: the executor's timer and
+  callbacks cost a fifth to a third of the node's CPU per frame. The frame rate
+  achieved is in /diagnostics.
 - ``lockstep``: sim time starts at 1 s and advances by exactly dt = 1 / frame_rate
   per frame. For frame k the node publishes /clock = t_k, then every camera's image
   and camera_info, markers_seen_true and joint_states_true, all stamped t_k, and
@@ -71,6 +77,7 @@ about (throttled); so are refused obstacle markers. No callback raises.
 """
 
 import math
+import threading
 import time
 
 import cv2
@@ -86,7 +93,8 @@ from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_info_msg, image_msg
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
-                                            declare_table, diagnostic_array, DropCounter,
+                                            declare_table, diagnostic_array,
+                                            DirectIntake, DropCounter, holding,
                                             joint_state_vector, LATCHED_QOS,
                                             make_joint_state, refuse_unknown_parameters,
                                             RELIABLE_QOS, spheres_from_markers, spin_node,
@@ -114,8 +122,9 @@ SIMULATOR_PARAMETERS = ParamTable([
               'Camera frame rate (Hz); lockstep dt = 1 / frame_rate.', read_only=True,
               range=(0.1, 100000.0)),
     ParamSpec('clock_mode', ParamType.STR, 'realtime',
-              "'realtime' (timer at frame_rate) or 'lockstep' (publishes /clock, waits for "
-              'the command answering each frame).', read_only=True, choices=CLOCK_MODES),
+              "'realtime' (a frame every 1 / frame_rate s of the steady clock) or 'lockstep' "
+              '(publishes /clock, waits for the command answering each frame).',
+              read_only=True, choices=CLOCK_MODES),
     ParamSpec('lockstep_timeout', ParamType.FLOAT, 0.5,
               'Lockstep: wall time to wait for the command stamped with the frame (s).',
               range=(1e-4, 3600.0)),
@@ -176,7 +185,11 @@ class TrunkSimulator(Node):
             self.table = self.table.replace(name, choices=cameras)
         self.parameter_table = self.table   # the README's rows (trunk_system.param_docs)
         values = declare_table(self, self.table)
-        watch_table(self, self.table, self._apply)
+        # in realtime mode the frames and the commands are the frame thread's (below);
+        # every executor callback holds this lock throughout, as the frame thread does
+        # for each frame and each command
+        self._lock = threading.Lock()
+        watch_table(self, self.table, self._locked(self._apply))
         refuse_unknown_parameters(self)
 
         self.frame_rate = values['frame_rate']
@@ -229,10 +242,16 @@ class TrunkSimulator(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
         self.clock_pub = (self.create_publisher(ClockMsg, '/clock', CLOCK_QOS)
                           if self.lockstep else None)
-        self.create_subscription(JointState, 'trunk/velocity_command', self.on_command,
-                                 RELIABLE_QOS)
-        self.create_subscription(MarkerArray, 'trunk/obstacles', self.on_obstacles,
-                                 LATCHED_QOS)
+        self.intake = None
+        if self.lockstep:
+            self.create_subscription(JointState, 'trunk/velocity_command',
+                                     self._locked(self.on_command), RELIABLE_QOS)
+        else:
+            self.intake = DirectIntake(self)
+            self.intake.subscribe(JointState, 'trunk/velocity_command',
+                                  self._locked(self.on_command), RELIABLE_QOS)
+        self.create_subscription(MarkerArray, 'trunk/obstacles',
+                                 self._locked(self.on_obstacles), LATCHED_QOS)
         self.camera_infos = {c.name: camera_info_msg(c.camera, Time().to_msg())
                              for c in self.rig}
         self._black = {c.name: np.zeros((c.height, c.width), np.uint8) for c in self.rig}
@@ -242,18 +261,34 @@ class TrunkSimulator(Node):
             # fires when a frame has waited lockstep_timeout for its command; reset
             # at every frame. The first firing publishes frame 0.
             self.timeout_timer = self.create_timer(
-                values['lockstep_timeout'], self._on_lockstep_timeout,
+                values['lockstep_timeout'], self._locked(self._on_lockstep_timeout),
                 clock=self._steady)
-        else:
-            self._last_tick = None
-            self.create_timer(self.dt, self._on_realtime_tick, clock=self._steady)
-        self.create_timer(values['diagnostics_period'], self.publish_diagnostics,
+        self.create_timer(values['diagnostics_period'], self._locked(self.publish_diagnostics),
                           clock=self._steady)
+        self._running = True
+        self._frames = None
+        if not self.lockstep:
+            self._last_tick = None
+            self._frames = threading.Thread(target=self._run_frames, name='frames',
+                                            daemon=True)
+            self._frames.start()
         sizes = ', '.join(f'{c.name} {c.width}x{c.height}' for c in self.rig)
         self.get_logger().info(
             f'trunk_sim: {self.model.n_sections} sections, {len(self.config.markers)} '
             f'markers ({self.config.rig}), {len(self.rig)} cameras ({sizes}), '
             f'{self.frame_rate:g} Hz, {self.mode} clock')
+
+    def _locked(self, callback):
+        """Return ``callback`` made to hold the node's lock while it runs."""
+        return holding(self._lock, callback)
+
+    def destroy_node(self) -> bool:
+        """Stop the frame thread (realtime), then destroy the node."""
+        self._running = False
+        if getattr(self, '_frames', None) is not None:
+            self.intake.wake()
+            self._frames.join(timeout=2.0)
+        return super().destroy_node()
 
     # ---------------------------------------------------------------- parameters
     def _apply(self, changes: dict) -> None:
@@ -362,6 +397,27 @@ class TrunkSimulator(Node):
         self.sim_ns = self._frame_ns(self.frame)
         self._publish_frame()
 
+    def _run_frames(self) -> None:
+        """Publish a frame every period and take the commands between (realtime)."""
+        deadline = time.monotonic()
+        while self._running and self.context.ok():
+            wait = deadline - time.monotonic()
+            # returns when a command came (handed to on_command) or the time is up; a
+            # frame that is due (or late: no wait) first takes the commands that came
+            if not self.intake.serve(max(wait, 0.0), 'velocity commands'):
+                return
+            if wait > 0.0:
+                continue
+            with self._lock:
+                self._on_realtime_tick()
+            # the next period, on the grid of the first (a wake-up a little late does
+            # not shift it); more than a period behind, the next frame comes at once and
+            # the missed ones are not made up (no burst)
+            deadline += self.dt
+            now = time.monotonic()
+            if deadline < now - self.dt:
+                deadline = now
+
     def _on_realtime_tick(self) -> None:
         try:
             now = time.monotonic()
@@ -376,7 +432,8 @@ class TrunkSimulator(Node):
             self._last_tick = now
             self._publish_frame()
         except Exception as err:  # noqa: B902 - a callback must not raise
-            self.get_logger().error(f'frame failed: {err}')
+            if self.context.ok():   # not the publishers' end at shutdown
+                self.get_logger().error(f'frame failed: {err}')
 
     def _step(self, qdot: np.ndarray, dt: float) -> None:
         result = self.robot.step(qdot, dt)

@@ -454,6 +454,8 @@ class ShapeEstimatorNode(Node):
             try:
                 self._estimate_set(frames)
             except Exception as err:  # noqa: B902 - the worker must survive anything
+                if not self.context.ok():
+                    return                      # the publishers' end at shutdown
                 self._no_estimate(f'error: {type(err).__name__}')
                 self.get_logger().error(f'frame set failed: {err}', throttle_duration_sec=2.0)
 
