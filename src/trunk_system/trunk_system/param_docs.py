@@ -113,6 +113,12 @@ def tables() -> str:
     return '\n'.join(out) + '\n'
 
 
+def readme_block(text: str) -> str:
+    """Return the README's parameters block (its body) for the tables ``text``."""
+    return ('(written by `python -m trunk_system.param_docs --readme` from '
+            "the nodes' declarations)\n\n" + text)
+
+
 def main(argv=None) -> int:
     """Print the tables or write them into the README."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
@@ -126,9 +132,7 @@ def main(argv=None) -> int:
     readme = readme_path()
     with open(readme, 'r', encoding='utf-8') as f:
         content = f.read()
-    content = replace_block(content, 'parameters',
-                            '(written by `python -m trunk_system.param_docs --readme` from '
-                            "the nodes' declarations)\n\n" + text)
+    content = replace_block(content, 'parameters', readme_block(text))
     with open(readme, 'w', encoding='utf-8') as f:
         f.write(content)
     return 0
