@@ -2,13 +2,15 @@
 
 import math
 
+import numba
 import numpy as np
 from numpy.testing import assert_allclose, assert_array_equal
 import pytest
 from trunk_controller import (clearance_penalty, ControllerStatus, filtered_pseudoinverse,
-                              goal_from_pose, GoalStatus, obstacle_array, SetpointController,
-                              task_error)
+                              goal_from_pose, GoalStatus, kernels, obstacle_array,
+                              SetpointController, task_error, warm_up)
 from trunk_controller.simulation import obstacle_scenario, simulate
+from trunk_kinematics import kernels as kin
 from trunk_kinematics import quaternion_from_matrix, RobotConfig, rot_x, rot_y, rot_z
 
 CFG = RobotConfig.from_yaml()
@@ -63,6 +65,18 @@ def test_goal_from_pose_refuses_bad_goals(position, quat, status):
 def test_task_error_wraps_angles():
     e = task_error([0.0, 0.0, 0.0, 0.1, 3.1], [0.0, 0.0, 0.0, -0.1, -3.1])
     assert_allclose(e, [0.0, 0.0, 0.0, 0.2, 6.2 - 2.0 * math.pi], atol=1e-12)
+
+
+def test_the_law_s_error_is_task_error():
+    # the compiled law computes e itself: it must be task_error's, wraps included (to
+    # the last bit or so: kernels.wrap_scalar's modulo may round apart from np.mod's)
+    controller = _controller()
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        q = rng.uniform(-3.0, 3.0, MODEL.n_joints) * np.tile([1.0, 0.5], MODEL.n_sections)
+        p_d = MODEL.task_pose(q) + rng.uniform(-1.0, 1.0, 5) * [0.1, 0.1, 0.1, 4.0, 4.0]
+        out = controller.compute(q, p_d)
+        assert_allclose(out.error, task_error(MODEL.task_pose(q), p_d), rtol=0, atol=1e-15)
 
 
 def test_filtered_pseudoinverse_is_exact_away_and_bounded_near_singularities():
@@ -420,3 +434,37 @@ def test_goal_from_pose_survives_huge_quaternions():
     assert_allclose(p_d, ref, atol=1e-15)
     p_d, status = goal_from_pose([0.1, 0.2, 0.5], [1e-300, 0.0, 0.0, 0.0])
     assert p_d is None and status is GoalStatus.ZERO_QUATERNION
+
+
+def _signatures():
+    """Return every compiled kernel's signatures (this package's and trunk_kinematics')."""
+    out = {}
+    for module in (kernels, kin):
+        for name in dir(module):
+            f = getattr(module, name)
+            if isinstance(f, numba.core.registry.CPUDispatcher):
+                out[f'{module.__name__}.{name}'] = set(map(str, f.signatures))
+    return out
+
+
+def test_after_warm_up_the_law_compiles_nothing():
+    # the node warms up at start: no step of the law may then compile a new kind of
+    # its kernels (seconds on a slow machine, in the loop), whatever form its input
+    # takes (lists, strided views) and whichever branch it takes
+    warm_up()
+    before = _signatures()
+    rng = np.random.default_rng(5)
+    posture = _controller(subtask='both', q_r=np.zeros(MODEL.n_joints), gamma=0.5,
+                          velocity_limits=(2.0, 10.0))
+    for controller in (_controller(), posture):
+        for k in range(6):
+            q = MODEL.sample_q(rng, bend=BEND if k else 0.0)
+            p_d = MODEL.task_pose(MODEL.sample_q(rng, bend=BEND))
+            strided = np.repeat(q, 2)[::2]
+            obstacles = [([0.1, 0.0, 0.4], 0.05)] if k % 2 else []
+            controller.compute(strided, list(p_d), obstacles, escape=k < 3,
+                               least_squares=k == 5)
+            controller.step(q, p_d, obstacles, t=0.01 * k)
+    after = _signatures()
+    new = {k: v - before.get(k, set()) for k, v in after.items() if v - before.get(k, set())}
+    assert not new

@@ -57,6 +57,8 @@ Obstacles = Sequence[Tuple[ArrayLike, float]]
 SUBTASK_MODES = ('posture', 'obstacles', 'both', 'none')
 _PINV_RCOND = 1e-10
 """The exact pseudoinverse J^+ drops singular values below this times the largest."""
+_NO_LIMITS = np.zeros(0)
+"""kernels.control_law's velocity_limits when there are none."""
 NODE_NAME = 'trunk_controller'
 """The controller node's default name: its section of the parameters file."""
 
@@ -181,19 +183,6 @@ def filtered_pseudoinverse(J: np.ndarray, threshold: float, damping: float
     return J_pinv, sigma
 
 
-def damped_least_squares(J: np.ndarray, damping: float) -> Tuple[np.ndarray, np.ndarray]:
-    """
-    Return the damped least-squares inverse J^T (J J^T + damping^2 I)^-1 and sigma(J).
-
-    Always a descent direction for ||e||: used once a goal is found unreachable, so
-    that the robot settles at a local minimum of the error (the nearest reachable
-    pose) instead of pushing along the workspace boundary.
-    """
-    J_inv, _, sigma = _kernels.pseudoinverses(_as_matrix(J), 1.0, float(damping), True,
-                                              _PINV_RCOND)
-    return J_inv, sigma
-
-
 def _as_matrix(J: np.ndarray) -> np.ndarray:
     """Return J as a contiguous float64 matrix (what the kernels take; J[:, free] is not)."""
     return np.ascontiguousarray(J, dtype=float)
@@ -260,23 +249,6 @@ def clearance_penalty(model: TrunkModel, q: ArrayLike, centres: np.ndarray,
         q, model.section_lengths, section, arc, np.ascontiguousarray(centres, dtype=float),
         np.ascontiguousarray(radii, dtype=float), float(body_radius), float(activation))
     return float(penalty), gradient, float(d_min)
-
-
-def _exact_null_projection(J: np.ndarray, g: np.ndarray,
-                           J_exact: Optional[np.ndarray] = None) -> np.ndarray:
-    """
-    Return (I - J^+ J) g with the exact pseudoinverse, (n,).
-
-    The subtasks go through it: with the filtered J# in its place, J (I - J# J) g is
-    not 0 in the filtered directions, and a strong obstacle gradient then holds the
-    tip off the goal (2.6 mm at threshold 0.02 in the default scenario). ``J_exact``
-    is J^+ when already computed (from the SVD that gave J#).
-    """
-    if not np.any(g):
-        return np.zeros_like(g)
-    if J_exact is None:
-        _, J_exact, _ = _kernels.pseudoinverses(_as_matrix(J), 1.0, 1.0, True, _PINV_RCOND)
-    return g - J_exact @ (J @ g)
 
 
 def _as_limits(value, n_joints: int, what: str) -> Optional[np.ndarray]:
@@ -662,27 +634,20 @@ class SetpointController:
         n = self.model.n_joints
         halted = ControllerOutput(np.zeros(n), ControllerStatus.HALTED_INVALID_INPUT)
         try:
-            q = np.asarray(q, dtype=float).reshape(-1)
-            p_d = np.asarray(p_d, dtype=float).reshape(-1)
+            # contiguous float arrays: the kernels' types (another layout would compile
+            # a new machine code in the loop)
+            q = np.ascontiguousarray(q, dtype=float).reshape(-1)
+            p_d = np.ascontiguousarray(p_d, dtype=float).reshape(-1)
             centres, radii = obstacle_array(obstacles)
         except (TypeError, ValueError):
             return halted
         if q.size != n or p_d.size != 5 or not (
-                np.all(np.isfinite(q)) and np.all(np.isfinite(p_d))
-                and np.all(np.isfinite(centres)) and np.all(np.isfinite(radii))
-                and np.all(radii >= 0.0)):
+                np.isfinite(q).all() and np.isfinite(p_d).all()
+                and np.isfinite(centres).all() and np.isfinite(radii).all()
+                and (radii >= 0.0).all()):
             return halted
 
         p, J = self.model.task_pose_and_jacobian(q)
-        e = task_error(p, p_d)
-        e_norm = float(np.linalg.norm(e))
-        inverse = self._least_squares if least_squares else self._filtered
-        # one SVD gives both the law's inverse and the exact J^+ of the projector
-        J_pinv, J_exact, sigma = _kernels.pseudoinverses(
-            J, self.singular_threshold, self.unreachable_damping if least_squares
-            else self.damping, least_squares, _PINV_RCOND)
-        qdot = -J_pinv @ (self.beta * e)
-
         g = np.zeros(n)
         if self.subtask in ('posture', 'both') and self.q_r is not None and self.gamma > 0:
             g += self.gamma * self._posture_error(q)
@@ -695,28 +660,19 @@ class SetpointController:
         elif centres.shape[0]:
             points = self.model.backbone(q, self.points_per_section)
             min_clearance = float(clearances(points, centres, radii, self.body_radius).min())
-        near_singular = bool(sigma[-1] < self.singular_threshold)
-        # the subtasks go through the exact null-space projector I - J^+ J (see
-        # _exact_null_projection), here and at the curvature limits
-        if np.any(g):
-            qdot += _exact_null_projection(J, g, J_exact)
-        g_escape = np.zeros(n)
-        if escape and near_singular and self.escape_gain > 0.0:
-            # the escape is meant to act where J is singular: its filtered projection
-            # lets it bend the straight sections out of the singularity
-            g_escape = self._escape(q, e, sigma)
-            qdot += g_escape - J_pinv @ (J @ g_escape)
-
-        qdot, limited = self._curvature_limits(q, qdot, J, inverse, e, g, g_escape)
-        if not np.all(np.isfinite(qdot)):
+        # the law itself, compiled: the inverses, the subtasks' and the escape's
+        # projections, the curvature and the velocity limits (kernels.control_law)
+        e, qdot, sigma, limited_mask, scale, finite = _kernels.control_law(
+            q, p, p_d, J, self.beta, g, self.model.section_lengths, self.kappa_max,
+            _NO_LIMITS if self.velocity_limits is None else self.velocity_limits,
+            self.singular_threshold, self.damping, self.unreachable_damping,
+            bool(least_squares), bool(escape), self.escape_gain, self.escape_bend,
+            self.limit_gain, _PINV_RCOND)
+        if not finite:
             return halted
-        scale = 1.0
-        if self.velocity_limits is not None:
-            ratio = float(np.max(np.abs(qdot) / self.velocity_limits))
-            if ratio > 1.0:
-                scale = 1.0 / ratio
-                # the clip only removes the rounding of the division: never beyond a limit
-                qdot = np.clip(qdot * scale, -self.velocity_limits, self.velocity_limits)
+        limited = np.flatnonzero(limited_mask).tolist()
+        e_norm = float(np.linalg.norm(e))
+        near_singular = bool(sigma[-1] < self.singular_threshold)
 
         progress = math.nan
         if e_norm > 0.0:
@@ -775,100 +731,8 @@ class SetpointController:
         return out
 
     # ------------------------------------------------------------- pieces
-    def _filtered(self, J: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        return filtered_pseudoinverse(J, self.singular_threshold, self.damping)
-
-    def _least_squares(self, J: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        return damped_least_squares(J, self.unreachable_damping)
-
     def _posture_error(self, q: np.ndarray) -> np.ndarray:
         """Return q_r - q with the twist entries wrapped, (2N,)."""
         d = self.q_r - q
         d[0::2] = wrap_angle(d[0::2])
         return d
-
-    def _escape(self, q: np.ndarray, e: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-        """
-        Return the escape term for the straight-pose singularity (before projection).
-
-        The sections from the tip back to the last bent one form a straight tail
-        (|kappa l| < escape_bend). Their twists move nothing, so they are free: the
-        first straight section's twist turns so that its bending plane contains the
-        horizontal direction, in the frame at the tail's start, of the tip's position
-        error, the later ones' twists turn to 0 (their planes then coincide; a plane
-        turned by pi is as good, since kappa's sign is free). Their curvatures are
-        drawn towards a small alternating bend (+-escape_bend), which the null-space
-        projection turns into a bend that does not move the tip at first order (an S
-        shape): it makes the lost directions of J reappear even when the error lies
-        wholly in them (a goal straight above, nearer the base). The rate fades as the
-        smallest singular value rises to the threshold.
-        """
-        n_sec = self.model.n_sections
-        lengths = self.model.section_lengths
-        theta = q[1::2] * lengths
-        straight = np.abs(theta) < self.escape_bend
-        first = n_sec
-        while first > 0 and straight[first - 1]:
-            first -= 1
-        g = np.zeros_like(q)
-        if first == n_sec:
-            return g
-        weight = self.escape_gain * max(0.0, 1.0 - sigma[-1] / self.singular_threshold)
-        R_start = self.model.frames(q)[first, :3, :3] if first else np.eye(3)
-        direction = -(R_start.T @ e[:3])[:2]
-        psi = math.atan2(direction[1], direction[0]) if np.hypot(*direction) > 1e-9 \
-            else None
-        sign = 1.0
-        for s in range(first, n_sec):
-            if psi is not None:
-                target = psi if s == first else 0.0
-                delta = float(wrap_angle(target - q[2 * s]))
-                if abs(delta) > 0.5 * np.pi:
-                    delta = float(wrap_angle(delta - np.pi))
-                g[2 * s] = weight * delta
-            g[2 * s + 1] = weight * (sign * self.escape_bend - theta[s]) / lengths[s]
-            sign = -sign
-        return g
-
-    def _curvature_limits(self, q: np.ndarray, qdot: np.ndarray, J: np.ndarray,
-                          inverse, e: np.ndarray, g: np.ndarray, g_escape: np.ndarray
-                          ) -> Tuple[np.ndarray, list]:
-        """
-        Cap outward curvature rates near the limits and re-solve the task without them.
-
-        Allowed rate of kappa_s towards its bound: limit_gain * (bound - kappa_s) (a
-        first-order barrier; negative when beyond the bound, which pulls back). The
-        capped joints are fixed at their allowed rate and the task rate -beta e is
-        re-solved on the remaining joints, repeatedly, until no joint exceeds. As in
-        compute(), the subtasks ``g`` go through the exact projector of the free
-        joints' Jacobian (so they do not change J qdot), the escape ``g_escape``
-        through the filtered one.
-        """
-        kappa = q[1::2]
-        upper = self.limit_gain * (self.kappa_max - kappa)
-        lower = self.limit_gain * (-self.kappa_max - kappa)
-        limited: list = []
-        fixed = np.zeros(q.size, dtype=bool)
-        fixed_rate = np.zeros(q.size)
-        out = qdot
-        for _ in range(self.model.n_sections):
-            rates = out[1::2]
-            over = np.nonzero(((rates > upper) | (rates < lower)) & ~fixed[1::2])[0]
-            if over.size == 0:
-                break
-            for s in over:
-                j = 2 * s + 1
-                fixed[j] = True
-                fixed_rate[j] = float(np.clip(out[j], lower[s], upper[s]))
-                limited.append(int(j))
-            free = ~fixed
-            Jf = J[:, free]
-            task_rate = -(self.beta * e) - J[:, fixed] @ fixed_rate[fixed]
-            Jf_pinv, _ = inverse(Jf)
-            sub = Jf_pinv @ task_rate
-            sub += _exact_null_projection(Jf, g[free])
-            ef = g_escape[free]
-            sub += ef - Jf_pinv @ (Jf @ ef)
-            out = fixed_rate.copy()
-            out[free] = sub
-        return out, sorted(limited)
