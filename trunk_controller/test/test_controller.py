@@ -2,7 +2,6 @@
 
 import math
 
-import numba
 import numpy as np
 from numpy.testing import assert_allclose, assert_array_equal
 import pytest
@@ -12,6 +11,7 @@ from trunk_controller import (clearance_penalty, ControllerStatus, filtered_pseu
 from trunk_controller.simulation import obstacle_scenario, simulate
 from trunk_kinematics import kernels as kin
 from trunk_kinematics import quaternion_from_matrix, RobotConfig, rot_x, rot_y, rot_z
+from trunk_kinematics.testing import compiled_signatures, new_signatures
 
 CFG = RobotConfig.from_yaml()
 MODEL = CFG.model()
@@ -436,23 +436,12 @@ def test_goal_from_pose_survives_huge_quaternions():
     assert p_d is None and status is GoalStatus.ZERO_QUATERNION
 
 
-def _signatures():
-    """Return every compiled kernel's signatures (this package's and trunk_kinematics')."""
-    out = {}
-    for module in (kernels, kin):
-        for name in dir(module):
-            f = getattr(module, name)
-            if isinstance(f, numba.core.registry.CPUDispatcher):
-                out[f'{module.__name__}.{name}'] = set(map(str, f.signatures))
-    return out
-
-
 def test_after_warm_up_the_law_compiles_nothing():
     # the node warms up at start: no step of the law may then compile a new kind of
     # its kernels (seconds on a slow machine, in the loop), whatever form its input
     # takes (lists, strided views) and whichever branch it takes
     warm_up()
-    before = _signatures()
+    before = compiled_signatures(kernels, kin)
     rng = np.random.default_rng(5)
     posture = _controller(subtask='both', q_r=np.zeros(MODEL.n_joints), gamma=0.5,
                           velocity_limits=(2.0, 10.0))
@@ -465,6 +454,4 @@ def test_after_warm_up_the_law_compiles_nothing():
             controller.compute(strided, list(p_d), obstacles, escape=k < 3,
                                least_squares=k == 5)
             controller.step(q, p_d, obstacles, t=0.01 * k)
-    after = _signatures()
-    new = {k: v - before.get(k, set()) for k, v in after.items() if v - before.get(k, set())}
-    assert not new
+    assert not new_signatures(before, compiled_signatures(kernels, kin))

@@ -11,16 +11,37 @@ Used by the tests of every package::
 
 Waits are bounded: ``spin_until`` spins the harness's one executor until a condition
 holds or the time-out passes, and returns whether the condition held.
+
+``compiled_signatures`` and ``new_signatures`` tell the tests whether a call compiled a
+new kind of a numba kernel (after ``warm_up()``, nothing in a node's loop may).
 """
 
 import os
 import time
-from typing import Callable, List, Optional
+from typing import Callable, Dict, List, Optional, Set
 
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+
+
+def compiled_signatures(*modules) -> Dict[str, Set[str]]:
+    """Return the compiled signatures of every numba kernel of ``modules``, by name."""
+    from numba.core.registry import CPUDispatcher
+    out = {}
+    for module in modules:
+        for name in dir(module):
+            f = getattr(module, name)
+            if isinstance(f, CPUDispatcher):
+                out[f'{module.__name__}.{name}'] = set(map(str, f.signatures))
+    return out
+
+
+def new_signatures(before: Dict[str, Set[str]], after: Dict[str, Set[str]]
+                   ) -> Dict[str, Set[str]]:
+    """Return the signatures in ``after`` that ``before`` lacks (both compiled_signatures)."""
+    return {k: v - before.get(k, set()) for k, v in after.items() if v - before.get(k, set())}
 
 
 def test_domain_id(salt: str = '') -> int:

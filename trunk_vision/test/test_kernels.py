@@ -2,11 +2,11 @@
 
 from builtin_interfaces.msg import Time
 import cv2
-import numba
 import numpy as np
 from numpy.testing import assert_allclose
 from trunk_kinematics import kernels as kin, RobotConfig
 from trunk_kinematics.ros_camera import image_msg, image_to_mono
+from trunk_kinematics.testing import compiled_signatures, new_signatures
 from trunk_sim.camera import CameraRig
 from trunk_vision import kernels, warm_up
 from trunk_vision.detection import MarkerDetector, refine_quads
@@ -53,23 +53,12 @@ def test_quad_problems_are_named_in_order():
     assert kernels.quad_problem(good + 40.0, 64, 64, 6.0) == 4
 
 
-def _signatures():
-    """Return every compiled kernel's signatures (this package's and trunk_kinematics')."""
-    out = {}
-    for module in (kernels, kin):
-        for name in dir(module):
-            f = getattr(module, name)
-            if isinstance(f, numba.core.registry.CPUDispatcher):
-                out[f'{module.__name__}.{name}'] = set(map(str, f.signatures))
-    return out
-
-
 def test_after_warm_up_the_node_s_frames_compile_nothing():
     # The shape estimator node warms up at start; its images then come from ROS
     # messages, read-only views of their bytes, which numba types apart from writable
     # arrays: a kind warm_up() missed is compiled in the first frames, seconds each.
     warm_up()
-    before = _signatures()
+    before = compiled_signatures(kernels, kin)
     config = RobotConfig.from_yaml()
     model = config.model()
     rig = CameraRig.from_config(config, noise_sigma=1.0, seed=3)
@@ -84,6 +73,4 @@ def test_after_warm_up_the_node_s_frames_compile_nothing():
         pipeline.step(0.01 * k, images)
         for name, image in images.items():
             pipeline.search(name, image)
-    after = _signatures()
-    new = {k: v - before.get(k, set()) for k, v in after.items() if v - before.get(k, set())}
-    assert not new
+    assert not new_signatures(before, compiled_signatures(kernels, kin))
