@@ -5,6 +5,7 @@ import pytest
 from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import CameraRig
 from trunk_vision import EstimateStatus
+from trunk_vision.detection import Detection
 from trunk_vision.pipeline import VisionPipeline
 
 
@@ -108,3 +109,57 @@ def test_a_warm_fit_under_two_unseen_flags_converges_and_claims_only_what_it_see
         assert not pipeline.needs_cold_start(fit)
         assert fit.valid.tolist() == [False, False, False, True]
         assert max(fit.marker_rms.values()) < 0.3      # the seen flags fit
+
+
+class _StubDetector:
+    """Tracking keeps ``tracked`` and loses the rest; a window search finds any marker."""
+
+    def __init__(self, tracked):
+        self.tracked = set(tracked)
+        self.windows = 0
+
+    def track(self, image, predicted):
+        corners = {m: c for m, c in predicted.items() if m in self.tracked}
+        lost = tuple(m for m in predicted if m not in self.tracked)
+        return Detection(corners, dict(corners), dict.fromkeys(corners, True), lost,
+                         full_frame=False)
+
+    def detect(self, image):
+        # the window around one marker: ArUco's corners only (refinement refused)
+        self.windows += 1
+        square = np.array([[4.0, 4.0], [12.0, 4.0], [12.0, 12.0], [4.0, 12.0]])
+        return Detection({self.marker: square}, {self.marker: square}, {self.marker: False})
+
+
+def test_a_marker_found_only_unrefined_is_not_searched_again_while_its_section_is_held(config):
+    # a small or oblique marker that tracking loses and a window finds only as ArUco's
+    # corners, on most frames, cost a window each time: while another marker of its
+    # section is tracked in the image, it is left to the full-frame search instead
+    pipeline = VisionPipeline.from_config(config)
+    name = config.camera_names[0]
+    markers = config.markers
+    held, weak = [m.id for m in markers.of_section(2)[:2]]
+    alone = markers.of_section(3)[0].id        # no other marker of section 3 is tracked
+    stub = _StubDetector(tracked=[held])
+    pipeline.detectors[name] = stub
+    detect = stub.detect
+
+    def window(image):
+        # the windows come in the order of the lost markers (the prediction's)
+        stub.marker = order.pop(0) if order else weak
+        return detect(image)
+    stub.detect = window
+    box = np.array([[20.0, 20.0], [30.0, 20.0], [30.0, 30.0], [20.0, 30.0]])
+    expected = {held: box, weak: box + 40.0, alone: box + [80.0, 0.0]}
+    image = np.zeros((128, 128), np.uint8)
+
+    order = [weak, alone]
+    det = pipeline.track(name, image, expected)
+    assert stub.windows == 2 and {held, weak, alone} <= set(det.corners)
+    assert not det.refined[weak] and not det.refined[alone]
+    # the next frame set: the weak marker's section is held, the lone one's is not
+    order = [alone]
+    det = pipeline.track(name, image, expected)
+    assert stub.windows == 3
+    assert weak in det.lost and alone in det.corners and held in det.corners
+    assert weak in pipeline.lost[name]           # the full-frame search looks for it

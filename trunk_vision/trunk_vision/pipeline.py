@@ -25,7 +25,7 @@ at time t:
 
 from dataclasses import dataclass
 import math
-from typing import Dict, Mapping, Optional, Sequence, Tuple
+from typing import Dict, Mapping, Optional, Sequence, Set, Tuple
 
 import numpy as np
 from trunk_kinematics import CameraModel, MarkerSet, TrunkModel
@@ -104,6 +104,8 @@ class VisionPipeline:
         """Camera -> markers the search found after tracking lost them (tracked next)."""
         self.lost: Dict[str, Tuple[int, ...]] = {n: () for n in self.cameras}
         """Camera -> the markers its last tracking lost (what the search looks for)."""
+        self.weak: Dict[str, Set[int]] = {n: set() for n in self.cameras}
+        """Camera -> markers its last window search found only as ArUco's own corners."""
         self._last_search: Dict[str, float] = {}
 
     @classmethod
@@ -138,6 +140,7 @@ class VisionPipeline:
         self.filter.reset()
         self.reacquired = {n: {} for n in self.cameras}
         self.lost = {n: () for n in self.cameras}
+        self.weak = {n: set() for n in self.cameras}
         self._last_search = {}
 
     # ------------------------------------------------------------ the steps
@@ -171,20 +174,33 @@ class VisionPipeline:
         previous frame set is looked for in a small window around its prediction in
         the same image (tracking needs a marker's quiet border, ArUco does not). One
         that stays lost (covered, say) is left to the full-frame search, so that its
-        cost does not recur on every frame. Without, a full-frame detection.
+        cost does not recur on every frame. So is one that the window gave only as
+        ArUco's own corners last time (its refinement failed: a small or oblique
+        marker, with a hundredth of a refined one's weight in the fit) while another
+        marker of its section is tracked in this image: such markers were lost and
+        found again on most frames, each window a millisecond. Without ``expected``,
+        a full-frame detection.
         """
         detector = self.detectors[name]
         if expected is None:
             det = detector.detect(image)
             self.lost[name] = ()
+            self.weak[name] = set()
             return det
         wanted = dict(expected)
         wanted.update(self.reacquired[name])
         self.reacquired[name] = {}
         det = detector.track(image, wanted)
         fresh = [m for m in det.lost if m not in self.lost[name]]
+        weak, self.weak[name] = self.weak[name], set()
+        if weak and fresh:
+            held = {self.markers.section_of(m) for m in det.corners}
+            fresh = [m for m in fresh
+                     if m not in weak or self.markers.section_of(m) not in held]
         if fresh:
             self._recover(detector, image, det, wanted, fresh)
+            self.weak[name] = {m for m in fresh
+                               if m in det.corners and not det.refined.get(m, False)}
         self.lost[name] = tuple(det.lost)
         return det
 
