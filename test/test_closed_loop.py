@@ -244,6 +244,17 @@ def test_killing_the_estimator_stops_the_robot_and_restart_resumes(tmp_path, mea
         t_cmd_all, v_cmd_all = watch.series('commands')
         measure('wall_s', time.monotonic() - wall0)
 
+    # An estimate published just before the kill can reach the controller and not the
+    # watch (a reliable writer killed before it resends to a reader that was held up,
+    # on a loaded machine): the controller's answer to it is then one
+    # non-zero command stamped one frame after the last estimate the watch saw (lockstep
+    # has one estimate in flight). That estimate is the last one.
+    late = (t_cmd > t_last) & np.any(v_cmd != 0.0, axis=1)
+    if late.any():
+        assert late.sum() == 1, (t_last, t_cmd[late])
+        assert abs(float(t_cmd[late][0]) - (t_last + dt)) < 1e-6, (t_last, t_cmd[late])
+        t_last = float(t_cmd[late][0])
+
     # after the last estimate: zero commands only, the first input_timeout after it
     after = t_cmd > t_last
     assert after.sum() >= 3, (t_last, t_cmd[-5:])
