@@ -149,9 +149,13 @@ def test_stale_command_stops_the_robot(ros):
     assert node.counts['frames with stale command'] > 0
 
 
-def test_malformed_commands_are_dropped(ros):
+@pytest.mark.parametrize('clock', [{'clock_mode': 'lockstep', 'lockstep_timeout': 0.005},
+                                   {'clock_mode': 'realtime', 'frame_rate': 200.0}],
+                         ids=['lockstep', 'realtime'])
+def test_malformed_commands_are_dropped(ros, clock):
+    # lockstep takes the commands in the executor, realtime in the frame thread
     node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(
-        clock_mode='lockstep', lockstep_timeout=0.005)))
+        **clock)))
     names = node.model.joint_names()
     probe = Probe(ros, names)
     assert ros.wait_for_subscribers(probe.pub)
