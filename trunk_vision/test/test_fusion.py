@@ -1,5 +1,7 @@
 """MultiCameraEstimator: one fit over several cameras' markers (synthetic corners)."""
 
+import dataclasses
+
 import numpy as np
 from numpy.testing import assert_allclose
 import pytest
@@ -174,3 +176,34 @@ def test_posterior_covariance_matches_the_scatter(setup):
     predicted = np.sqrt(np.diag(cov))
     assert np.all(np.isfinite(predicted))
     assert_allclose(scatter, predicted, rtol=0.5)
+
+
+@pytest.mark.parametrize('distorted', [False, True])
+def test_expected_markers_are_those_in_front_facing_and_inside(setup, distorted):
+    # the compiled prediction against its definition in CameraModel's own terms:
+    # depth, the facing cosine, the (distorted) projection and the image's border
+    cfg, model, _ = setup
+    cameras = cfg.cameras
+    if distorted:
+        cameras = [dataclasses.replace(c, distortion=[-0.12, 0.03, 0.002, -0.001, 0.01])
+                   for c in cameras]
+    est = MultiCameraEstimator(model, cameras, cfg.markers, cfg.q_ref)
+    rng = np.random.default_rng(5)
+    counts = {True: 0, False: 0}
+    for _ in range(60):
+        q = model.sample_q(rng, cfg.workspace_bend)
+        for min_cos, margin in ((0.2, 2.0), (-0.5, 30.0)):
+            got = est.expected_markers(q, min_cos, margin)
+            X = cfg.markers.corners_base(model.frames(q))
+            facing = est.facing(q, min_cos)
+            for cam in cameras:
+                for k, m in enumerate(cfg.markers):
+                    px = cam.project(X[k]) if np.all(cam.depth(X[k]) > 1e-3) else None
+                    want = px is not None and facing[cam.name][m.id] and \
+                        bool(cam.in_image(px, margin).all())
+                    assert (m.id in got[cam.name]) == want
+                    counts[want] += 1
+                    if want:
+                        assert_allclose(got[cam.name][m.id], px, rtol=0, atol=1e-9)
+    # both outcomes occur often enough for the test to mean something
+    assert min(counts.values()) > 200

@@ -252,6 +252,15 @@ class MultiCameraEstimator:
         self._Kx = np.stack([c.K @ c.x0 for c in self.cameras])
         # rotation of each marker frame in its end frame, and the end-frame origin
         self._R_end_marker = np.stack([m.T_end_marker[:3, :3] for m in markers])
+        # the cameras and markers as the prediction kernel takes them
+        self._cam_arrays = tuple(np.ascontiguousarray(np.stack(a), dtype=float) for a in (
+            [c.R0 for c in self.cameras], [c.x0 for c in self.cameras],
+            [c.K for c in self.cameras], [c.distortion for c in self.cameras])) + (
+            np.array([[c.width, c.height] for c in self.cameras], dtype=np.int64),)
+        self._marker_arrays = (np.ascontiguousarray(markers.sections, dtype=np.int64),
+                               np.ascontiguousarray(markers.corners_local, dtype=float),
+                               np.ascontiguousarray(self._R_end_marker[:, :, 2]))
+        self._marker_ids = [m.id for m in markers]
         self.references: Dict[str, Dict[int, np.ndarray]] = {}
         """Camera -> marker id -> (4, 2) corners of the reference image (homography)."""
         predicted = self.predict_all(self.q_ref)
@@ -315,26 +324,18 @@ class MultiCameraEstimator:
         A marker is expected when it lies in front of the camera, faces it (cosine
         between its normal and the line of sight above ``min_cos``) and all its
         corners lie ``margin`` px inside the image: the predictions a tracker refines.
-        One walk of the chain for every camera.
+        One walk of the chain for every camera, in one compiled kernel.
         """
-        q = self.model.check_q(q)
-        T = self.model.frames(q)
-        X = self.markers.corners_base(T)                                   # (M, 4, 3)
-        centre = X.mean(axis=1)
-        normals = np.einsum('mij,mj->mi', T[self.markers.sections, :3, :3],
-                            self._R_end_marker[:, :, 2])
+        q = np.ascontiguousarray(self.model.check_q(q), dtype=float)
+        px, ok = _kernels.expected_corners(q, self.model.section_lengths,
+                                           *self._marker_arrays, *self._cam_arrays,
+                                           float(min_cos), float(margin))
+        # views made by iterating in C and a list of flags: half the cost of indexing
+        ids = self._marker_ids
         out = {}
-        for cam in self.cameras:
-            view = cam.position - centre
-            cos = np.einsum('mi,mi->m', normals, view) / np.linalg.norm(view, axis=1)
-            z = cam.depth(X)
-            front = np.all(z > 1e-3, axis=1) & (cos > min_cos)
-            rows = np.flatnonzero(front)
-            px = cam.project(X[rows]) if rows.size else np.zeros((0, 4, 2))
-            inside = np.all(cam.in_image(px, margin), axis=1) if rows.size else \
-                np.zeros(0, bool)
-            out[cam.name] = {self.markers.markers[r].id: px[k]
-                             for k, r in enumerate(rows) if inside[k]}
+        for cam, rows, flags in zip(self.cameras, px, ok.tolist()):
+            rows = list(rows)
+            out[cam.name] = {ids[m]: rows[m] for m, o in enumerate(flags) if o}
         return out
 
     def reset(self) -> None:

@@ -623,6 +623,83 @@ def kalman_update(q_p, P_p, idx, z, R, phi_rows):
 
 
 @njit(cache=True)
+def expected_corners(q, lengths, sections, local, normals, R0, x0, K, distortion, size,
+                     min_cos, margin):
+    """
+    Return every marker's raw corners per camera (C, M, 4, 2) and which are expected (C, M).
+
+    Marker m sits at the end of section ``sections[m]`` with corners ``local[m]`` and
+    normal ``normals[m]`` in that end frame. Camera c maps base points by
+    m = R0[c] X + x0[c], then plumb_bob ``distortion[c]`` (k1 k2 p1 p2 k3) and K[c];
+    its image is ``size[c]`` = (width, height). A marker is expected when all its
+    corners lie in front (depth > 1e-3 m), the cosine between its normal and the line
+    of sight from its centre exceeds ``min_cos``, and all its corners lie ``margin`` px
+    inside the image; corners of markers not expected are left unset.
+    """
+    T = _kin.chain_frames(q, lengths)
+    C = R0.shape[0]
+    M = sections.shape[0]
+    px = np.zeros((C, M, 4, 2))
+    ok = np.zeros((C, M), np.bool_)
+    X = np.empty((4, 3))
+    centre = np.empty(3)
+    nrm = np.empty(3)
+    # the camera centres -R0^T x0
+    eye = np.empty((C, 3))
+    for c in range(C):
+        for i in range(3):
+            eye[c, i] = -(R0[c, 0, i] * x0[c, 0] + R0[c, 1, i] * x0[c, 1] +
+                          R0[c, 2, i] * x0[c, 2])
+    for m in range(M):
+        s = sections[m]
+        for i in range(3):
+            nrm[i] = T[s, i, 0] * normals[m, 0] + T[s, i, 1] * normals[m, 1] + \
+                T[s, i, 2] * normals[m, 2]
+            centre[i] = 0.0
+            for p in range(4):
+                X[p, i] = T[s, i, 3] + T[s, i, 0] * local[m, p, 0] + \
+                    T[s, i, 1] * local[m, p, 1] + T[s, i, 2] * local[m, p, 2]
+                centre[i] += 0.25 * X[p, i]
+        for c in range(C):
+            v0 = eye[c, 0] - centre[0]
+            v1 = eye[c, 1] - centre[1]
+            v2 = eye[c, 2] - centre[2]
+            dist = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            cos = (nrm[0] * v0 + nrm[1] * v1 + nrm[2] * v2) / dist
+            if not cos > min_cos:
+                continue
+            k1, k2, p1, p2, k3 = distortion[c, 0], distortion[c, 1], distortion[c, 2], \
+                distortion[c, 3], distortion[c, 4]
+            w_max = size[c, 0] - 1.0 - margin
+            h_max = size[c, 1] - 1.0 - margin
+            inside = True
+            for p in range(4):
+                m0 = x0[c, 0] + R0[c, 0, 0] * X[p, 0] + R0[c, 0, 1] * X[p, 1] + \
+                    R0[c, 0, 2] * X[p, 2]
+                m1 = x0[c, 1] + R0[c, 1, 0] * X[p, 0] + R0[c, 1, 1] * X[p, 1] + \
+                    R0[c, 1, 2] * X[p, 2]
+                m2 = x0[c, 2] + R0[c, 2, 0] * X[p, 0] + R0[c, 2, 1] * X[p, 1] + \
+                    R0[c, 2, 2] * X[p, 2]
+                if not m2 > 1e-3:
+                    inside = False
+                    break
+                x = m0 / m2
+                y = m1 / m2
+                r2 = x * x + y * y
+                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+                yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+                u = K[c, 0, 0] * xd + K[c, 0, 1] * yd + K[c, 0, 2]
+                v = K[c, 1, 1] * yd + K[c, 1, 2]
+                px[c, m, p, 0] = u
+                px[c, m, p, 1] = v
+                if not (u >= margin and v >= margin and u <= w_max and v <= h_max):
+                    inside = False
+            ok[c, m] = inside
+    return px, ok
+
+
+@njit(cache=True)
 def filter_output(J, P, R_tip, n):
     """
     Return the position std of each section end (n,) and the tip pose covariance (6, 6).
@@ -677,6 +754,10 @@ def warm_up() -> None:
     kalman_update(q, np.eye(4), np.array([0, 1], np.int64), q[:2].copy(), np.eye(2),
                   np.array([True, False]))
     filter_output(np.zeros((5, 3, 4)), np.eye(4), np.eye(3), 2)
+    expected_corners(q, lengths, sections, local, np.tile([0.0, 0.0, 1.0], (2, 1)),
+                     np.eye(3)[None], np.array([[0.0, 0.0, 1.0]]),
+                     np.array([[[500.0, 0.0, 128.0], [0.0, 500.0, 128.0], [0.0, 0.0, 1.0]]]),
+                     np.zeros((1, 5)), np.array([[256, 256]], np.int64), 0.2, 2.0)
     img = np.zeros((32, 32), np.uint8)
     img[8:24, 8:24] = 200
     quad = np.array([[[8.0, 8.0], [23.0, 8.0], [23.0, 23.0], [8.0, 23.0]]])
