@@ -249,6 +249,25 @@ _NEXT = (1, 2, 3, 0)
 _PREV = (3, 0, 1, 2)
 
 
+@njit(cache=True, inline='always')
+def _bilinear(img, x, y, h, w):
+    """Return the (H, W) image bilinearly at (x, y), clamped to the border (see below)."""
+    xc = min(max(x, 0.0), w - 1.0)
+    yc = min(max(y, 0.0), h - 1.0)
+    # the top-left pixel of the 2 x 2 neighbourhood, one short of the last row and
+    # column so that its right and lower neighbours exist
+    x0 = min(int(xc), w - 2)
+    y0 = min(int(yc), h - 2)
+    fx = xc - x0
+    fy = yc - y0
+    a = float(img[y0, x0])
+    b = float(img[y0, x0 + 1])
+    c = float(img[y0 + 1, x0])
+    d = float(img[y0 + 1, x0 + 1])
+    top = a + fx * (b - a)
+    return top + fy * (c + fx * (d - c) - top)
+
+
 @njit(cache=True)
 def sample_bilinear(img, x, y):
     """
@@ -259,20 +278,7 @@ def sample_bilinear(img, x, y):
     h, w = img.shape
     out = np.empty(x.shape[0], np.float32)
     for i in range(x.shape[0]):
-        xc = min(max(x[i], 0.0), w - 1.0)
-        yc = min(max(y[i], 0.0), h - 1.0)
-        # the top-left pixel of the 2 x 2 neighbourhood, one short of the last row and
-        # column so that its right and lower neighbours exist
-        x0 = min(int(xc), w - 2)
-        y0 = min(int(yc), h - 2)
-        fx = xc - x0
-        fy = yc - y0
-        a = float(img[y0, x0])
-        b = float(img[y0, x0 + 1])
-        c = float(img[y0 + 1, x0])
-        d = float(img[y0 + 1, x0 + 1])
-        top = a + fx * (b - a)
-        out[i] = top + fy * (c + fx * (d - c) - top)
+        out[i] = _bilinear(img, x[i], y[i], h, w)
     return out
 
 
@@ -311,8 +317,7 @@ def edge_pass(img, c, half_width, step, end_margin, samples):
     length = np.empty((M, 4))
     det = np.empty((M, 4))
     out = np.empty((M, 4, 2))
-    px = np.empty(n_off)
-    py = np.empty(n_off)
+    h, w = img.shape
     tot = np.empty((4, k))
     base = np.empty((4, k, 2))
     nrm = np.empty((4, 2))
@@ -338,18 +343,20 @@ def edge_pass(img, c, half_width, step, end_margin, samples):
                 sl = end_margin + u * (ln - 2.0 * end_margin)
                 bx, by = ax + sl * tx, ay + sl * ty
                 base[i, j, 0], base[i, j, 1] = bx, by
-                for o in range(n_off):
-                    px[o] = bx + offsets[o] * nx
-                    py[o] = by + offsets[o] * ny
-                vals = sample_bilinear(img, px, py)
+                # sampled in place (a sample costs more than its arithmetic when the
+                # profile goes through an array and a call)
                 acc = 0.0
                 acc_mid = 0.0
+                prev = 0.0
                 for o in range(n_off):
-                    prof[q, i, j, o] = vals[o]
+                    val = float(np.float32(_bilinear(img, bx + offsets[o] * nx,
+                                                     by + offsets[o] * ny, h, w)))
+                    prof[q, i, j, o] = val
                     if o > 0:
-                        step_up = max(float(vals[o]) - float(vals[o - 1]), 0.0)
+                        step_up = max(val - prev, 0.0)
                         acc += step_up
                         acc_mid += step_up * mid[o - 1]
+                    prev = val
                 tot[i, j] = acc
                 edge_off[i, j] = acc_mid / max(acc, 1e-9)
         # profiles with a step of at least a quarter of the quad's median step carry
