@@ -114,11 +114,24 @@ class CornerRefinement:
     """(M,) RMS of the profiles about their side's mean profile, over the contrast."""
     line_residual: np.ndarray
     """(M,) RMS distance of the edge points from their side's line (px)."""
+    last_move: np.ndarray
+    """(M,) how far the last pass moved the quad's corners (px, the largest): small once
+    the passes have settled."""
 
     @property
     def ok(self) -> np.ndarray:
         """(M,) bool: the refinement passed its checks."""
         return np.array([s is RefineStatus.OK for s in self.status], bool)
+
+    def merge(self, rows: np.ndarray, other: 'CornerRefinement') -> None:
+        """Take ``other`` (a refinement of quads ``rows`` of these) where it passed."""
+        for k, row in enumerate(rows):
+            if other.status[k] is not RefineStatus.OK:
+                continue
+            self.status[row] = RefineStatus.OK
+            for name in ('corners', 'contrast', 'dark', 'bright', 'profile_residual',
+                         'line_residual', 'last_move'):
+                getattr(self, name)[row] = getattr(other, name)[k]
 
 
 _QUAD_PROBLEMS = (None, 'malformed quad', 'quad too small', 'quad not convex',
@@ -229,7 +242,9 @@ def refine_quads(img: np.ndarray, corners: np.ndarray, passes: int = 2,
     runs = ([(pull_in, 0.5, max(samples // 2, 3))] if pull_in > 0 else []) + \
         [fine + (samples,)] * max(int(passes), 1)
     for hw, st, k in runs:
+        c_last = c
         c, prof, off_line, w, length, det = _edge_pass(img, c, hw, st, end_margin, k)
+    last_move = np.abs(c - c_last).max(axis=(1, 2))
     # the checks, on the last (fine) pass's profiles (kernels.quad_checks): the first
     # failed one names the outcome, in this order
     failed, contrast, dark, bright, prof_res, line_res = _kernels.quad_checks(
@@ -244,7 +259,8 @@ def refine_quads(img: np.ndarray, corners: np.ndarray, passes: int = 2,
     status = [outcomes[f] for f in failed]
     ok = failed == 0
     out = np.where(ok[:, None, None], c, c_in)
-    return CornerRefinement(out, status, contrast, dark, bright, prof_res, line_res)
+    return CornerRefinement(out, status, contrast, dark, bright, prof_res, line_res,
+                            last_move)
 
 
 def refine_corners(img: np.ndarray, corners: np.ndarray, passes: int = 2,
@@ -296,8 +312,8 @@ class MarkerDetector:
     min_side : float
         Quads with a shorter side are rejected (px).
     track_pull_in : float
-        Half-width of track()'s first, wide profiles (px): how far off a predicted
-        corner may be.
+        Half-width of the wide profiles (px) that track() tries a prediction with
+        when its fine passes fail: how far off a predicted corner may be.
     max_bit_errors : int
         Cells (border included) that may read wrong in track()'s id check.
 
@@ -443,7 +459,8 @@ class MarkerDetector:
         return _kernels.read_errors(np.ascontiguousarray(img), corners, self._cell_uv,
                                     np.ascontiguousarray(mid), expected)
 
-    def track(self, img: np.ndarray, predicted: Mapping[int, np.ndarray]) -> Detection:
+    def track(self, img: np.ndarray, predicted: Mapping[int, np.ndarray],
+              retry: Optional[Iterable[int]] = None) -> Detection:
         """
         Confirm and refine predicted markers without an ArUco search.
 
@@ -453,7 +470,11 @@ class MarkerDetector:
             The grey image.
         predicted : mapping id -> (4, 2)
             Predicted corners of each marker (OpenCV's order), within about
-            ``track_pull_in`` / 2 px.
+            ``track_pull_in`` / 2 px (a prediction the fine passes fail on is tried
+            again with the wide first pass).
+        retry : iterable of int, optional
+            The markers given that wide try (None: all). A marker that stays covered
+            fails every try, and the wide one costs more than the fine passes.
 
         Returns
         -------
@@ -487,8 +508,21 @@ class MarkerDetector:
         raw: Dict[int, np.ndarray] = {}
         refined: Dict[int, bool] = {}
         if quads:
-            r = refine_quads(img, np.stack(quads), pull_in=self.track_pull_in,
-                             max_shift=self.track_pull_in)
+            quads_in = np.stack(quads)
+            # the fine passes straight from the predictions (most are within a few
+            # tenths of a pixel); a quad that fails them, or that they have not
+            # settled, is tried once more with the wide first pass (within
+            # track_pull_in / 2). Always starting wide moved good predictions by 0.7 px
+            # for the fine passes to bring back, and confirmed fewer markers.
+            r = refine_quads(img, quads_in, max_shift=self.track_pull_in)
+            failed = ~r.ok | (r.last_move > TRACK_SETTLED_PX)
+            if retry is not None:
+                retry = set(retry)
+                failed &= np.array([i in retry for i in ids], bool)
+            again = np.flatnonzero(failed)
+            if again.size:
+                r.merge(again, refine_quads(img, quads_in[again], pull_in=self.track_pull_in,
+                                            max_shift=self.track_pull_in))
             errors = self.read_errors(img, ids, r.corners, r.dark, r.bright)
             for k, i in enumerate(ids):
                 why = None
@@ -511,6 +545,11 @@ class MarkerDetector:
             status = DetectionStatus.OK
         return Detection(corners, raw, refined, tuple(lost), rejected, False, status)
 
+
+TRACK_SETTLED_PX = 0.05
+"""A tracked quad whose last fine pass moved a corner farther (px) has not settled: its
+prediction was too far off for the fine profiles alone. From good predictions, 1 % of
+the quads the fine passes confirm move more (bench_vision's motion at 955 Hz)."""
 
 UNREFINED_SIGMA = 1.0
 """Corner noise (px) of a marker whose refinement failed: ArUco's own corners (their

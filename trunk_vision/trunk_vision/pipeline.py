@@ -170,9 +170,11 @@ class VisionPipeline:
 
         With ``expected`` (that camera's predictions), each marker is refined from its
         prediction (MarkerDetector.track), or from where the full-frame search found it
-        after tracking lost it; a marker tracking loses that it held in the camera's
-        previous frame set is looked for in a small window around its prediction in
-        the same image (tracking needs a marker's quiet border, ArUco does not). One
+        after tracking lost it (only those, and the markers held in the camera's last
+        frame set, get tracking's wide retry); a marker tracking loses that it held in
+        the camera's previous frame set is looked for in a small window around its
+        prediction in the same image (tracking needs a marker's quiet border, ArUco
+        does not). One
         that stays lost (covered, say) is left to the full-frame search, so that its
         cost does not recur on every frame. So is one that the window gave only as
         ArUco's own corners last time (its refinement failed: a small or oblique
@@ -188,9 +190,12 @@ class VisionPipeline:
             self.weak[name] = set()
             return det
         wanted = dict(expected)
-        wanted.update(self.reacquired[name])
-        self.reacquired[name] = {}
-        det = detector.track(image, wanted)
+        found, self.reacquired[name] = self.reacquired[name], {}
+        wanted.update(found)
+        # the wide retry of a failed prediction only for markers held last time or just
+        # found by the search: one that stayed lost is most likely covered
+        det = detector.track(image, wanted, retry=[
+            m for m in wanted if m in found or m not in self.lost[name]])
         fresh = [m for m in det.lost if m not in self.lost[name]]
         weak, self.weak[name] = self.weak[name], set()
         if weak and fresh:
