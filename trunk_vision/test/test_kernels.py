@@ -9,7 +9,7 @@ from trunk_kinematics.ros_camera import image_msg, image_to_mono
 from trunk_kinematics.testing import compiled_signatures, new_signatures
 from trunk_sim.camera import CameraRig
 from trunk_vision import kernels, warm_up
-from trunk_vision.detection import MarkerDetector, refine_quads
+from trunk_vision.detection import MarkerDetector, refine_quads, RefineStatus
 from trunk_vision.pipeline import VisionPipeline
 
 
@@ -51,6 +51,26 @@ def test_quad_problems_are_named_in_order():
     assert kernels.quad_problem(good * 0.2 + 10.0, 64, 64, 6.0) == 2
     assert kernels.quad_problem(good[[0, 2, 1, 3]], 64, 64, 6.0) == 3
     assert kernels.quad_problem(good + 40.0, 64, 64, 6.0) == 4
+
+
+def test_tracking_names_why_each_lost_marker_was_lost():
+    img, corners = _marker_image()
+    det = MarkerDetector(ids=[3, 7, 8, 9, 11, 12])
+    blank = corners - 38.0                     # the white margin: no edges to refine
+    t = det.track(img, {3: corners + [0.3, -0.2], 7: corners + 200.0, 8: blank,
+                        9: corners[[0, 2, 1, 3]], 11: corners, 12: np.zeros(6), 40: corners})
+    assert_allclose(t.corners[3], corners, atol=0.05) and t.refined[3]
+    assert sorted(t.corners) == [3] and sorted(t.lost) == [7, 8, 9, 11, 12]
+    named = {'unknown id': 1, 'lost: quad off the image': 1, 'lost: quad not convex': 1,
+             'lost: malformed quad': 1, 'lost: cells do not read as the id': 1}
+    assert {k: v for k, v in t.rejected.items() if k in named} == named
+    # the blank quad fails one of the refinement's checks, named as such
+    (why, count), = [(k, v) for k, v in t.rejected.items() if k not in named]
+    assert count == 1 and why[len('lost: '):] in [s.value for s in RefineStatus][1:]
+    # a prediction 2.5 px off: beyond the fine profiles, within the wide retry's reach
+    off = corners + [2.5, -2.5]
+    assert_allclose(det.track(img, {3: off}).corners[3], corners, atol=0.05)
+    assert det.track(img, {3: off}, retry=[]).lost == (3,)
 
 
 def test_after_warm_up_the_node_s_frames_compile_nothing():

@@ -33,6 +33,7 @@ lost; ``detect`` finds it again.
 
 from dataclasses import dataclass, field
 import enum
+import inspect
 from typing import Dict, Iterable, List, Mapping, Optional, Tuple
 
 import cv2
@@ -123,19 +124,14 @@ class CornerRefinement:
         """(M,) bool: the refinement passed its checks."""
         return np.array([s is RefineStatus.OK for s in self.status], bool)
 
-    def merge(self, rows: np.ndarray, other: 'CornerRefinement') -> None:
-        """Take ``other`` (a refinement of quads ``rows`` of these) where it passed."""
-        for k, row in enumerate(rows):
-            if other.status[k] is not RefineStatus.OK:
-                continue
-            self.status[row] = RefineStatus.OK
-            for name in ('corners', 'contrast', 'dark', 'bright', 'profile_residual',
-                         'line_residual', 'last_move'):
-                getattr(self, name)[row] = getattr(other, name)[k]
-
 
 _QUAD_PROBLEMS = (None, 'malformed quad', 'quad too small', 'quad not convex',
                   'quad off the image')
+_REFINE_OUTCOMES = (RefineStatus.OK, RefineStatus.TOO_SMALL, RefineStatus.LOW_CONTRAST,
+                    RefineStatus.WEAK_SIDE, RefineStatus.INCOMPLETE_EDGE,
+                    RefineStatus.NOISY_PROFILES, RefineStatus.CROOKED_SIDE,
+                    RefineStatus.DEGENERATE, RefineStatus.MOVED_TOO_FAR)
+"""Outcome of kernels.quad_checks' failed check (0: passed)."""
 
 
 def _quad_ok(c: np.ndarray, width: int, height: int, min_side: float) -> Optional[str]:
@@ -169,20 +165,6 @@ def sample_bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray
                                       np.ascontiguousarray(x).ravel(),
                                       np.ascontiguousarray(y).ravel())
     return values.reshape(x.shape)
-
-
-def _edge_pass(img: np.ndarray, c: np.ndarray, half_width: float, step: float,
-               end_margin: float, samples: int):
-    """
-    Sample edge profiles around quads and fit lines: one sample-fit-intersect pass.
-
-    Returns the new corners (M, 4, 2), the profiles (M, 4, k, m) (inside to outside),
-    the edge points' distances from their lines (M, 4, k) with their weights, the side
-    lengths (M, 4) and the line intersections' determinants (M, 4).
-    """
-    return _kernels.edge_pass(np.ascontiguousarray(img),
-                              np.ascontiguousarray(c, dtype=float), float(half_width),
-                              float(step), float(end_margin), int(samples))
 
 
 def refine_quads(img: np.ndarray, corners: np.ndarray, passes: int = 2,
@@ -235,30 +217,16 @@ def refine_quads(img: np.ndarray, corners: np.ndarray, passes: int = 2,
         Refined corners (input corners where a quad fails) and the figures of the checks.
 
     """
-    c_in = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
-    c = c_in.copy()
-    fine = (half_width, step)
-    # the pull-in pass only has to bring the corners within reach: half the profiles
-    runs = ([(pull_in, 0.5, max(samples // 2, 3))] if pull_in > 0 else []) + \
-        [fine + (samples,)] * max(int(passes), 1)
-    for hw, st, k in runs:
-        c_last = c
-        c, prof, off_line, w, length, det = _edge_pass(img, c, hw, st, end_margin, k)
-    last_move = np.abs(c - c_last).max(axis=(1, 2))
-    # the checks, on the last (fine) pass's profiles (kernels.quad_checks): the first
-    # failed one names the outcome, in this order
-    failed, contrast, dark, bright, prof_res, line_res = _kernels.quad_checks(
-        prof, off_line, w, length, det, c, np.ascontiguousarray(c_in), float(end_margin),
-        float(min_contrast),
+    c_in = np.ascontiguousarray(np.asarray(corners, dtype=float).reshape(-1, 4, 2))
+    # the pull-in pass only has to bring the corners within reach (half the profiles);
+    # the checks are on the last (fine) pass's profiles (kernels.quad_checks): the
+    # first failed one names the outcome, in _REFINE_OUTCOMES' order
+    out, failed, contrast, dark, bright, prof_res, line_res, last_move = _kernels.refine(
+        np.ascontiguousarray(img), c_in, float(pull_in), int(passes), float(half_width),
+        float(step), float(end_margin), int(samples), float(min_contrast),
         float(min_side_step), float(max_end_slope), float(max_profile_residual),
         float(max_line_residual), float(max_shift))
-    checks = [RefineStatus.TOO_SMALL, RefineStatus.LOW_CONTRAST, RefineStatus.WEAK_SIDE,
-              RefineStatus.INCOMPLETE_EDGE, RefineStatus.NOISY_PROFILES,
-              RefineStatus.CROOKED_SIDE, RefineStatus.DEGENERATE, RefineStatus.MOVED_TOO_FAR]
-    outcomes = [RefineStatus.OK] + checks
-    status = [outcomes[f] for f in failed]
-    ok = failed == 0
-    out = np.where(ok[:, None, None], c, c_in)
+    status = [_REFINE_OUTCOMES[f] for f in failed]
     return CornerRefinement(out, status, contrast, dark, bright, prof_res, line_res,
                             last_move)
 
@@ -486,7 +454,6 @@ class MarkerDetector:
         """
         if not self._image_ok(img):
             return Detection({}, {}, full_frame=False, status=DetectionStatus.BAD_IMAGE)
-        h, w = img.shape
         rejected: Dict[str, int] = {}
         lost: List[int] = []
         ids, quads = [], []
@@ -495,48 +462,43 @@ class MarkerDetector:
             c = np.asarray(c, dtype=float)
             if i not in self.ids:
                 rejected['unknown id'] = rejected.get('unknown id', 0) + 1
-                continue
-            why = _quad_ok(c.reshape(4, 2), w, h, self.min_side) if c.size == 8 \
-                else 'malformed quad'
-            if why is not None:
-                rejected[f'lost: {why}'] = rejected.get(f'lost: {why}', 0) + 1
+            elif c.size != 8:
+                rejected['lost: malformed quad'] = rejected.get('lost: malformed quad', 0) + 1
                 lost.append(i)
-                continue
-            ids.append(i)
-            quads.append(c.reshape(4, 2))
+            else:
+                ids.append(i)
+                quads.append(c.reshape(4, 2))
         corners: Dict[int, np.ndarray] = {}
         raw: Dict[int, np.ndarray] = {}
         refined: Dict[int, bool] = {}
         if quads:
-            quads_in = np.stack(quads)
             # the fine passes straight from the predictions (most are within a few
             # tenths of a pixel); a quad that fails them, or that they have not
             # settled, is tried once more with the wide first pass (within
             # track_pull_in / 2). Always starting wide moved good predictions by 0.7 px
-            # for the fine passes to bring back, and confirmed fewer markers.
-            r = refine_quads(img, quads_in, max_shift=self.track_pull_in)
-            failed = ~r.ok | (r.last_move > TRACK_SETTLED_PX)
-            if retry is not None:
-                retry = set(retry)
-                failed &= np.array([i in retry for i in ids], bool)
-            again = np.flatnonzero(failed)
-            if again.size:
-                r.merge(again, refine_quads(img, quads_in[again], pull_in=self.track_pull_in,
-                                            max_shift=self.track_pull_in))
-            errors = self.read_errors(img, ids, r.corners, r.dark, r.bright)
-            for k, i in enumerate(ids):
-                why = None
-                if r.status[k] is not RefineStatus.OK:
-                    why = r.status[k].value
-                elif errors[k] > self.max_bit_errors:
-                    why = 'cells do not read as the id'
-                if why is None:
-                    corners[i] = r.corners[k]
+            # for the fine passes to bring back, and confirmed fewer markers. One
+            # compiled call per image (kernels.track_quads).
+            quads_in = np.stack(quads)
+            wide = np.ones(len(ids), bool) if retry is None else \
+                np.isin(ids, list(retry))
+            d = _REFINE_DEFAULTS
+            out, codes = _kernels.track_quads(
+                np.ascontiguousarray(img), quads_in, wide,
+                np.stack([self._expected_bits(i) for i in ids]), self._cell_uv,
+                self.min_side, self.track_pull_in, d['half_width'], d['step'],
+                d['end_margin'], d['samples'], d['min_contrast'], d['min_side_step'],
+                d['max_end_slope'], d['max_profile_residual'], d['max_line_residual'],
+                TRACK_SETTLED_PX, self.max_bit_errors)
+            rows = list(out)
+            for k, (i, code) in enumerate(zip(ids, codes.tolist())):
+                if code == 0:
+                    corners[i] = rows[k]
                     raw[i] = quads[k]
                     refined[i] = True
-                else:
-                    rejected[f'lost: {why}'] = rejected.get(f'lost: {why}', 0) + 1
-                    lost.append(i)
+                    continue
+                why = _TRACK_OUTCOMES[code]
+                rejected[f'lost: {why}'] = rejected.get(f'lost: {why}', 0) + 1
+                lost.append(i)
         if not corners:
             status = DetectionStatus.NO_MARKERS
         elif lost:
@@ -545,6 +507,14 @@ class MarkerDetector:
             status = DetectionStatus.OK
         return Detection(corners, raw, refined, tuple(lost), rejected, False, status)
 
+
+_REFINE_DEFAULTS = {name: p.default
+                    for name, p in inspect.signature(refine_quads).parameters.items()
+                    if p.default is not inspect.Parameter.empty}
+"""refine_quads' defaults, which track() refines with too."""
+_TRACK_OUTCOMES = _QUAD_PROBLEMS[:5] + tuple(s.value for s in _REFINE_OUTCOMES[1:]) + (
+    'cells do not read as the id',)
+"""Why kernels.track_quads lost a quad, by its outcome code."""
 
 TRACK_SETTLED_PX = 0.05
 """A tracked quad whose last fine pass moved a corner farther (px) has not settled: its

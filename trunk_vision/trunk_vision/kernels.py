@@ -489,6 +489,121 @@ def quad_checks(prof, off_line, w, length, det, c, c_in, end_margin, min_contras
 
 
 @njit(cache=True)
+def refine(img, c_in, pull_in, passes, half_width, step, end_margin, samples,
+           min_contrast, min_side_step, max_end_slope, max_profile_residual,
+           max_line_residual, max_shift):
+    """
+    Refine M quads (M, 4, 2) by edge passes and check the last (detection.refine_quads).
+
+    With ``pull_in`` > 0 a first pass of +- pull_in px profiles (step 0.5, half as many
+    per side), then ``passes`` fine ones. Returns the corners (the input's where a quad
+    failed), the failed check per quad (0: passed; quad_checks), its contrast, dark,
+    bright, profile and line residuals, and how far the last pass moved its corners
+    (px, the largest).
+    """
+    c = c_in.copy()
+    c_last = c
+    if pull_in > 0.0:
+        c_last = c
+        c, prof, off_line, w, length, det = edge_pass(img, c, pull_in, 0.5, end_margin,
+                                                      max(samples // 2, 3))
+    for _ in range(max(passes, 1)):
+        c_last = c
+        c, prof, off_line, w, length, det = edge_pass(img, c, half_width, step,
+                                                      end_margin, samples)
+    M = c.shape[0]
+    last_move = np.zeros(M)
+    for q in range(M):
+        for i in range(4):
+            for a in range(2):
+                last_move[q] = max(last_move[q], abs(c[q, i, a] - c_last[q, i, a]))
+    failed, contrast, dark, bright, prof_res, line_res = quad_checks(
+        prof, off_line, w, length, det, c, c_in, end_margin, min_contrast, min_side_step,
+        max_end_slope, max_profile_residual, max_line_residual, max_shift)
+    for q in range(M):
+        if failed[q] != 0:
+            c[q] = c_in[q]
+    return c, failed, contrast, dark, bright, prof_res, line_res, last_move
+
+
+@njit(cache=True)
+def track_quads(img, quads, retry, expected, cell_uv, min_side, pull_in, half_width,
+                step, end_margin, samples, min_contrast, min_side_step, max_end_slope,
+                max_profile_residual, max_line_residual, settled, max_bit_errors):
+    """
+    Confirm and refine M predicted quads (MarkerDetector.track): corners and outcomes.
+
+    Each quad is checked (quad_problem), refined by the fine passes from its
+    prediction and, where those fail or moved a corner more than ``settled`` px in
+    their last pass and ``retry[m]``, again with the wide first pass (``pull_in``);
+    then its cells are read against ``expected (M, n)``. Returns the corners (M, 4, 2)
+    and per quad its outcome: 0 confirmed, 1-4 quad_problem's code, 5-12 the failed
+    check of the refinement (quad_checks' 1-8, plus 4), 13 more than
+    ``max_bit_errors`` cells misread.
+    """
+    h, w = img.shape
+    M = quads.shape[0]
+    code = np.zeros(M, np.int64)
+    out = quads.copy()
+    rows = np.empty(M, np.int64)
+    n = 0
+    for q in range(M):
+        code[q] = quad_problem(quads[q], w, h, min_side)
+        if code[q] == 0:
+            rows[n] = q
+            n += 1
+    if n == 0:
+        return out, code
+    rows = rows[:n]
+    c_in = np.empty((n, 4, 2))
+    for k in range(n):
+        c_in[k] = quads[rows[k]]
+    c, failed, _, dark, bright, _, _, move = refine(
+        img, c_in, 0.0, 2, half_width, step, end_margin, samples, min_contrast,
+        min_side_step, max_end_slope, max_profile_residual, max_line_residual, pull_in)
+    again = np.empty(n, np.int64)
+    n_again = 0
+    for k in range(n):
+        if retry[rows[k]] and (failed[k] != 0 or move[k] > settled):
+            again[n_again] = k
+            n_again += 1
+    if n_again:
+        sub = np.empty((n_again, 4, 2))
+        for a in range(n_again):
+            sub[a] = c_in[again[a]]
+        c2, failed2, _, dark2, bright2, _, _, _ = refine(
+            img, sub, pull_in, 2, half_width, step, end_margin, samples, min_contrast,
+            min_side_step, max_end_slope, max_profile_residual, max_line_residual, pull_in)
+        for a in range(n_again):
+            if failed2[a] == 0:
+                k = again[a]
+                c[k] = c2[a]
+                failed[k] = 0
+                dark[k] = dark2[a]
+                bright[k] = bright2[a]
+    # the cells of the refined quads only
+    good = np.flatnonzero(failed == 0)
+    mid = np.empty(good.shape[0])
+    bits = np.empty((good.shape[0], expected.shape[1]), np.bool_)
+    c_good = np.empty((good.shape[0], 4, 2))
+    for g in range(good.shape[0]):
+        k = good[g]
+        mid[g] = 0.5 * (dark[k] + bright[k])
+        bits[g] = expected[rows[k]]
+        c_good[g] = c[k]
+    errors = read_errors(img, c_good, cell_uv, mid, bits)
+    for k in range(n):
+        q = rows[k]
+        out[q] = c[k]
+        if failed[k] != 0:
+            code[q] = 4 + failed[k]
+    for g in range(good.shape[0]):
+        if errors[g] > max_bit_errors:
+            code[rows[good[g]]] = 13
+    return out, code
+
+
+@njit(cache=True)
 def read_errors(img, corners, cell_uv, mid, expected):
     """
     Count, for each of M markers, the cells that do not read as expected.
@@ -777,6 +892,10 @@ def warm_up() -> None:
         read_errors(image, quad, np.full((4, 2), 0.5), np.array([100.0]),
                     np.ones((1, 4), np.bool_))
         sample_bilinear(image, np.array([8.5, 20.25]), np.array([9.0, 15.5]))
+        refine(image, quad, 4.0, 2, 1.75, 0.25, 1.5, 12, 10.0, 0.5, 0.6, 0.15, 0.5, 3.0)
+        track_quads(image, quad, np.ones(1, np.bool_), np.ones((1, 4), np.bool_),
+                    np.full((4, 2), 0.5), 6.0, 4.0, 1.75, 0.25, 1.5, 12, 10.0, 0.5, 0.6,
+                    0.15, 0.5, 0.05, 1)
     quad_checks(prof, off_line, w, length, det, c, quad, 1.5, 10.0, 0.5, 0.6, 0.15, 0.5, 3.0)
     quad_problem(quad[0], 32, 32, 6.0)
     x0 = q.copy()
