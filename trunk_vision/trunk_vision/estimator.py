@@ -759,26 +759,21 @@ class MultiCameraEstimator:
         q = q_work.copy()
         q[:na] = x
         q[0:na:2] = np.arctan2(np.sin(q[0:na:2]), np.cos(q[0:na:2]))
-        r, Jr = self.residuals_jacobian(q, pack, True)
-        Jr = Jr[:, :na]
-        e2 = (r.reshape(-1, 4, 2) ** 2).sum(axis=2)                  # (V, 4), weighted
-        rms = float(np.sqrt((e2 / pack.weight[:, None] ** 2).mean()))   # px
-        marker_rms = dict(zip(pack.keys, np.sqrt(e2.mean(axis=1)).tolist()))
+        # the RMS, each marker's, the posterior covariance and the stds: one kernel
+        rms, marker_e, cov, ok, stds_pos, stds_chord = _kernels.posterior(
+            q, self.model.section_lengths, pack.sections, pack.local, pack.meas, pack.KR,
+            pack.Kx, pack.weight, na, prior_w * scale, self.corner_sigma ** 2,
+            pack.n_active)
+        marker_rms = dict(zip(pack.keys, marker_e.tolist()))
         pos_std = np.full(n, np.inf)
         chord_std = np.full(n, np.inf)
         valid = np.zeros(n, bool)
         end_valid = np.zeros(n, bool)
         cov_full = np.full((2 * n, 2 * n), 0.0)
         cov_full[np.diag_indices(2 * n)] = np.inf
-        JtJ = Jr.T @ Jr + np.diag((prior_w * scale) ** 2)
-        try:
-            cov = np.linalg.inv(JtJ) * self.corner_sigma ** 2
-        except np.linalg.LinAlgError:
-            cov = None
-        if cov is not None and np.all(np.isfinite(cov)):
+        if ok:
             cov_full[:na, :na] = cov
-            pos_std[:pack.n_active], chord_std[:pack.n_active] = _kernels.section_stds(
-                q, self.model.section_lengths, np.ascontiguousarray(cov), pack.n_active)
+            pos_std[:pack.n_active], chord_std[:pack.n_active] = stds_pos, stds_chord
             # structurally observable: between two observed anchors (the base or
             # section ends) with at most one unobserved end between them
             anchors = [0] + pack.anchors

@@ -70,6 +70,56 @@ def residuals_jacobian(q, lengths, sections, local, meas, KR, Kx, weight, n_cols
 
 
 @njit(cache=True)
+def posterior(q, lengths, sections, local, meas, KR, Kx, weight, na, prior, var,
+              n_active):
+    """
+    Return a fit's figures at q: its RMS, each marker's, the covariance, the stds.
+
+    The pack's arrays as residuals_jacobian takes them. Returns the RMS corner error
+    (px, unweighted), each marker's weighted RMS (V,), the covariance of the first
+    ``na`` joints, var (J^T J + diag(prior^2))^-1 with J the weighted residuals'
+    Jacobian, whether it exists and is finite, and then (else inf) the section ends'
+    position and chord stds (n_active,) (section_stds).
+    """
+    r, J = residuals_jacobian(q, lengths, sections, local, meas, KR, Kx, weight, na, True)
+    V = sections.shape[0]
+    marker = np.empty(V)
+    total = 0.0
+    for v in range(V):
+        acc = 0.0
+        for k in range(8 * v, 8 * v + 8):
+            acc += r[k] * r[k]
+        marker[v] = math.sqrt(acc / 4.0)
+        total += acc / (weight[v] * weight[v])
+    rms = math.sqrt(total / (4.0 * V))
+    JtJ = np.zeros((na, na))
+    for i in range(na):
+        JtJ[i, i] = prior[i] * prior[i]
+        for j in range(i, na):
+            acc = 0.0
+            for k in range(J.shape[0]):
+                acc += J[k, i] * J[k, j]
+            JtJ[i, j] += acc
+            JtJ[j, i] = JtJ[i, j]
+    cov = np.empty((na, na))
+    ok = True
+    unit = np.zeros(na)
+    for j in range(na):
+        unit[:] = 0.0
+        unit[j] = 1.0
+        col, solved = _solve(JtJ, unit)
+        ok = ok and solved
+        for i in range(na):
+            cov[i, j] = col[i] * var
+            ok = ok and math.isfinite(cov[i, j])
+    pos_std = np.full(n_active, np.inf)
+    chord_std = np.full(n_active, np.inf)
+    if ok:
+        pos_std, chord_std = section_stds(q, lengths, cov, n_active)
+    return rms, marker, cov, ok, pos_std, chord_std
+
+
+@njit(cache=True)
 def _huber_cost(r, x, x_prior, P2, fs):
     """Return the Huber cost (scale fs px per corner) plus the weak prior's."""
     cost = 0.0
@@ -822,16 +872,19 @@ def expected_corners(q, lengths, sections, local, normals, R0, x0, K, distortion
 
 
 @njit(cache=True)
-def filter_output(J, P, R_tip, n):
+def filter_output(q, lengths, sections, local, P, n):
     """
-    Return the position std of each section end (n,) and the tip pose covariance (6, 6).
+    Return the tip frame (4, 4), each section end's position std (n,), the tip's (6, 6).
 
-    ``J`` (n + 3, 3, 2N): the Jacobians of the n end frame origins, then of the tip
-    frame's unit axes (points 1 m along x, y, z of the tip frame); ``R_tip`` the tip
-    rotation. The tip's angular Jacobian is 1/2 sum_i r_i x dr_i/dq (r_i its axes),
-    exact for any infinitesimal rotation; the covariance is in position, then rotation
-    about the base axes (geometry_msgs/PoseWithCovariance).
+    ``sections``, ``local`` (n + 3): the n end frame origins, then the tip frame's unit
+    axes (points 1 m along x, y, z of the tip frame), whose Jacobians J are taken at q.
+    The tip's angular Jacobian is 1/2 sum_i r_i x dr_i/dq (r_i its axes), exact for
+    any infinitesimal rotation; the covariance is in position, then rotation about the
+    base axes (geometry_msgs/PoseWithCovariance).
     """
+    T = _kin.chain_frames(q, lengths)
+    _, J = _kin.points_jacobian(q, lengths, T, sections, local, True)
+    R_tip = T[n, :3, :3]
     m = P.shape[0]
     pos_std = np.empty(n)
     for s in range(n):
@@ -855,7 +908,7 @@ def filter_output(J, P, R_tip, n):
             J_pose[4, k] += 0.5 * (r2 * d0 - r0 * d2)
             J_pose[5, k] += 0.5 * (r0 * d1 - r1 * d0)
     C = J_pose @ P @ J_pose.T
-    return pos_std, 0.5 * (C + C.T)
+    return T[n].copy(), pos_std, 0.5 * (C + C.T)
 
 
 def warm_up() -> None:
@@ -872,10 +925,13 @@ def warm_up() -> None:
     meas = np.full((2, 4, 2), 128.0)
     weight = np.ones(2)
     residuals_jacobian(q, lengths, sections, local, meas, KR, Kx, weight, 4, False)
+    posterior(q, lengths, sections, local, meas, KR, Kx, weight, 4, np.full(4, 1e-3), 0.25,
+              2)
     section_stds(q, lengths, np.eye(4), 2)
     kalman_update(q, np.eye(4), np.array([0, 1], np.int64), q[:2].copy(), np.eye(2),
                   np.array([True, False]))
-    filter_output(np.zeros((5, 3, 4)), np.eye(4), np.eye(3), 2)
+    filter_output(q, lengths, np.array([1, 2, 2, 2, 2]),
+                  np.vstack([np.zeros((2, 3)), np.eye(3)]), np.eye(4), 2)
     expected_corners(q, lengths, sections, local, np.tile([0.0, 0.0, 1.0], (2, 1)),
                      np.eye(3)[None], np.array([[0.0, 0.0, 1.0]]),
                      np.array([[[500.0, 0.0, 128.0], [0.0, 500.0, 128.0], [0.0, 0.0, 1.0]]]),

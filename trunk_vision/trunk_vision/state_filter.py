@@ -37,7 +37,7 @@ of the images (for control) can be overtaken. The anchor is moved forward so tha
 never more than ``max_lag`` seconds behind the filter's time; that bounds the history.
 
 Output (``FilteredState``): q, its covariance, the position std of each section end in
-base (from the covariance through ``points_jacobian`` of the end frame origins; the
+base (from the covariance through the Jacobians of the end frame origins; the
 square root of the trace, as ``ShapeEstimate.section_position_std``), and the tip's 6 x 6
 pose covariance in position and rotation (fixed axes of the base frame, the convention of
 geometry_msgs/PoseWithCovariance). The state is valid while the position std of every
@@ -57,7 +57,7 @@ from scipy.special import chdtri
 from trunk_kinematics import TrunkModel, wrap_angle
 
 from . import kernels as _kernels
-from .estimator import points_jacobian, ShapeEstimate
+from .estimator import ShapeEstimate
 
 
 class FilterStatus(enum.Enum):
@@ -464,12 +464,10 @@ class StateFilter:
             return FilteredState(t, FilterStatus.UNINITIALISED, False, None, None,
                                  np.full(n, np.inf), None, None)
         q, P = self._q, self._P
-        T, _, J = points_jacobian(self.model, q, self._sections, self._local)
         # the tip's axes r_i = R e_i move by J_axis_i dq = omega x r_i; the rotation rate
         # is omega = 1/2 sum_i r_i x (d r_i / dq), exact for any infinitesimal rotation
-        pos_std, tip_cov = _kernels.filter_output(np.ascontiguousarray(J), P,
-                                                  np.ascontiguousarray(T[-1, :3, :3]), n)
+        T_tip, pos_std, tip_cov = _kernels.filter_output(q, self.model.section_lengths,
+                                                         self._sections, self._local, P, n)
         valid = bool(np.all(pos_std <= self.max_position_std))
         status = FilterStatus.OK if valid else FilterStatus.UNCERTAIN
-        return FilteredState(t, status, valid, q.copy(), P.copy(), pos_std, T[-1].copy(),
-                             tip_cov)
+        return FilteredState(t, status, valid, q.copy(), P.copy(), pos_std, T_tip, tip_cov)
