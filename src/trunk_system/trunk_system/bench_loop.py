@@ -8,7 +8,9 @@ Usage (after `source src/bootstrap.sh`)::
 Starts the simulator (a real-time clock), the shape estimator and the controller as
 processes, with a light watcher (raw subscriptions: only header stamps are read; a
 frame's arrival is that of its camera_info, published with the image), and
-after a warm-up measures, per case: the images published (the first camera's), the
+after a warm-up (the robot holding its start pose) gives the goal and measures, so that
+the measured window holds the whole motion and the settling, per case: the images
+published (the first camera's), the
 share estimated and commanded, the latency from an image's arrival to the arrival of
 the command answering it (median, p99; one watching process, one clock), whether the
 true tip reached the goal (1 mm, 0.5 deg) by the end, and the CPU of every process
@@ -74,6 +76,8 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
     cfg = RobotConfig.from_yaml(params)
     model = cfg.model()
     p_d = model.task_pose(np.array(goal_q, dtype=float))
+    # the simulator starts at q_ref (its initial_q's default): held until measuring
+    p_start = model.task_pose(np.array(cfg.q_ref, dtype=float))
     domain = random.randint(1, 100) if domain is None else domain
     apply_dds_environment(domain)
     out = out or os.path.join(workspace_root(), 'log', 'bench_loop')
@@ -88,7 +92,7 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
     context = rclpy.Context()
     rclpy.init(domain_id=domain, context=context)
     # no parameter services or rosout: fewer entities make each executor wake-up cheaper
-    monitor = LoopMonitor(cfg, p_d, light=True, context=context,
+    monitor = LoopMonitor(cfg, p_start, light=True, context=context,
                           start_parameter_services=False, enable_rosout=False)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(monitor)
@@ -120,6 +124,7 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
         pids = {name: c.pid for name, c in nodes.children.items()}
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
         cpu0['watcher'] = cpu_seconds(os.getpid())
+        monitor.set_goal(p_d)
         t0 = time.monotonic()
         time.sleep(duration)
         span = time.monotonic() - t0
@@ -174,7 +179,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--rate', type=float, default=955.0, help='camera frame rate (Hz)')
     p.add_argument('--duration', type=float, default=10.0, help='measured seconds')
-    p.add_argument('--search-duration', type=float, default=6.0,
+    p.add_argument('--search-duration', type=float, default=8.0,
                    help='measured seconds per rate of the default set search')
     p.add_argument('--warmup', type=float, default=3.0, help='seconds before measuring')
     p.add_argument('--noise', type=float, default=1.0, help='pixel noise (grey levels)')
@@ -187,9 +192,11 @@ def main(argv=None) -> int:
     default = default_config_path()
     one = one_camera_config_path()
     rows = []
-    print(f'closed loop in real time, 256 x 256, noise {args.noise:g}; figures after '
-          f'{args.warmup:g} s of warm-up; goals 0.22 m (one camera) and 0.38 m (the default '
-          'set) from home (converged: 1 mm, 0.5 deg by the end)\n', flush=True)
+    print(f'closed loop in real time, 256 x 256, noise {args.noise:g}; after {args.warmup:g} s '
+          'of warm-up at home, a goal 0.22 m (one camera) or 0.38 m (the default set) '
+          f'away, measured over the motion: {args.duration:g} s (one camera), '
+          f'{args.search_duration:g} s per rate (the default set); converged: 1 mm, '
+          '0.5 deg by the end\n', flush=True)
     if 'one' in args.cases:
         rows.append(('one camera, a command per estimate',
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
