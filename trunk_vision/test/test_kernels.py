@@ -67,10 +67,11 @@ def test_tracking_names_why_each_lost_marker_was_lost():
     # the blank quad fails one of the refinement's checks, named as such
     (why, count), = [(k, v) for k, v in t.rejected.items() if k not in named]
     assert count == 1 and why[len('lost: '):] in [s.value for s in RefineStatus][1:]
-    # a prediction 2.5 px off: beyond the fine profiles, within the wide retry's reach
+    # a prediction 2.5 px off: beyond the fine profiles, within the wide pass's reach,
+    # whether it starts there (a marker not held) or retries there (a held one)
     off = corners + [2.5, -2.5]
     assert_allclose(det.track(img, {3: off}).corners[3], corners, atol=0.05)
-    assert det.track(img, {3: off}, retry=[]).lost == (3,)
+    assert_allclose(det.track(img, {3: off}, held=[]).corners[3], corners, atol=0.05)
 
 
 def test_after_warm_up_the_node_s_frames_compile_nothing():

@@ -117,11 +117,11 @@ class _StubDetector:
     def __init__(self, tracked):
         self.tracked = set(tracked)
         self.windows = 0
-        self.retries = []
+        self.held = []
         self.marker = None
 
-    def track(self, image, predicted, retry=None):
-        self.retries.append(None if retry is None else set(retry))
+    def track(self, image, predicted, held=None):
+        self.held.append(None if held is None else set(held))
         corners = {m: c for m, c in predicted.items() if m in self.tracked}
         lost = tuple(m for m in predicted if m not in self.tracked)
         return Detection(corners, dict(corners), dict.fromkeys(corners, True), lost,
@@ -168,9 +168,9 @@ def test_a_marker_found_only_unrefined_is_not_searched_again_while_its_section_i
     assert weak in pipeline.lost[name]           # the full-frame search looks for it
 
 
-def test_only_markers_held_last_time_or_just_found_get_the_wide_retry(config):
-    # the wide retry of a failed prediction costs more than the fine passes; a marker
-    # that stays covered would pay it on every frame set for nothing
+def test_markers_lost_or_just_found_start_with_the_wide_pass(config):
+    # a held marker's prediction is close: the fine passes first (cheaper, closer);
+    # a lost one's may be far off, and the search's corners are a frame set old
     pipeline = VisionPipeline.from_config(config)
     name = config.camera_names[0]
     held, covered = [m.id for m in config.markers.of_section(2)[:2]]
@@ -181,10 +181,13 @@ def test_only_markers_held_last_time_or_just_found_get_the_wide_retry(config):
     expected = {held: box, covered: box + 40.0}
     image = np.zeros((128, 128), np.uint8)
     pipeline.track(name, image, expected)
-    assert stub.retries[-1] == {held, covered} and pipeline.lost[name] == (covered,)
+    assert stub.held[-1] == {held, covered} and pipeline.lost[name] == (covered,)
     pipeline.track(name, image, expected)
-    assert stub.retries[-1] == {held}
+    assert stub.held[-1] == {held}
     # found again by the full-frame search: its corners are a frame set old
+    stub.tracked.add(covered)
     pipeline.reacquired[name] = {covered: box + 41.0}
     pipeline.track(name, image, expected)
-    assert stub.retries[-1] == {held, covered}
+    assert stub.held[-1] == {held} and pipeline.lost[name] == ()
+    pipeline.track(name, image, expected)
+    assert stub.held[-1] == {held, covered}

@@ -280,8 +280,8 @@ class MarkerDetector:
     min_side : float
         Quads with a shorter side are rejected (px).
     track_pull_in : float
-        Half-width of the wide profiles (px) that track() tries a prediction with
-        when its fine passes fail: how far off a predicted corner may be.
+        Half-width of track()'s wide first profiles (px): how far off a predicted
+        corner may be.
     max_bit_errors : int
         Cells (border included) that may read wrong in track()'s id check.
 
@@ -428,7 +428,7 @@ class MarkerDetector:
                                     np.ascontiguousarray(mid), expected)
 
     def track(self, img: np.ndarray, predicted: Mapping[int, np.ndarray],
-              retry: Optional[Iterable[int]] = None) -> Detection:
+              held: Optional[Iterable[int]] = None) -> Detection:
         """
         Confirm and refine predicted markers without an ArUco search.
 
@@ -438,11 +438,12 @@ class MarkerDetector:
             The grey image.
         predicted : mapping id -> (4, 2)
             Predicted corners of each marker (OpenCV's order), within about
-            ``track_pull_in`` / 2 px (a prediction the fine passes fail on is tried
-            again with the wide first pass).
-        retry : iterable of int, optional
-            The markers given that wide try (None: all). A marker that stays covered
-            fails every try, and the wide one costs more than the fine passes.
+            ``track_pull_in`` / 2 px.
+        held : iterable of int, optional
+            The markers held in the camera's last image (None: all), whose
+            predictions are close: refined by the fine passes first, and tried again
+            with the wide first pass where those fail. The others start with the
+            wide pass.
 
         Returns
         -------
@@ -472,18 +473,17 @@ class MarkerDetector:
         raw: Dict[int, np.ndarray] = {}
         refined: Dict[int, bool] = {}
         if quads:
-            # the fine passes straight from the predictions (most are within a few
-            # tenths of a pixel); a quad that fails them, or that they have not
-            # settled, is tried once more with the wide first pass (within
-            # track_pull_in / 2). Always starting wide moved good predictions by 0.7 px
-            # for the fine passes to bring back, and confirmed fewer markers. One
-            # compiled call per image (kernels.track_quads).
+            # a held marker's refinement starts with the fine passes (its prediction
+            # is within a few tenths of a pixel, mostly); one that fails them, or
+            # that they have not settled, is tried again with the wide first pass
+            # (within track_pull_in / 2), with which the others start. Starting wide
+            # moved good predictions by 0.7 px for the fine passes to bring back, and
+            # confirmed fewer markers. One compiled call per image.
             quads_in = np.stack(quads)
-            wide = np.ones(len(ids), bool) if retry is None else \
-                np.isin(ids, list(retry))
+            near = np.ones(len(ids), bool) if held is None else np.isin(ids, list(held))
             d = _REFINE_DEFAULTS
             out, codes = _kernels.track_quads(
-                np.ascontiguousarray(img), quads_in, wide,
+                np.ascontiguousarray(img), quads_in, near,
                 np.stack([self._expected_bits(i) for i in ids]), self._cell_uv,
                 self.min_side, self.track_pull_in, d['half_width'], d['step'],
                 d['end_margin'], d['samples'], d['min_contrast'], d['min_side_step'],

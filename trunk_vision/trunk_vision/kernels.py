@@ -577,19 +577,19 @@ def refine(img, c_in, pull_in, passes, half_width, step, end_margin, samples,
 
 
 @njit(cache=True)
-def track_quads(img, quads, retry, expected, cell_uv, min_side, pull_in, half_width,
+def track_quads(img, quads, held, expected, cell_uv, min_side, pull_in, half_width,
                 step, end_margin, samples, min_contrast, min_side_step, max_end_slope,
                 max_profile_residual, max_line_residual, settled, max_bit_errors):
     """
     Confirm and refine M predicted quads (MarkerDetector.track): corners and outcomes.
 
-    Each quad is checked (quad_problem), refined by the fine passes from its
-    prediction and, where those fail or moved a corner more than ``settled`` px in
-    their last pass and ``retry[m]``, again with the wide first pass (``pull_in``);
-    then its cells are read against ``expected (M, n)``. Returns the corners (M, 4, 2)
-    and per quad its outcome: 0 confirmed, 1-4 quad_problem's code, 5-12 the failed
-    check of the refinement (quad_checks' 1-8, plus 4), 13 more than
-    ``max_bit_errors`` cells misread.
+    Each quad is checked (quad_problem). One with ``held[m]`` is refined by the fine
+    passes from its prediction and, where those fail or moved a corner more than
+    ``settled`` px in their last pass, again with the wide first pass (``pull_in``);
+    one without starts with the wide pass. Then its cells are read against
+    ``expected (M, n)``. Returns the corners (M, 4, 2) and per quad its outcome: 0
+    confirmed, 1-4 quad_problem's code, 5-12 the failed check of the refinement
+    (quad_checks' 1-8, plus 4), 13 more than ``max_bit_errors`` cells misread.
     """
     h, w = img.shape
     M = quads.shape[0]
@@ -608,27 +608,50 @@ def track_quads(img, quads, retry, expected, cell_uv, min_side, pull_in, half_wi
     c_in = np.empty((n, 4, 2))
     for k in range(n):
         c_in[k] = quads[rows[k]]
-    c, failed, _, dark, bright, _, _, move = refine(
-        img, c_in, 0.0, 2, half_width, step, end_margin, samples, min_contrast,
-        min_side_step, max_end_slope, max_profile_residual, max_line_residual, pull_in)
-    again = np.empty(n, np.int64)
-    n_again = 0
+    c = c_in.copy()
+    failed = np.zeros(n, np.int64)
+    dark = np.zeros(n)
+    bright = np.zeros(n)
+    wide = np.empty(n, np.int64)
+    n_wide = 0
+    fine = np.empty(n, np.int64)
+    n_fine = 0
     for k in range(n):
-        if retry[rows[k]] and (failed[k] != 0 or move[k] > settled):
-            again[n_again] = k
-            n_again += 1
-    if n_again:
-        sub = np.empty((n_again, 4, 2))
-        for a in range(n_again):
-            sub[a] = c_in[again[a]]
+        if held[rows[k]]:
+            fine[n_fine] = k
+            n_fine += 1
+        else:
+            wide[n_wide] = k
+            n_wide += 1
+    if n_fine:
+        sub = np.empty((n_fine, 4, 2))
+        for a in range(n_fine):
+            sub[a] = c_in[fine[a]]
+        c1, failed1, _, dark1, bright1, _, _, move = refine(
+            img, sub, 0.0, 2, half_width, step, end_margin, samples, min_contrast,
+            min_side_step, max_end_slope, max_profile_residual, max_line_residual, pull_in)
+        for a in range(n_fine):
+            k = fine[a]
+            c[k] = c1[a]
+            failed[k] = failed1[a]
+            dark[k] = dark1[a]
+            bright[k] = bright1[a]
+            if failed1[a] != 0 or move[a] > settled:
+                wide[n_wide] = k
+                n_wide += 1
+    if n_wide:
+        sub = np.empty((n_wide, 4, 2))
+        for a in range(n_wide):
+            sub[a] = c_in[wide[a]]
         c2, failed2, _, dark2, bright2, _, _, _ = refine(
             img, sub, pull_in, 2, half_width, step, end_margin, samples, min_contrast,
             min_side_step, max_end_slope, max_profile_residual, max_line_residual, pull_in)
-        for a in range(n_again):
-            if failed2[a] == 0:
-                k = again[a]
+        for a in range(n_wide):
+            k = wide[a]
+            # a held quad keeps its fine result unless the retry passed
+            if failed2[a] == 0 or not held[rows[k]]:
                 c[k] = c2[a]
-                failed[k] = 0
+                failed[k] = failed2[a]
                 dark[k] = dark2[a]
                 bright[k] = bright2[a]
     # the cells of the refined quads only

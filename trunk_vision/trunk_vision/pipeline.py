@@ -170,8 +170,9 @@ class VisionPipeline:
 
         With ``expected`` (that camera's predictions), each marker is refined from its
         prediction (MarkerDetector.track), or from where the full-frame search found it
-        after tracking lost it (only those, and the markers held in the camera's last
-        frame set, get tracking's wide retry); a marker tracking loses that it held in
+        after tracking lost it (those, and the markers lost, start with tracking's wide
+        pass; the markers held in the last frame set with its fine ones); a marker
+        tracking loses that it held in
         the camera's previous frame set is looked for in a small window around its
         prediction in the same image (tracking needs a marker's quiet border, ArUco
         does not). One
@@ -192,10 +193,10 @@ class VisionPipeline:
         wanted = dict(expected)
         found, self.reacquired[name] = self.reacquired[name], {}
         wanted.update(found)
-        # the wide retry of a failed prediction only for markers held last time or just
-        # found by the search: one that stayed lost is most likely covered
-        det = detector.track(image, wanted, retry=[
-            m for m in wanted if m in found or m not in self.lost[name]])
+        # the markers held in the camera's last frame set start with the fine passes;
+        # the lost ones, and those the search found (a frame set ago), with the wide one
+        det = detector.track(image, wanted, held=[
+            m for m in wanted if m not in found and m not in self.lost[name]])
         fresh = [m for m in det.lost if m not in self.lost[name]]
         weak, self.weak[name] = self.weak[name], set()
         if weak and fresh:
