@@ -111,6 +111,37 @@ def test_a_warm_fit_under_two_unseen_flags_converges_and_claims_only_what_it_see
         assert max(fit.marker_rms.values()) < 0.3      # the seen flags fit
 
 
+def test_a_plate_seen_obliquely_does_not_send_a_correct_fit_to_cold_starts():
+    # A pose that stopped the robot for good in a real-time run of bench_loop (one
+    # camera at 955 Hz): holding home, the controller had bent sections 2-4 a little.
+    # Every flag is seen, but the refined corners of flag 3 are 0.3-0.4 px off (the
+    # detector's bias on that oblique plate: the same without pixel noise). With a
+    # restart bound of 0.3 px every warm fit went to a cold start, which ended
+    # NOT_CONVERGED too, so every estimate was withheld and the watchdog held the robot
+    # there. The fit is right, and is estimated on every frame set.
+    config = RobotConfig.from_yaml(one_camera_config_path())
+    model = config.model()
+    q = np.array([0.037, 0.055, -0.002, -0.196, -0.007, 0.244, -0.006, -0.094])
+    rig = CameraRig.from_config(config, noise_sigma=1.0, seed=0)
+    pipeline = VisionPipeline.from_config(config)
+    dt = 1 / 955.0
+    outs = []
+    for k in range(12):
+        if k:
+            pipeline.add_command((k - 1) * dt, np.zeros(model.n_joints))
+        frame = rig.render_all(q, labels=True)['camera']
+        assert all(v.name == 'SEEN' for v in frame.view.values())
+        outs.append(pipeline.step(k * dt, {'camera': frame.image}))
+    assert outs[0].status == 'cold start running'
+    for out in outs[1:]:
+        assert out.q is not None, out.status
+        assert np.linalg.norm(model.tip_frame(out.q)[:3, 3] - model.tip_frame(q)[:3, 3]) < 1e-3
+    det = pipeline.track('camera', frame.image, pipeline.expected(q)['camera'])
+    fit = pipeline.fit(*pipeline.observations({'camera': det}), q)
+    assert fit.status is EstimateStatus.OK and not pipeline.needs_cold_start(fit)
+    assert max(fit.marker_rms.values()) > 0.3       # the case: one plate's corners are off
+
+
 class _StubDetector:
     """Tracking keeps ``tracked`` and loses the rest; a window search finds any marker."""
 

@@ -50,6 +50,18 @@ Corners = Mapping[int, np.ndarray]
 Observations = Mapping[str, Corners]
 """Camera name -> its corners."""
 
+RESTART_PX = 1.0
+"""
+The default ``restart_px``: a warm fit that leaves some marker's corners off by more
+than this RMS (px) is retried from a cold start. Correct fits of rendered shapes leave
+their worst marker off by up to 0.7 px (the single camera) and 0.9 px (the default
+set) at noise 1: mostly the detector's own bias, which stays without pixel noise
+(0.3-0.4 px along the short sides of a plate seen obliquely, in test_pipeline's case).
+Warm fits on a wrong branch leave markers off by pixels. A tighter bound sends correct
+fits to cold starts that end NOT_CONVERGED as well, and the estimate is withheld for as
+long as the plate is seen so.
+"""
+
 
 class Method(enum.Enum):
     """Which estimator produced q."""
@@ -225,7 +237,7 @@ class MultiCameraEstimator:
     def __init__(self, model: TrunkModel, cameras: Sequence[CameraModel], markers: MarkerSet,
                  q_ref=None, reference_corners: Optional[Mapping[str, Corners]] = None,
                  method='refined', f_scale: float = 1.0, max_iterations: int = 12,
-                 corner_sigma: float = 0.1, restart_px: float = 0.3,
+                 corner_sigma: float = 0.1, restart_px: float = RESTART_PX,
                  max_rms_px: float = 3.0, max_position_std: float = 0.01,
                  max_chord_std: float = 0.005) -> None:
         self.model = model

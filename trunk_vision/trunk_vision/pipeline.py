@@ -31,7 +31,8 @@ import numpy as np
 from trunk_kinematics import CameraModel, MarkerSet, TrunkModel
 
 from .detection import corner_sigmas, Detection, MarkerDetector
-from .estimator import EstimateStatus, Method, MultiCameraEstimator, ShapeEstimate
+from .estimator import (EstimateStatus, Method, MultiCameraEstimator, RESTART_PX,
+                        ShapeEstimate)
 from .state_filter import FilteredState, StateFilter
 
 FACING_COS = 0.2
@@ -83,7 +84,7 @@ class VisionPipeline:
                  q_ref=None, references=None, method: str = 'refined', use_filter: bool = True,
                  publish_partial: bool = False, process_std=(0.02, 0.05),
                  max_position_std: float = 0.005, command_timeout: float = 0.1,
-                 corner_sigma: float = 0.1, restart_px: float = 0.3) -> None:
+                 corner_sigma: float = 0.1, restart_px: float = RESTART_PX) -> None:
         self.model = model
         self.markers = markers
         self.cameras: Dict[str, CameraModel] = {c.name: c for c in cameras}

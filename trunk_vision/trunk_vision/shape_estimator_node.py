@@ -101,7 +101,7 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters
                                             RELIABLE_QOS, SENSOR_QOS, spin_node,
                                             watch_table)
 
-from .estimator import Method
+from .estimator import Method, RESTART_PX
 from .kernels import warm_up
 from .pipeline import VisionPipeline
 from .reference import load_reference, save_reference
@@ -148,7 +148,7 @@ ESTIMATOR_NODE_PARAMETERS = ParamTable([
     ParamSpec('corner_sigma', ParamType.FLOAT, 0.1,
               'Corner noise (px) assumed for the fit covariance.', read_only=True,
               range=(1e-4, 100.0)),
-    ParamSpec('restart_px', ParamType.FLOAT, 0.3,
+    ParamSpec('restart_px', ParamType.FLOAT, RESTART_PX,
               "A warm fit any of whose markers' corners stay off by more than this RMS (px) "
               'is retried from a cold start.', read_only=True, range=(1e-3, 100.0)),
     ParamSpec('process_std', ParamType.FLOAT_LIST, (0.02, 0.05),

@@ -43,6 +43,7 @@ from trunk_controller.controller import ControllerStatus, task_error
 from trunk_kinematics import RobotConfig
 
 from trunk_system.scenario import make_controller
+from trunk_vision.estimator import RESTART_PX
 from trunk_vision.pipeline import VisionPipeline
 
 COMMAND_TIMEOUT = 0.1
@@ -229,8 +230,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help='images: render and detect; exact: projected corners, no images')
     p.add_argument('--no-filter', action='store_true',
                    help="publish the fit itself, not the state filter's estimate")
-    p.add_argument('--restart-px', type=float, default=0.3,
-                   help="the estimator's restart_px (px; the node's default 0.3)")
+    p.add_argument('--restart-px', type=float, default=RESTART_PX,
+                   help=f"the estimator's restart_px (px; the node's default {RESTART_PX:g})")
     p.add_argument('--no-obstacle', action='store_true',
                    help="leave out the main job's default obstacle")
     p.add_argument('--params', default=None, help='parameters YAML (default: the trunk)')
