@@ -554,7 +554,6 @@ def refine(img, c_in, pull_in, passes, half_width, step, end_margin, samples,
     c = c_in.copy()
     c_last = c
     if pull_in > 0.0:
-        c_last = c
         c, prof, off_line, w, length, det = edge_pass(img, c, pull_in, 0.5, end_margin,
                                                       max(samples // 2, 3))
     for _ in range(max(passes, 1)):
@@ -574,6 +573,15 @@ def refine(img, c_in, pull_in, passes, half_width, step, end_margin, samples,
         if failed[q] != 0:
             c[q] = c_in[q]
     return c, failed, contrast, dark, bright, prof_res, line_res, last_move
+
+
+@njit(cache=True)
+def _take(quads, idx, n):
+    """Return the quads (n, 4, 2) of the first n indices of ``idx``, copied."""
+    out = np.empty((n, 4, 2))
+    for k in range(n):
+        out[k] = quads[idx[k]]
+    return out
 
 
 @njit(cache=True)
@@ -605,9 +613,7 @@ def track_quads(img, quads, held, expected, cell_uv, min_side, pull_in, half_wid
     if n == 0:
         return out, code
     rows = rows[:n]
-    c_in = np.empty((n, 4, 2))
-    for k in range(n):
-        c_in[k] = quads[rows[k]]
+    c_in = _take(quads, rows, n)
     c = c_in.copy()
     failed = np.zeros(n, np.int64)
     dark = np.zeros(n)
@@ -624,12 +630,10 @@ def track_quads(img, quads, held, expected, cell_uv, min_side, pull_in, half_wid
             wide[n_wide] = k
             n_wide += 1
     if n_fine:
-        sub = np.empty((n_fine, 4, 2))
-        for a in range(n_fine):
-            sub[a] = c_in[fine[a]]
         c1, failed1, _, dark1, bright1, _, _, move = refine(
-            img, sub, 0.0, 2, half_width, step, end_margin, samples, min_contrast,
-            min_side_step, max_end_slope, max_profile_residual, max_line_residual, pull_in)
+            img, _take(c_in, fine, n_fine), 0.0, 2, half_width, step, end_margin, samples,
+            min_contrast, min_side_step, max_end_slope, max_profile_residual,
+            max_line_residual, pull_in)
         for a in range(n_fine):
             k = fine[a]
             c[k] = c1[a]
@@ -640,12 +644,10 @@ def track_quads(img, quads, held, expected, cell_uv, min_side, pull_in, half_wid
                 wide[n_wide] = k
                 n_wide += 1
     if n_wide:
-        sub = np.empty((n_wide, 4, 2))
-        for a in range(n_wide):
-            sub[a] = c_in[wide[a]]
         c2, failed2, _, dark2, bright2, _, _, _ = refine(
-            img, sub, pull_in, 2, half_width, step, end_margin, samples, min_contrast,
-            min_side_step, max_end_slope, max_profile_residual, max_line_residual, pull_in)
+            img, _take(c_in, wide, n_wide), pull_in, 2, half_width, step, end_margin, samples,
+            min_contrast, min_side_step, max_end_slope, max_profile_residual,
+            max_line_residual, pull_in)
         for a in range(n_wide):
             k = wide[a]
             # a held quad keeps its fine result unless the retry passed
