@@ -82,8 +82,8 @@ from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
                                             declare_table, diagnostic_array, DirectIntake,
                                             DropCounter, holding, joint_state_vector,
-                                            LATCHED_QOS,
-                                            make_joint_state, refuse_unknown_parameters,
+                                            JointStateEncoder, LATCHED_QOS,
+                                            refuse_unknown_parameters,
                                             RELIABLE_QOS, spheres_from_markers, spin_node,
                                             watch_table)
 from visualization_msgs.msg import MarkerArray
@@ -155,6 +155,7 @@ class ControllerNode(Node):
         self.model = self.config.model()
         warm_up()  # load the compiled kernels now, not in the first callbacks
         self.names = self.model.joint_names()
+        self.command_encoder = JointStateEncoder(self.names, velocity=True)
         # q_r's default is the robot's reference pose, of the robot's size
         self.table = CONTROLLER_NODE_PARAMETERS.replace(
             'q_r', default=tuple(float(v) for v in self.config.q_ref),
@@ -436,7 +437,7 @@ class ControllerNode(Node):
     def _publish(self, out: ControllerOutput, stamp) -> None:
         """Publish the command (and the group command when enabled)."""
         self.last = out
-        self.command_pub.publish(make_joint_state(self.names, stamp, velocity=out.qdot))
+        self.command_pub.publish(self.command_encoder.encode(stamp, velocity=out.qdot))
         if self.publish_group:
             self.group_pub.publish(Float64MultiArray(data=[float(v) for v in out.qdot]))
         self.commands += 1

@@ -72,6 +72,37 @@ def test_raw_header_stamp_and_the_bytes_without_it():
     assert raw_without_stamp(a) != raw_without_stamp(c)      # K differs
 
 
+def test_joint_state_encoder_gives_rclpy_s_bytes():
+    import pytest
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import JointState
+    from trunk_kinematics.ros_interface import JointStateEncoder
+
+    rng = np.random.default_rng(3)
+    for n in (2, 8, 13):
+        names = [f'joint_{k}' * (k % 3 + 1) for k in range(n)]    # names of odd lengths
+        for fields in (('position',), ('velocity',), ('position', 'velocity')):
+            enc = JointStateEncoder(names, 'odd_frame', **dict.fromkeys(fields, True))
+            for _ in range(20):
+                stamp = Time(sec=int(rng.integers(0, 2**31 - 1)),
+                             nanosec=int(rng.integers(0, 10**9)))
+                values = {f: rng.normal(0.0, 10.0, n) for f in fields}
+                values[fields[0]][0] = -0.0
+                raw = enc.encode(stamp, **values)
+                assert raw == serialize_message(make_joint_state(names, stamp, 'odd_frame',
+                                                                 **values))
+                msg = deserialize_message(raw, JointState)
+                assert msg.name == names and msg.header.stamp == stamp
+                for f in fields:
+                    assert_allclose(getattr(msg, f), values[f], rtol=0, atol=0)
+            # only the fields it was made for
+            with pytest.raises(ValueError):
+                enc.encode(stamp, **{f: np.zeros(n) for f in ('position', 'velocity')
+                                     if f not in fields})
+    with pytest.raises(ValueError):
+        JointStateEncoder(['a'])
+
+
 def test_direct_intake_takes_in_the_waiting_thread_not_the_executor():
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState

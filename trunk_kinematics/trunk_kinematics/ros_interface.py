@@ -299,6 +299,72 @@ def make_joint_state(names: Sequence[str], stamp: TimeMsg, frame_id: str = BASE_
     return msg
 
 
+class JointStateEncoder:
+    """
+    Serialize JointStates of fixed names straight to CDR bytes, for Publisher.publish.
+
+    Building a JointState and letting rclpy convert it costs about 100 us per message
+    on this project's machines, a share of a frame at 955 Hz that the estimator, the
+    controller and the simulator each pay per frame. Only the stamp and the values
+    change from one message to the next, so the rest of the bytes are taken once from
+    rclpy's own serialization of a sample (with ``position`` and/or ``velocity`` of
+    len(names) values, no effort), and ``encode`` packs the stamp and the values
+    into them. The construction checks that a second sample encodes to exactly rclpy's
+    bytes, and raises RuntimeError otherwise.
+    """
+
+    def __init__(self, names: Sequence[str], frame_id: str = BASE_FRAME,
+                 position: bool = False, velocity: bool = False) -> None:
+        from rclpy.serialization import serialize_message
+
+        if not (position or velocity):
+            raise ValueError('a JointStateEncoder encodes position, velocity or both')
+        self.names = list(names)
+        self.frame_id = frame_id
+        self.position, self.velocity = bool(position), bool(velocity)
+        n = len(self.names)
+        # distinct values whose bytes occur once in the sample
+        fields = {f: 1.0e6 + 0.123456789 * (k + 1) + 17.0 * np.arange(n)
+                  for k, f in enumerate(('position', 'velocity')) if getattr(self, f)}
+        raw = serialize_message(self._message(TimeMsg(sec=1, nanosec=2), fields))
+        self._order = '<' if raw[1] == 1 else '>'
+        self._values = struct.Struct(f'{self._order}{n}d')
+        self._stamp = struct.Struct(f'{self._order}iI')
+        # the constant pieces between the stamp and each field's doubles
+        self._pieces: List[bytes] = []
+        at = 12
+        for f, v in fields.items():
+            where = raw.find(self._values.pack(*v), at)
+            if where < 0 or raw.find(self._values.pack(*v), where + 1) >= 0:
+                raise RuntimeError(f'JointStateEncoder: the {f} values are not found once')
+            self._pieces.append(raw[at:where])
+            at = where + self._values.size
+        self._pieces.append(raw[at:])
+        self._head = raw[:4]
+        check = {f: np.linspace(-3.0, 2.0, n) * (k + 1) for k, f in enumerate(fields)}
+        stamp = TimeMsg(sec=1797000000, nanosec=123456789)
+        if self.encode(stamp, **check) != serialize_message(self._message(stamp, check)):
+            raise RuntimeError("JointStateEncoder: the bytes differ from rclpy's")
+
+    def _message(self, stamp: TimeMsg, fields) -> JointState:
+        return make_joint_state(self.names, stamp, self.frame_id, position=fields.get('position'),
+                                velocity=fields.get('velocity'))
+
+    def encode(self, stamp: TimeMsg, position: Optional[Sequence[float]] = None,
+               velocity: Optional[Sequence[float]] = None) -> bytes:
+        """Return the serialized JointState of this stamp and these values (len(names))."""
+        parts = [self._head, self._stamp.pack(stamp.sec, stamp.nanosec)]
+        values = [v for f, v in (('position', position), ('velocity', velocity))
+                  if getattr(self, f)]
+        if len(values) != len(self._pieces) - 1 or any(v is None for v in values):
+            raise ValueError('encode takes exactly the fields the encoder was made for')
+        for piece, v in zip(self._pieces, values):
+            parts.append(piece)
+            parts.append(self._values.pack(*v))
+        parts.append(self._pieces[-1])
+        return b''.join(parts)
+
+
 def pose_from_matrix(T: np.ndarray) -> Pose:
     """Return the geometry_msgs/Pose of a (4, 4) transform."""
     pose = Pose()

@@ -95,8 +95,8 @@ from trunk_kinematics.ros_camera import camera_info_msg, image_msg
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
                                             declare_table, diagnostic_array,
                                             DirectIntake, DropCounter, holding,
-                                            joint_state_vector, LATCHED_QOS,
-                                            make_joint_state, refuse_unknown_parameters,
+                                            joint_state_vector, JointStateEncoder,
+                                            LATCHED_QOS, refuse_unknown_parameters,
                                             RELIABLE_QOS, spheres_from_markers, spin_node,
                                             watch_table)
 from visualization_msgs.msg import MarkerArray
@@ -176,6 +176,8 @@ class TrunkSimulator(Node):
         self.model = self.config.model()
         warm_up()  # load the compiled kernels now, not in the first frames
         self.names = self.model.joint_names()
+        self.truth_encoder = JointStateEncoder(self.names, BASE_FRAME, position=True,
+                                               velocity=True)
         n = self.model.n_joints
         # the robot-sized defaults and the camera names come from the robot description
         self.table = SIMULATOR_PARAMETERS.replace(
@@ -493,8 +495,8 @@ class TrunkSimulator(Node):
             self.info_pubs[name].publish(info)
         if truth:
             self.seen_pub.publish(seen)
-        self.truth_pub.publish(make_joint_state(self.names, stamp, BASE_FRAME,
-                                                position=q, velocity=self.last_qdot))
+        self.truth_pub.publish(self.truth_encoder.encode(stamp, position=q,
+                                                         velocity=self.last_qdot))
 
     def publish_diagnostics(self) -> None:
         """Publish frame rate, render time, sim time and command counts."""

@@ -95,7 +95,7 @@ from trunk_kinematics.ros_camera import camera_from_info, image_to_mono
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
                                             declare_table, diagnostic_array, DirectIntake,
                                             DropCounter,
-                                            joint_state_vector, make_joint_state, pose_array,
+                                            joint_state_vector, JointStateEncoder, pose_array,
                                             pose_from_matrix, pose_stamped,
                                             raw_without_stamp, refuse_unknown_parameters,
                                             RELIABLE_QOS, SENSOR_QOS, spin_node,
@@ -204,6 +204,7 @@ class ShapeEstimatorNode(Node):
         self.model = self.config.model()
         warm_up()  # load the compiled kernels now, not in the first image callbacks
         self.names = self.model.joint_names()
+        self.joint_encoder = JointStateEncoder(self.names, position=True)
         self.parameter_table = ESTIMATOR_NODE_PARAMETERS   # the README's rows
         self.values = declare_table(self, ESTIMATOR_NODE_PARAMETERS)
         """The parameters' current values (coerced), updated after each accepted set."""
@@ -509,7 +510,7 @@ class ShapeEstimatorNode(Node):
     def _publish(self, stamp, out, frames, raw, t_start) -> None:
         q = out.q
         # the controller's input first: the time per frame set ends here
-        self.joint_pub.publish(make_joint_state(self.names, stamp, position=q))
+        self.joint_pub.publish(self.joint_encoder.encode(stamp, position=q))
         self.counts['published'] += 1
         self.frame_times.append(time.perf_counter() - t_start)
         # the poses are built only for topics someone listens to (at the camera's rate
