@@ -32,6 +32,40 @@ def test_image_round_trip():
         is None
 
 
+def test_image_encoder_and_restamped_info_give_what_rclpy_serializes(camera):
+    from rclpy.serialization import deserialize_message, serialize_message
+    from trunk_kinematics.ros_camera import ImageEncoder
+    from trunk_kinematics.ros_interface import restamped, same_serialized
+
+    rng = np.random.default_rng(4)
+    for shape in ((48, 64), (17, 31), (256, 256)):
+        enc = ImageEncoder(*shape, 'cam1_optical')
+        for _ in range(5):
+            img = rng.integers(0, 256, shape, dtype=np.uint8)
+            stamp = Time(sec=int(rng.integers(0, 2**31 - 1)), nanosec=int(rng.integers(0, 10**9)))
+            raw = enc.encode(img, stamp)
+            assert same_serialized(raw, image_msg(img, stamp, 'cam1_optical'))
+            back, reason = image_to_mono(deserialize_message(raw, Image))
+            assert reason is None
+            assert_array_equal(back, img)
+        # a view (not contiguous) is encoded as its pixels
+        wide = rng.integers(0, 256, (shape[0], 2 * shape[1]), dtype=np.uint8)
+        assert same_serialized(enc.encode(wide[:, ::2], stamp),
+                               image_msg(wide[:, ::2], stamp, 'cam1_optical'))
+        with pytest.raises(ValueError):
+            enc.encode(np.zeros((shape[0] + 1, shape[1]), np.uint8), stamp)
+        with pytest.raises(ValueError):
+            enc.encode(np.zeros(shape, np.float32), stamp)
+    # camera_info serialized once, restamped per frame
+    raw = serialize_message(camera_info_msg(camera, Time(sec=1)))
+    stamp = Time(sec=1797000000, nanosec=5)
+    assert same_serialized(restamped(raw, stamp), camera_info_msg(camera, stamp))
+    # a changed field shows
+    other = camera_info_msg(camera, stamp)
+    other.k[0] += 1.0
+    assert not same_serialized(restamped(raw, stamp), other)
+
+
 def test_camera_info_round_trip(camera):
     info = camera_info_msg(camera, Time(sec=1))
     assert info.header.frame_id == camera.frame_id == 'cam1_optical'

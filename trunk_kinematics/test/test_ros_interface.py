@@ -72,11 +72,11 @@ def test_raw_header_stamp_and_the_bytes_without_it():
     assert raw_without_stamp(a) != raw_without_stamp(c)      # K differs
 
 
-def test_joint_state_encoder_gives_rclpy_s_bytes():
+def test_joint_state_encoder_gives_what_rclpy_serializes():
     import pytest
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import JointState
-    from trunk_kinematics.ros_interface import JointStateEncoder
+    from trunk_kinematics.ros_interface import JointStateEncoder, same_serialized
 
     rng = np.random.default_rng(3)
     for n in (2, 8, 13):
@@ -89,8 +89,9 @@ def test_joint_state_encoder_gives_rclpy_s_bytes():
                 values = {f: rng.normal(0.0, 10.0, n) for f in fields}
                 values[fields[0]][0] = -0.0
                 raw = enc.encode(stamp, **values)
-                assert raw == serialize_message(make_joint_state(names, stamp, 'odd_frame',
-                                                                 **values))
+                sample = make_joint_state(names, stamp, 'odd_frame', **values)
+                assert same_serialized(raw, sample)
+                assert len(raw) == len(serialize_message(sample))
                 msg = deserialize_message(raw, JointState)
                 assert msg.name == names and msg.header.stamp == stamp
                 for f in fields:

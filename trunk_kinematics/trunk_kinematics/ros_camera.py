@@ -6,6 +6,7 @@ Shared by the simulator (which publishes images and camera_info) and the estimat
 the reason, to count and warn about.
 """
 
+import struct
 from typing import Optional, Tuple
 
 from builtin_interfaces.msg import Time as TimeMsg
@@ -14,6 +15,7 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, Image
 
 from .camera import CameraModel, check_distortion, check_intrinsics
+from .ros_interface import same_serialized
 
 
 def image_msg(img: np.ndarray, stamp: TimeMsg, frame_id: str) -> Image:
@@ -32,6 +34,45 @@ def image_msg(img: np.ndarray, stamp: TimeMsg, frame_id: str) -> Image:
     msg.step = int(img.shape[1])
     msg.data = np.ascontiguousarray(img, dtype=np.uint8).tobytes()
     return msg
+
+
+class ImageEncoder:
+    """
+    Serialize mono8 Images of one size and frame straight to CDR bytes (Publisher.publish).
+
+    Only the stamp and the pixels change from one frame to the next: the rest of the
+    bytes are taken once from rclpy's serialization of a sample, which saves building the
+    message and rclpy's conversion of it at every frame. The construction checks a second
+    sample against rclpy's bytes (``same_serialized``), and raises RuntimeError where they
+    differ.
+    """
+
+    def __init__(self, height: int, width: int, frame_id: str) -> None:
+        from rclpy.serialization import serialize_message
+
+        self.shape = (int(height), int(width))
+        self.frame_id = frame_id
+        rng = np.random.default_rng(0)
+        sample = rng.integers(0, 256, self.shape, dtype=np.uint8)
+        raw = serialize_message(image_msg(sample, TimeMsg(sec=1, nanosec=2), frame_id))
+        where = raw.find(sample.tobytes())
+        if where < 0:
+            raise RuntimeError('ImageEncoder: the pixels are not found in the sample')
+        self._order = '<' if raw[1] == 1 else '>'
+        self._head, self._middle = raw[:4], raw[12:where]
+        self._tail = raw[where + sample.size:]
+        check = rng.integers(0, 256, self.shape, dtype=np.uint8)
+        stamp = TimeMsg(sec=1797000000, nanosec=123456789)
+        if not same_serialized(self.encode(check, stamp), image_msg(check, stamp, frame_id)):
+            raise RuntimeError("ImageEncoder: the bytes differ from rclpy's")
+
+    def encode(self, img: np.ndarray, stamp: TimeMsg) -> bytes:
+        """Return the serialized mono8 Image of an (H, W) uint8 array at this stamp."""
+        if img.shape != self.shape or img.dtype != np.uint8:
+            raise ValueError(f'ImageEncoder: a {self.shape} uint8 image, got {img.shape} '
+                             f'{img.dtype}')
+        return b''.join((self._head, struct.pack(self._order + 'iI', stamp.sec, stamp.nanosec),
+                         self._middle, np.ascontiguousarray(img).tobytes(), self._tail))
 
 
 def image_to_mono(msg: Image) -> Tuple[Optional[np.ndarray], Optional[str]]:

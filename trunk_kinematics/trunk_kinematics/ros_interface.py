@@ -299,6 +299,19 @@ def make_joint_state(names: Sequence[str], stamp: TimeMsg, frame_id: str = BASE_
     return msg
 
 
+def same_serialized(raw: bytes, msg) -> bool:
+    """
+    Tell whether ``raw`` is a serialization of ``msg``: rclpy's length, the same fields.
+
+    Not a comparison of bytes: CDR's alignment padding is not initialised by rclpy's
+    serializer, so two serializations of one message can differ there.
+    """
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    return len(raw) == len(serialize_message(msg)) and \
+        deserialize_message(raw, type(msg)) == msg
+
+
 class JointStateEncoder:
     """
     Serialize JointStates of fixed names straight to CDR bytes, for Publisher.publish.
@@ -309,8 +322,8 @@ class JointStateEncoder:
     change from one message to the next, so the rest of the bytes are taken once from
     rclpy's own serialization of a sample (with ``position`` and/or ``velocity`` of
     len(names) values, no effort), and ``encode`` packs the stamp and the values
-    into them. The construction checks that a second sample encodes to exactly rclpy's
-    bytes, and raises RuntimeError otherwise.
+    into them. The construction checks a second sample against rclpy's bytes
+    (``same_serialized``), and raises RuntimeError where they differ.
     """
 
     def __init__(self, names: Sequence[str], frame_id: str = BASE_FRAME,
@@ -343,7 +356,7 @@ class JointStateEncoder:
         self._head = raw[:4]
         check = {f: np.linspace(-3.0, 2.0, n) * (k + 1) for k, f in enumerate(fields)}
         stamp = TimeMsg(sec=1797000000, nanosec=123456789)
-        if self.encode(stamp, **check) != serialize_message(self._message(stamp, check)):
+        if not same_serialized(self.encode(stamp, **check), self._message(stamp, check)):
             raise RuntimeError("JointStateEncoder: the bytes differ from rclpy's")
 
     def _message(self, stamp: TimeMsg, fields) -> JointState:
@@ -409,6 +422,17 @@ def raw_without_stamp(raw: bytes) -> bytes:
     camera_info with every image).
     """
     return bytes(raw[:4]) + bytes(raw[12:])
+
+
+def restamped(raw: bytes, stamp: TimeMsg) -> bytes:
+    """
+    Return a serialized message that starts with a std_msgs/Header, with another stamp.
+
+    A message whose other fields stay (a camera's camera_info) is serialized once and
+    restamped for every frame, instead of being converted by rclpy every time.
+    """
+    order = '<' if raw[1] == 1 else '>'
+    return b''.join((raw[:4], struct.pack(order + 'iI', stamp.sec, stamp.nanosec), raw[12:]))
 
 
 def stamp_to_seconds(stamp: TimeMsg) -> float:

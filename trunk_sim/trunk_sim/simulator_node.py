@@ -86,19 +86,20 @@ import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
-from trunk_kinematics.ros_camera import camera_info_msg, image_msg
+from trunk_kinematics.ros_camera import camera_info_msg, ImageEncoder
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
                                             declare_table, diagnostic_array,
                                             DirectIntake, DropCounter, holding,
                                             joint_state_vector, JointStateEncoder,
                                             LATCHED_QOS, refuse_unknown_parameters,
-                                            RELIABLE_QOS, spheres_from_markers, spin_node,
-                                            watch_table)
+                                            RELIABLE_QOS, restamped, spheres_from_markers,
+                                            spin_node, watch_table)
 from visualization_msgs.msg import MarkerArray
 
 from .camera import CameraRig, PlateView, Spheres
@@ -254,8 +255,13 @@ class TrunkSimulator(Node):
                                   self._locked(self.on_command), RELIABLE_QOS)
         self.create_subscription(MarkerArray, 'trunk/obstacles',
                                  self._locked(self.on_obstacles), LATCHED_QOS)
-        self.camera_infos = {c.name: camera_info_msg(c.camera, Time().to_msg())
+        # camera_info serialized once and restamped, images encoded straight to bytes: at
+        # 955 Hz rclpy's conversion of the messages is a share of the frame period
+        self.camera_infos = {c.name: serialize_message(camera_info_msg(c.camera,
+                                                                       Time().to_msg()))
                              for c in self.rig}
+        self._image_encoders = {c.name: ImageEncoder(c.height, c.width, c.camera.frame_id)
+                                for c in self.rig}
         self._black = {c.name: np.zeros((c.height, c.width), np.uint8) for c in self.rig}
 
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -455,7 +461,7 @@ class TrunkSimulator(Node):
             stamp = self.get_clock().now().to_msg()
         q = self.robot.q
         scene = self.rig.scene(q)
-        out = []       # (camera name, Image)
+        out = []       # (camera name, serialized Image)
         # the occlusion bookkeeping (a label image per camera) only for a subscriber
         truth = self.seen_pub.get_subscription_count() > 0
         seen = DiagnosticArray()
@@ -470,11 +476,11 @@ class TrunkSimulator(Node):
                 continue
             if name in self.blank_cameras:
                 status.message = 'blank'
-                out.append((name, image_msg(self._black[name], stamp, cam.camera.frame_id)))
+                out.append((name, self._image_encoders[name].encode(self._black[name], stamp)))
                 continue
             t0 = time.perf_counter()
             result = cam.render_scene(scene, self._spheres, labels=truth)
-            msg = image_msg(result.image, stamp, cam.camera.frame_id)
+            msg = self._image_encoders[name].encode(result.image, stamp)
             self._render_times[name].append(time.perf_counter() - t0)
             out.append((name, msg))
             if truth:
@@ -490,9 +496,7 @@ class TrunkSimulator(Node):
             self.timeout_timer.reset()
         for name, msg in out:
             self.image_pubs[name].publish(msg)
-            info = self.camera_infos[name]
-            info.header.stamp = stamp
-            self.info_pubs[name].publish(info)
+            self.info_pubs[name].publish(restamped(self.camera_infos[name], stamp))
         if truth:
             self.seen_pub.publish(seen)
         self.truth_pub.publish(self.truth_encoder.encode(stamp, position=q,
