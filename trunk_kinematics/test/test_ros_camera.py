@@ -66,6 +66,41 @@ def test_image_encoder_and_restamped_info_give_what_rclpy_serializes(camera):
     assert not same_serialized(restamped(raw, stamp), other)
 
 
+def test_mono_from_raw_reads_what_image_to_mono_reads_and_survives_bad_bytes():
+    from rclpy.serialization import serialize_message
+    from trunk_kinematics.ros_camera import mono_from_raw
+
+    rng = np.random.default_rng(5)
+    cases = [image_msg(rng.integers(0, 256, (48, 64), dtype=np.uint8),
+                       Time(sec=3, nanosec=7), 'cam1_optical'),
+             Image(height=4, width=4, step=12, encoding='rgb8', data=bytes(range(48))),
+             Image(height=3, width=5, step=16, encoding='bgr8', data=bytes(range(48))),
+             Image(height=2, width=3, step=4, encoding='mono8', data=bytes(range(8))),
+             Image(height=48, width=64, step=64, encoding='mono8', data=bytes(100)),
+             Image(), Image(height=1, width=1, step=1, encoding='yuv', data=b'1')]
+    for k, msg in enumerate(cases):
+        msg.header.frame_id = 'f' * k            # frame ids of every length modulo 4
+        msg.header.stamp = Time(sec=100 + k, nanosec=k)
+        img, stamp, problem = mono_from_raw(serialize_message(msg))
+        want, want_problem = image_to_mono(msg)
+        assert problem == want_problem and stamp == (100 + k, k)
+        if want is not None:
+            assert_array_equal(img, want)
+    img, _, _ = mono_from_raw(serialize_message(cases[0]))
+    assert not img.flags.writeable and img.flags.c_contiguous     # a view of the bytes
+    # bytes that are not an Image: every truncation, and random corruption
+    raw = serialize_message(cases[1])
+    for n in range(len(raw)):
+        img, _, problem = mono_from_raw(raw[:n])
+        assert img is None and problem is not None
+    for _ in range(300):
+        bad = bytearray(raw)
+        for i in rng.integers(0, len(raw), 3):
+            bad[i] = int(rng.integers(0, 256))
+        img, _, problem = mono_from_raw(bytes(bad))
+        assert (img is None) == (problem is not None)
+
+
 def test_camera_info_round_trip(camera):
     info = camera_info_msg(camera, Time(sec=1))
     assert info.header.frame_id == camera.frame_id == 'cam1_optical'

@@ -77,19 +77,67 @@ class ImageEncoder:
 
 def image_to_mono(msg: Image) -> Tuple[Optional[np.ndarray], Optional[str]]:
     """Return (mono8 array, None) or (None, reason) for an Image message."""
-    if msg.height == 0 or msg.width == 0 or len(msg.data) == 0:
+    data = msg.data if isinstance(msg.data, (bytes, bytearray)) else bytes(msg.data)
+    return _mono(msg.height, msg.width, msg.encoding, msg.step, data, 0, len(data))
+
+
+def mono_from_raw(raw: bytes) -> Tuple[Optional[np.ndarray], Tuple[int, int], Optional[str]]:
+    """
+    Return (mono8 array, (sec, nanosec), None) or (None, stamp, reason) of a serialized Image.
+
+    What ``image_to_mono`` does for a message, read straight from the CDR bytes: no
+    Image is built and the pixels are not copied (a mono8 image is a read-only view of
+    ``raw``). Bytes that do not hold an Image give the reason 'malformed image'.
+    """
+    try:
+        if len(raw) < 4 or raw[0] != 0 or raw[1] not in (0, 1):
+            raise ValueError('not CDR')
+        o = '<' if raw[1] == 1 else '>'
+        u32 = struct.Struct(o + 'I')
+
+        def align(at: int) -> int:
+            # CDR aligns 4-byte fields on 4 bytes from the start of the payload (byte 4)
+            return 4 + ((at - 4 + 3) & ~3)
+
+        def string(at: int) -> Tuple[bytes, int]:
+            at = align(at)
+            (n,) = u32.unpack_from(raw, at)
+            if n < 1 or at + 4 + n > len(raw):
+                raise ValueError('string out of the bytes')
+            return bytes(raw[at + 4:at + 3 + n]), at + 4 + n
+
+        sec, nanosec = struct.unpack_from(o + 'iI', raw, 4)
+        _, at = string(12)                                    # frame_id
+        at = align(at)
+        height, width = struct.unpack_from(o + 'II', raw, at)
+        encoding, at = string(at + 8)
+        at = align(at + 1)                                    # is_bigendian, then step
+        (step,) = u32.unpack_from(raw, at)
+        (n,) = u32.unpack_from(raw, at + 4)
+        if at + 8 + n > len(raw):
+            raise ValueError('data out of the bytes')
+    except (ValueError, struct.error):
+        return None, (0, 0), 'malformed image'
+    img, problem = _mono(height, width, encoding.decode('ascii', 'replace'), step, raw,
+                         at + 8, n)
+    return img, (sec, nanosec), problem
+
+
+def _mono(height: int, width: int, encoding: str, step: int, data, offset: int,
+          size: int) -> Tuple[Optional[np.ndarray], Optional[str]]:
+    """Return the mono8 array of these fields, the pixels ``data[offset:offset + size]``."""
+    if height == 0 or width == 0 or size == 0:
         return None, 'empty image'
-    channels = {'mono8': 1, 'rgb8': 3, 'bgr8': 3}.get(msg.encoding)
+    channels = {'mono8': 1, 'rgb8': 3, 'bgr8': 3}.get(encoding)
     if channels is None:
-        return None, f'unsupported encoding {msg.encoding!r}'
-    if msg.step < msg.width * channels or len(msg.data) != msg.step * msg.height:
+        return None, f'unsupported encoding {encoding!r}'
+    if step < width * channels or size != step * height:
         return None, 'size != step * height'
-    buf = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray))
-                        else msg.data, np.uint8).reshape(msg.height, msg.step)
-    img = buf[:, :msg.width * channels].reshape(msg.height, msg.width, channels)
+    buf = np.frombuffer(data, np.uint8, count=size, offset=offset).reshape(height, step)
+    img = buf[:, :width * channels].reshape(height, width, channels)
     if channels == 1:
         return np.ascontiguousarray(img[:, :, 0]), None
-    code = cv2.COLOR_RGB2GRAY if msg.encoding == 'rgb8' else cv2.COLOR_BGR2GRAY
+    code = cv2.COLOR_RGB2GRAY if encoding == 'rgb8' else cv2.COLOR_BGR2GRAY
     return cv2.cvtColor(np.ascontiguousarray(img), code), None
 
 

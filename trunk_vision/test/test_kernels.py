@@ -4,8 +4,9 @@ from builtin_interfaces.msg import Time
 import cv2
 import numpy as np
 from numpy.testing import assert_allclose
+from rclpy.serialization import serialize_message
 from trunk_kinematics import kernels as kin, RobotConfig
-from trunk_kinematics.ros_camera import image_msg, image_to_mono
+from trunk_kinematics.ros_camera import image_msg, mono_from_raw
 from trunk_kinematics.testing import compiled_signatures, new_signatures
 from trunk_sim.camera import CameraRig
 from trunk_vision import kernels, warm_up
@@ -88,7 +89,9 @@ def test_after_warm_up_the_node_s_frames_compile_nothing():
     for k in range(4):
         images = {}
         for name, frame in rig.render_all(q, labels=False).items():
-            images[name], problem = image_to_mono(image_msg(frame.image, Time(), name))
+            # as the node reads them: from the serialized message
+            raw = serialize_message(image_msg(frame.image, Time(), name))
+            images[name], _, problem = mono_from_raw(raw)
             assert problem is None and not images[name].flags.writeable
         pipeline.add_command(0.01 * k, np.zeros(model.n_joints))
         pipeline.step(0.01 * k, images)

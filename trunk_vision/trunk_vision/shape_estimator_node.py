@@ -80,6 +80,7 @@ import threading
 import time
 from typing import Dict, List, Optional
 
+from builtin_interfaces.msg import Time as TimeMsg
 import cv2
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
@@ -91,7 +92,7 @@ from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
 from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
-from trunk_kinematics.ros_camera import camera_from_info, image_to_mono
+from trunk_kinematics.ros_camera import camera_from_info, mono_from_raw
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
                                             declare_table, diagnostic_array, DirectIntake,
                                             DropCounter,
@@ -265,8 +266,10 @@ class ShapeEstimatorNode(Node):
         # sets, not through the executor (see DirectIntake)
         self.intake = DirectIntake(self)
         for name in self.slots:
+            # raw: the pixels are read from the bytes, no Image is built (mono_from_raw)
             self.intake.subscribe(Image, f'{name}/image_raw',
-                                  lambda msg, n=name: self.on_image(n, msg), NEWEST_ONLY)
+                                  lambda raw, n=name: self.on_image(n, raw), NEWEST_ONLY,
+                                  raw=True)
             # raw: the same camera_info comes with every image, and is compared as bytes
             self.intake.subscribe(CameraInfo, f'{name}/camera_info',
                                   lambda raw, n=name: self.on_camera_info(n, raw),
@@ -308,12 +311,12 @@ class ShapeEstimatorNode(Node):
         return super().destroy_node()
 
     # ------------------------------------------------------------ callbacks
-    def on_image(self, name: str, msg: Image) -> None:
-        """Keep the newest frame of camera ``name`` and wake the worker; nothing else."""
+    def on_image(self, name: str, raw: bytes) -> None:
+        """Keep the newest frame of camera ``name`` (a serialized Image); nothing else."""
         slot = self.slots[name]
         slot.received += 1
         try:
-            self._take_image(slot, msg)
+            self._take_image(slot, raw)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             slot.drops.drop(f'error {type(err).__name__}: {err}')
 
@@ -335,14 +338,14 @@ class ShapeEstimatorNode(Node):
             return 'stamp before the previous one'
         return None
 
-    def _take_image(self, slot: _CameraSlot, msg: Image) -> None:
-        img, problem = image_to_mono(msg)
+    def _take_image(self, slot: _CameraSlot, raw: bytes) -> None:
+        img, (sec, nanosec), problem = mono_from_raw(raw)
         if problem is None and (img.shape[1], img.shape[0]) != (slot.model.width,
                                                                 slot.model.height):
             problem = (f"size {img.shape[1]}x{img.shape[0]} is not the camera's "
                        f'{slot.model.width}x{slot.model.height}')
-        stamp = msg.header.stamp
         if problem is None:
+            stamp = TimeMsg(sec=sec, nanosec=nanosec)
             problem = self._stamp_problem(stamp, slot.last_stamp_ns)
         if problem is not None:
             slot.drops.drop(problem)
