@@ -151,8 +151,9 @@ ESTIMATOR_NODE_PARAMETERS = ParamTable([
               range=(1e-4, 100.0)),
     ParamSpec('restart_px', ParamType.FLOAT, RESTART_PX,
               "A warm fit any of whose markers' corners stay off by more than this RMS (px) "
-              "is retried from a cold start. Keep it above the detector's bias on oblique "
-              'plates (up to about 0.9 px): a correct fit above it is withheld.',
+              'is retried from a cold start. Keep it above the corner error of correct '
+              'fits (up to about 0.9 px on oblique plates): a correct fit above it is '
+              'withheld.',
               read_only=True, range=(1e-3, 100.0)),
     ParamSpec('process_std', ParamType.FLOAT_LIST, (0.02, 0.05),
               'Filter process noise of the twists (rad/sqrt(s)) and curvatures '
