@@ -114,8 +114,8 @@ def test_a_warm_fit_under_two_unseen_flags_converges_and_claims_only_what_it_see
 def test_a_plate_seen_obliquely_does_not_send_a_correct_fit_to_cold_starts():
     # A pose that stopped the robot for good in a real-time run of bench_loop (one
     # camera at 955 Hz): holding home, the controller had bent sections 2-4 a little.
-    # Every flag is seen, but the refined corners of flag 3 are 0.3-0.4 px off (a
-    # systematic error on that oblique plate: the same without pixel noise). With a
+    # Every flag is seen, but the refined corners of flag 3 are 0.3-0.4 px off (the
+    # simulator's rendering: the same without pixel noise). With a
     # restart bound of 0.3 px every warm fit went to a cold start, which ended
     # NOT_CONVERGED too, so every estimate was withheld and the watchdog held the robot
     # there. The fit is right, and is estimated on every frame set.
