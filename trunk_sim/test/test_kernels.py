@@ -61,31 +61,79 @@ def test_two_plates_keep_each_others_sides():
 
 
 def _paint(img, segments=(), thickness=(), spheres=(), plate=None):
-    """Paint with kernels.paint: segments, then the plate (H, texture), then spheres."""
+    """Paint with kernels.paint: segments, then the plate (H, grid, quiet), then spheres."""
     n_seg, n_sph = len(segments), len(spheres)
-    h, atlas, side = (np.zeros((0, 3, 3)), np.zeros(0, np.uint8), 0) if plate is None else \
-        (plate[0][None], plate[1].ravel(), plate[1].shape[0])
+    h, grids, quiet = (np.zeros((0, 3, 3)), np.zeros((0, 8, 8)), 1.0) if plate is None else \
+        (plate[0][None], plate[1][None], plate[2])
     n_plates = h.shape[0]
     box = np.array([[0, 0, img.shape[1], img.shape[0]]] * n_plates, np.int64).reshape(-1, 4)
     paint(img, np.zeros((0, 0), np.uint16), np.arange(n_seg + n_plates + n_sph),
           np.array(segments, float).reshape(-1, 4),
           np.array(thickness, np.int64).reshape(-1, 2), h, box,
-          np.zeros((n_plates, 4, 2)), np.ones(n_plates, np.int64), atlas,
-          np.array([[0, side]] * n_plates, np.int64).reshape(-1, 2),
-          np.array(spheres, float).reshape(-1, 3), np.array([105, 150, 80, 120]),
-          np.array([65535, 65534]))
+          np.zeros((n_plates, 4, 2)), np.ones(n_plates, np.int64), grids,
+          np.zeros(n_plates, np.int64), quiet, np.array(spheres, float).reshape(-1, 3),
+          np.array([105, 150, 80, 120]), np.array([65535, 65534]))
 
 
-def test_a_plate_is_warped_exactly_as_opencv_warps_it():
+def _area_mean(H, grid, quiet, background, shape, sub=32):
+    """Return each pixel's mean of the plate over its square, from sub x sub points."""
+    cells = grid.shape[0] - 2
+    Hi = np.linalg.inv(H)
+    o = (np.arange(sub) + 0.5) / sub - 0.5
+    out = np.empty(shape)
+    xs = np.arange(shape[1], dtype=float)
+    for y in range(shape[0]):
+        X = np.broadcast_to(xs[:, None, None] + o[None, None, :], (shape[1], sub, sub))
+        Y = np.broadcast_to(y + o[None, :, None], (shape[1], sub, sub))
+        w = Hi[2, 0] * X + Hi[2, 1] * Y + Hi[2, 2]
+        u = (Hi[0, 0] * X + Hi[0, 1] * Y + Hi[0, 2]) / w
+        v = (Hi[1, 0] * X + Hi[1, 1] * Y + Hi[1, 2]) / w
+        on = (u >= -quiet) & (u < cells + quiet) & (v >= -quiet) & (v < cells + quiet)
+        iu = np.clip(np.floor(u).astype(int) + 1, 0, cells + 1)
+        iv = np.clip(np.floor(v).astype(int) + 1, 0, cells + 1)
+        out[y] = np.where(on, grid[iv, iu], background).mean(axis=(1, 2))
+    return out
+
+
+def test_a_plate_pixel_is_the_mean_of_the_plate_over_its_square():
+    # a marker-like grid (black border, random cells, white quiet ring) turned by 30
+    # degrees, 4.3 px a cell, in perspective, on a background of 60
     warm_up()
-    texture = np.random.default_rng(1).integers(0, 256, (24, 24)).astype(np.uint8)
-    H = np.array([[1.1, 0.2, 20.0], [-0.1, 0.9, 25.0], [0.002, -0.001, 1.0]])
-    expected = np.full((64, 64), 60, np.uint8)
-    cv2.warpPerspective(texture, H, (64, 64), dst=expected, flags=cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_TRANSPARENT)
+    rng = np.random.default_rng(1)
+    cells, quiet = 6, 1.0
+    grid = np.full((cells + 2, cells + 2), 235.0)
+    grid[1:-1, 1:-1] = np.where(rng.random((cells, cells)) < 0.5, 20.0, 235.0)
+    grid[1:-1, [1, -2]] = grid[[1, -2], 1:-1] = 20.0
+    c, s = 4.3 * np.cos(np.deg2rad(30.0)), 4.3 * np.sin(np.deg2rad(30.0))
+    H = np.array([[c, -s, 26.0], [s, c, 12.0], [0.004, -0.003, 1.0]])
     img = np.full((64, 64), 60, np.uint8)
-    _paint(img, plate=(H, texture))
-    assert_array_equal(img, expected)
+    _paint(img, plate=(H, grid, quiet))
+    expected = _area_mean(H, grid, quiet, 60.0, img.shape)
+    plate = expected != 60.0
+    diff = np.abs(img - expected)
+    assert plate.sum() > 1000
+    # the rounding, and the shares of the cells taken as products where a pixel holds
+    # a corner of cells: a few grey levels there, on a 215-level step
+    assert diff[plate].mean() < 0.5
+    assert np.percentile(diff[plate], 99) < 3.5
+    assert diff.max() < 16.0
+    # sampling the plate at the pixel centres instead is off by most of the step at
+    # its edges
+    centres = _area_mean(H, grid, quiet, 60.0, img.shape, sub=1)
+    assert np.abs(centres - expected)[plate].mean() > 5.0
+
+
+def test_a_plate_with_its_square_past_every_cell_takes_every_share():
+    # 0.9 px a cell: each pixel reaches across several cells (the general path)
+    warm_up()
+    rng = np.random.default_rng(2)
+    grid = np.where(rng.random((8, 8)) < 0.5, 20.0, 235.0)
+    H = np.array([[0.9, 0.2, 10.0], [-0.1, 0.8, 9.0], [0.0, 0.0, 1.0]])
+    img = np.full((24, 24), 60, np.uint8)
+    _paint(img, plate=(H, grid, 0.5))
+    expected = _area_mean(H, grid, 0.5, 60.0, img.shape)
+    diff = np.abs(img - expected)
+    assert diff.mean() < 1.0 and diff.max() < 16.0
 
 
 def test_tube_segments_and_spheres_are_opencvs_shapes_but_at_their_edges():

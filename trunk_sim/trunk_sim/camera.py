@@ -11,10 +11,13 @@ them.
 An image shows, on a plain background, the trunk's body as a shaded tube along the
 backbone (``TrunkModel.backbone``), obstacle spheres, and every marker that faces the
 camera: a white plate (the marker square and a quiet border of ``quiet_zone`` cells)
-carrying the marker's ArUco pattern from the MarkerSet's dictionary, warped in
-perspective from the marker's own pose. A collar is drawn as its plates only: the
-faces turned away from the camera are not drawn, and the front faces of a convex collar
-hide its back ones anyway. Nearer things are painted over farther ones (painter's order
+carrying the marker's ArUco pattern from the MarkerSet's dictionary, seen in
+perspective from the marker's own pose. Each pixel of a plate takes the mean of the
+plate over the pixel's square, as a camera's pixel integrates the light that falls on
+it (``kernels._plate``): an edge's grey levels then place it to hundredths of a pixel,
+where sampling at the pixel centres would leave tenths. A collar is drawn as its
+plates only: the faces turned away from the camera are not drawn, and the front faces
+of a convex collar hide its back ones anyway. Nearer things are painted over farther ones (painter's order
 by depth, corrected by the drawn plates' planes, see ``kernels.paint_order``).
 
 With distortion the scene is rendered in the ideal (undistorted) pinhole image and
@@ -50,7 +53,6 @@ _NEAR = 1e-3  # m: points nearer the camera plane than this are not drawn
 _SHADES = np.array([105, 150, 80, 120], np.int64)    # tube, highlight; sphere, highlight
 _LABELS = np.array([65535, 65534], np.int64)         # tube, sphere; marker i: i + 1
 _NO_LABELS = np.zeros((0, 0), np.uint16)            # kernels.paint's "no label image"
-_LEVELS = (1, 2, 4, 8, 16, 32, 64)          # pattern mip levels (px per cell)
 _AHEAD = np.array([0.0, 0.0, 1.0])         # stands in for points behind the camera
 _SEGMENT_EXTENT = np.array([0, 1, 1, 1])   # a tube segment's bounding points: its ends
 MAX_SPHERE_IMAGES = 64.0
@@ -154,29 +156,21 @@ def _aruco_dictionary(name: str):
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
 
 
-def marker_pattern(marker_id: int, cell_px: int, quiet_zone: float = 1.0,
-                   black: int = 20, white: int = 235, dictionary: str = 'DICT_4X4_50'
-                   ) -> Tuple[np.ndarray, float]:
+def marker_grid(marker_id: int, black: int = 20, white: int = 235,
+                dictionary: str = 'DICT_4X4_50') -> np.ndarray:
     """
-    Return the plate image of one ArUco marker and its border width.
+    Return the grey levels of one ArUco marker's plate, one per cell.
 
-    Returns
-    -------
-    plate : (T, T) uint8
-        The marker (side ``cells * cell_px`` px, ``cells`` from ``dictionary_cells``)
-        on a white border ``b`` px wide, T = cells * cell_px + 2 b.
-    b : float
-        Border width (px); the marker square spans [b - 0.5, b + cells cell_px - 0.5]
-        in pixel-centre coordinates.
-
+    A (C + 2, C + 2) uint8 array: the marker's C x C cells (C from
+    ``dictionary_cells``, its black border included) and a white ring around them, the
+    plate's quiet border (whatever its width: ``TrunkCamera``'s ``quiet_zone``).
     """
-    side = dictionary_cells(dictionary) * int(cell_px)
+    cells = dictionary_cells(dictionary)
     marker = cv2.aruco.generateImageMarker(_aruco_dictionary(dictionary), int(marker_id),
-                                           side, borderBits=1)
-    b = int(round(quiet_zone * cell_px))
-    plate = np.full((side + 2 * b, side + 2 * b), white, np.uint8)
-    plate[b:b + side, b:b + side] = np.where(marker > 127, white, black).astype(np.uint8)
-    return plate, float(b)
+                                           cells, borderBits=1)
+    grid = np.full((cells + 2, cells + 2), white, np.uint8)
+    grid[1:-1, 1:-1] = np.where(marker > 127, white, black).astype(np.uint8)
+    return grid
 
 
 def one_camera(K, width: int, height: int, R0, x0, marker_size: float,
@@ -308,12 +302,9 @@ class TrunkCamera:
             square_corners(size), square_corners(size + 2.0 * g),
             square_corners(size + 2.0 * self.occlusion_margin * g), np.zeros((1, 3))])
             for size, g in zip(self._sizes, grow)])                        # (M, 13, 3)
-        # every plate texture drawn so far, one after another (kernels.paint's atlas), and
-        # per marker and level (_LEVELS) its offset there, side and border (side 0: not
-        # made yet)
-        self._atlas = np.zeros(0, np.uint8)
-        self._textures = np.zeros((len(markers.markers), len(_LEVELS), 3), np.int64)
-        self._cell_px = self._cells * np.array(_LEVELS, np.int64)   # marker side per level
+        # every marker's plate grid (kernels.paint's grids, in the markers' order)
+        self._grids = np.stack([marker_grid(m.id, dictionary=markers.dictionary)
+                                for m in markers.markers]).astype(np.float64)
         self._maps = self._distortion_maps() if camera.has_distortion else None
 
     # -------------------------------------------------------------- construction
@@ -394,13 +385,6 @@ class TrunkCamera:
         up = np.clip(noise, 0, 255).astype(np.uint8)
         down = np.clip(-noise, 0, 255).astype(np.uint8)
         return up, down
-
-    def _make_texture(self, index: int, level: int) -> None:
-        """Append marker ``index``'s plate at level ``level`` (``_LEVELS``) to the atlas."""
-        plate, b = marker_pattern(self.markers.markers[index].id, _LEVELS[level],
-                                  self.quiet_zone, dictionary=self.markers.dictionary)
-        self._textures[index, level] = self._atlas.size, plate.shape[0], int(b)
-        self._atlas = np.concatenate([self._atlas, plate.ravel()])
 
     def _distortion_maps(self) -> Tuple[np.ndarray, np.ndarray]:
         """Return remap maps: for each distorted pixel, where it lies in the ideal image."""
@@ -517,10 +501,10 @@ class TrunkCamera:
 
         The items, in ``kernels.paint_order``'s order, are painted by ``kernels.paint``
         as OpenCV's LINE_8 shapes with 1/16 px ends would be: each tube segment a thick
-        line with round ends (``_SHADES``) and a thinner highlight along it, each plate
-        its texture warped in perspective (bilinear, cv2.warpPerspective's), each
-        sphere a disc with a highlight; in the label image the tube, the spheres and
-        each plate's quad.
+        line with round ends (``_SHADES``) and a thinner highlight along it, each
+        sphere a disc with a highlight; each plate its grid of cells (``marker_grid``)
+        in perspective, area-sampled; in the label image the tube, the spheres and each
+        plate's quad.
         """
         cam = self.camera
         K = cam.K
@@ -574,7 +558,8 @@ class TrunkCamera:
         depths.append(t[drawn, 2])
         extent.append(pts[drawn, 4:8])
         pads.append(np.zeros(drawn.size))
-        plate_h, boxes, quads, textures = self._plate_warps(drawn, R, t, ideal)
+        plate_h, boxes, quads = kernels.plate_warps(K, R, t, ideal, drawn, self._sizes,
+                                                    self._cells, W, H)
 
         # obstacles that can appear in the image: centre and radius (px, to 1/16 px)
         mc, radii, r_px = self._spheres_in_view(spheres)
@@ -593,28 +578,9 @@ class TrunkCamera:
                                     np.concatenate(pads), seg.size + np.arange(drawn.size),
                                     normal[drawn], t[drawn])
         kernels.paint(img, _NO_LABELS if lab is None else lab, order, segments, thickness,
-                      plate_h, boxes, quads, drawn + 1, self._atlas, textures, disc,
-                      _SHADES, _LABELS)
+                      plate_h, boxes, quads, drawn + 1, self._grids, drawn,
+                      self.quiet_zone, disc, _SHADES, _LABELS)
         return img, lab, codes.tolist(), marker_px, ideal[:, 8:12]
-
-    def _plate_warps(self, drawn: np.ndarray, R: np.ndarray, t: np.ndarray,
-                     ideal: np.ndarray) -> Tuple[np.ndarray, ...]:
-        """
-        Return, per drawn marker, what ``kernels.paint`` takes to draw its plate.
-
-        ``kernels.plate_warps``' homographies, boxes, quads and textures; the textures
-        a frame uses first are made here (and the kernel run again).
-        """
-        cam = self.camera
-        args = (cam.K, R, t, ideal, drawn, self._sizes, self._cell_px, self._textures,
-                cam.width, cam.height)
-        level, plate_h, boxes, quads, tex = kernels.plate_warps(*args)
-        missing = np.flatnonzero(tex[:, 1] == 0)
-        if missing.size:
-            for j in missing.tolist():
-                self._make_texture(int(drawn[j]), int(level[j]))
-            level, plate_h, boxes, quads, tex = kernels.plate_warps(*args)
-        return plate_h, boxes, quads, tex
 
     def _uncovered(self, lab, quad, label) -> bool:
         x0 = max(int(np.floor(quad[:, 0].min())) - 1, 0)

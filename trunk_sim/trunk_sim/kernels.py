@@ -149,15 +149,9 @@ def _disc(img, cx, cy, r, value):
 
 
 @njit(cache=True)
-def _f32(x):
-    """Return x as float32 (OpenCV's warps compute in float32)."""
-    return np.float32(x)
-
-
-@njit(cache=True)
 def _quad_of(H, lo, hi):
     """
-    Return the image (4, 2) of the texture square [lo, hi]^2 under ``H``.
+    Return the image (4, 2) of the square [lo, hi]^2 (grid coordinates) under ``H``.
 
     Or a (0, 2) array where a corner is not in front (w <= 0): no bound then.
     """
@@ -218,23 +212,87 @@ def _row_span(quad, y, x0, x1, reach):
 
 
 @njit(cache=True)
-def _tap(atlas, offset, side, x, y, own):
-    """Return texel (x, y) of the texture at ``offset``, or ``own`` off the texture."""
-    if x >= 0 and y >= 0 and x < side and y < side:
-        return np.float32(atlas[offset + y * side + x])
-    return own
+def _edge(s, cells, quiet):
+    """Return the lower edge of strip ``s`` of a plate's grid (cell units, see _plate)."""
+    if s <= 0:
+        return -quiet
+    if s > cells + 1:
+        return cells + quiet
+    return float(s - 1)
 
 
 @njit(cache=True)
-def _plate(img, lab, H, box, quad, label, atlas, offset, side):
-    """
-    Warp one plate's texture into ``img`` (and its label into ``lab``).
+def _strip(c, cells):
+    """Return the strip of the plate's grid that coordinate ``c`` lies in (clamped)."""
+    return min(max(int(np.floor(c)) + 1, 0), cells + 1)
 
-    As cv2.warpPerspective (OpenCV 5) with INTER_LINEAR and BORDER_TRANSPARENT does:
-    ``H`` maps texture px to image px; each pixel of ``box`` (x0, y0, x1, y1, ends
-    excluded) whose source point H^-1 (x, y) (float32, as OpenCV's) lies within 1 px of
-    the texture takes the bilinear sample there, rounded, the taps off the texture
-    reading the pixel's own value.
+
+@njit(cache=True)
+def _strip_or_off(c, cells, quiet):
+    """Return ``_strip``'s strip, or -1 / cells + 2 below / above the plate."""
+    if c < -quiet:
+        return -1
+    if c >= cells + quiet:
+        return cells + 2
+    return _strip(c, cells)
+
+
+@njit(cache=True)
+def _spread(s, p, r):
+    """
+    Return P(X + Y <= s) for X, Y uniform on [-p/2, p/2], [-r/2, r/2], p >= r >= 0.
+
+    The share of a pixel's square whose grid coordinate (locally affine, with
+    derivatives p and r along the image axes) lies below the pixel centre's plus s.
+    """
+    a, b = 0.5 * (p - r), 0.5 * (p + r)
+    if s <= -b:
+        return 0.0
+    if s >= b:
+        return 1.0
+    if s < -a:
+        return (s + b) * (s + b) / (2.0 * p * r)
+    if s > a:
+        return 1.0 - (b - s) * (b - s) / (2.0 * p * r)
+    return 0.5 + s / p
+
+
+@njit(cache=True)
+def _shares(c, p, r, s0, s1, cells, quiet, out):
+    """
+    Fill ``out[s0:s1 + 1]`` with the pixel's share in each of those strips, one axis.
+
+    ``c`` is the pixel centre's coordinate, ``p`` >= ``r`` the magnitudes of its
+    derivatives along the image's axes (``_spread``); the strips s0 .. s1 hold the
+    pixel's whole extent there. Returns their total (below 1 where the pixel reaches
+    off the plate).
+    """
+    total = 0.0
+    below = _spread(_edge(s0, cells, quiet) - c, p, r)
+    for s in range(s0, s1 + 1):
+        above = _spread(_edge(s + 1, cells, quiet) - c, p, r)
+        out[s] = above - below
+        total += above - below
+        below = above
+    return total
+
+
+@njit(cache=True)
+def _plate(img, lab, H, box, quad, label, grid, quiet):
+    """
+    Paint one plate into ``img`` (and its label into ``lab``), area-sampled.
+
+    The plate is a grid of uniform cells: ``grid`` (cells + 2 square, grey levels), the
+    marker's cells in the middle and its quiet border as the outer ring. ``H`` maps
+    grid coordinates (u, v) to image px; u, v in [0, cells] span the marker square,
+    and the ring reaches ``quiet`` cells past it. Each pixel takes the mean of the
+    plate over its own square (and the pixel's previous value where the square
+    reaches off the plate), as a camera's pixel integrates the light over its area.
+    The map is taken as affine across a pixel, with the plate centre's derivatives
+    (the pixel's square spans the same extent of the grid everywhere on the plate),
+    and the share of a cell as the product of the shares of its column and its row:
+    exact along a cell's sides, and off by a few grey levels at most where a pixel
+    holds a corner of cells.
     """
     a, b, c = H[0, 0], H[0, 1], H[0, 2]
     d, e, f = H[1, 0], H[1, 1], H[1, 2]
@@ -242,39 +300,82 @@ def _plate(img, lab, H, box, quad, label, atlas, offset, side):
     det = a * (e * k - f * h) - b * (d * k - f * g) + c * (d * h - e * g)
     if det == 0.0 or not np.isfinite(det):
         return
-    # H^-1 in float32 scalars (the adjugate over the determinant)
-    r = 1.0 / det
-    m0, m1, m2 = _f32((e * k - f * h) * r), _f32((c * h - b * k) * r), _f32((b * f - c * e) * r)
-    m3, m4, m5 = _f32((f * g - d * k) * r), _f32((a * k - c * g) * r), _f32((c * d - a * f) * r)
-    m6, m7, m8 = _f32((d * h - e * g) * r), _f32((b * g - a * h) * r), _f32((a * e - b * d) * r)
-    top = np.float32(side)
-    # the image of the texture square grown by 1 px bounds the pixels drawn: each row
-    # is only visited across it (a pixel of margin either side; the test below decides)
-    span = _quad_of(H, -1.0, float(side))
+    r = 1.0 / det     # H^-1: the adjugate over the determinant
+    m0, m1, m2 = (e * k - f * h) * r, (c * h - b * k) * r, (b * f - c * e) * r
+    m3, m4, m5 = (f * g - d * k) * r, (a * k - c * g) * r, (c * d - a * f) * r
+    m6, m7, m8 = (d * h - e * g) * r, (b * g - a * h) * r, (a * e - b * d) * r
+    cells = grid.shape[0] - 2
+    lo, hi = -quiet, cells + quiet
+    # the derivatives of (u, v) along the image's x and y at the plate's centre, and
+    # from them the extent of a pixel's square in the grid: along u, the sum of two
+    # uniform spreads pu >= ru (_spread), reaching bu either side of its centre's u
+    u = v = 0.5 * cells
+    wz = g * u + h * v + k
+    cx, cy = (a * u + b * v + c) / wz, (d * u + e * v + f) / wz
+    iw = 1.0 / (m6 * cx + m7 * cy + m8)
+    ux, uy = (m0 - u * m6) * iw, (m1 - u * m7) * iw
+    vx, vy = (m3 - v * m6) * iw, (m4 - v * m7) * iw
+    pu, ru = max(abs(ux), abs(uy)), min(abs(ux), abs(uy))
+    pv, rv = max(abs(vx), abs(vy)), min(abs(vx), abs(vy))
+    bu, bv = 0.5 * (pu + ru), 0.5 * (pv + rv)
+    if not (np.isfinite(bu) and np.isfinite(bv)):
+        return
+    # where a pixel is narrower than every strip, it reaches across one edge at most
+    # along each axis: four cells, of a grid ringed with -1 (off the plate: the
+    # pixel's own value)
+    narrow = min(1.0, quiet)
+    four = 2.0 * bu < narrow and 2.0 * bv < narrow
+    ringed = np.full((cells + 4, cells + 4), -1.0)
+    ringed[1:-1, 1:-1] = grid
+    share_u = np.zeros(cells + 2)
+    share_v = np.zeros(cells + 2)
+    # the pixels whose square can reach the plate: within a pixel of its image, each
+    # row visited only across it (_row_span's pixel of margin either side)
+    span = _quad_of(H, lo, hi)
     for y in range(box[1], box[3]):
-        fy = np.float32(y)
-        xa, xb = _row_span(span, y, box[0], box[2], 0.0)
+        xa, xb = _row_span(span, y, box[0], box[2], 1.0)
         for x in range(xa, xb):
-            fx = np.float32(x)
-            wz = m6 * fx + m7 * fy + m8
-            u = (m0 * fx + m1 * fy + m2) / wz
-            v = (m3 * fx + m4 * fy + m5) / wz
-            if not (u > -1.0 and u < top and v > -1.0 and v < top):
+            wz = m6 * x + m7 * y + m8
+            if not wz != 0.0:
+                continue
+            iw = 1.0 / wz
+            u = (m0 * x + m1 * y + m2) * iw
+            v = (m3 * x + m4 * y + m5) * iw
+            if not (u + bu > lo and u - bu < hi and v + bv > lo and v - bv < hi):
                 continue                                  # (also NaN)
-            sx, sy = int(np.floor(u)), int(np.floor(v))
-            ax, ay = u - sx, v - sy
-            if 0 <= sx < side - 1 and 0 <= sy < side - 1:     # the 2 x 2 taps inside
-                at = offset + sy * side + sx
-                t00, t01 = np.float32(atlas[at]), np.float32(atlas[at + 1])
-                t10, t11 = np.float32(atlas[at + side]), np.float32(atlas[at + side + 1])
-            else:
-                own = np.float32(img[y, x])
-                t00 = _tap(atlas, offset, side, sx, sy, own)
-                t01 = _tap(atlas, offset, side, sx + 1, sy, own)
-                t10 = _tap(atlas, offset, side, sx, sy + 1, own)
-                t11 = _tap(atlas, offset, side, sx + 1, sy + 1, own)
-            value = (1 - ay) * ((1 - ax) * t00 + ax * t01) + ay * ((1 - ax) * t10 + ax * t11)
-            img[y, x] = int(np.rint(value))
+            own = np.float64(img[y, x])
+            if four:
+                # the strips (ringed's index) the square's ends lie in, along u and v
+                u0 = _strip_or_off(u - bu, cells, quiet) + 1
+                u1 = _strip_or_off(u + bu, cells, quiet) + 1
+                v0 = _strip_or_off(v - bv, cells, quiet) + 1
+                v1 = _strip_or_off(v + bv, cells, quiet) + 1
+                g00, g01 = ringed[v0, u0], ringed[v0, u1]
+                g10, g11 = ringed[v1, u0], ringed[v1, u1]
+                g00 = own if g00 < 0.0 else g00
+                g01 = own if g01 < 0.0 else g01
+                g10 = own if g10 < 0.0 else g10
+                g11 = own if g11 < 0.0 else g11
+                if g00 == g01 and g00 == g10 and g00 == g11:
+                    img[y, x] = int(np.rint(g00))
+                    continue
+                # the shares past the edge above strip 0 (none where both are one)
+                wu = 1.0 - _spread(_edge(u0, cells, quiet) - u, pu, ru)
+                wv = 1.0 - _spread(_edge(v0, cells, quiet) - v, pv, rv)
+                value = (1.0 - wv) * ((1.0 - wu) * g00 + wu * g01) + \
+                    wv * ((1.0 - wu) * g10 + wu * g11)
+                img[y, x] = int(np.rint(value))
+                continue
+            # every strip the square reaches into, each with its share
+            u0, u1 = _strip(u - bu, cells), _strip(u + bu, cells)
+            v0, v1 = _strip(v - bv, cells), _strip(v + bv, cells)
+            tu = _shares(u, pu, ru, u0, u1, cells, quiet, share_u)
+            tv = _shares(v, pv, rv, v0, v1, cells, quiet, share_v)
+            value = (1.0 - tu * tv) * own
+            for j in range(v0, v1 + 1):
+                for i in range(u0, u1 + 1):
+                    value += share_v[j] * share_u[i] * grid[j, i]
+            img[y, x] = int(np.rint(min(max(value, 0.0), 255.0)))
     if lab.shape[0] == 0:
         return
     # the label: pixel centres inside the quad (either winding), grown by _GROW px;
@@ -303,7 +404,7 @@ def _plate(img, lab, H, box, quad, label, atlas, offset, side):
 
 @njit(cache=True)
 def paint(img, lab, order, segments, thickness, plate_h, boxes, quads, plate_labels,
-          atlas, textures, spheres, shades, labels):
+          grids, plate_grids, quiet, spheres, shades, labels):
     """
     Paint a frame's items into ``img`` (and ``lab``) in ``order``.
 
@@ -323,17 +424,20 @@ def paint(img, lab, order, segments, thickness, plate_h, boxes, quads, plate_lab
     thickness : (S, 2) int64
         Each segment's outer and highlight thickness (px, as cv2.line's).
     plate_h : (P, 3, 3)
-        Homography texture px -> image px of each plate.
+        Homography grid coordinates -> image px of each plate (``_plate``).
     boxes : (P, 4) int64
         Image region x0, y0, x1, y1 (ends excluded) each plate is warped into.
     quads : (P, 4, 2)
         Each plate's corners (px), its label's shape.
     plate_labels : (P,) int64
         Each plate's label value.
-    atlas : (A,) uint8
-        The textures, square, row-major, one after another.
-    textures : (P, 2) int64
-        Each plate's texture: its offset in ``atlas`` and its side (px).
+    grids : (G, C + 2, C + 2)
+        Plate grids (``_plate``): grey levels of the C x C marker cells and the ring of
+        the quiet border around them.
+    plate_grids : (P,) int64
+        Each plate's grid in ``grids``.
+    quiet : float
+        The quiet border's width (cells).
     spheres : (K, 3)
         Each sphere's image centre x, y and radius (px).
     shades : (4,) int64
@@ -355,8 +459,8 @@ def paint(img, lab, order, segments, thickness, plate_h, boxes, quads, plate_lab
                 _line(lab, x0, y0, x1, y1, outer, labels[0])
         elif item < n_seg + n_plates:
             p = item - n_seg
-            _plate(img, lab, plate_h[p], boxes[p], quads[p], plate_labels[p], atlas,
-                   textures[p, 0], textures[p, 1])
+            _plate(img, lab, plate_h[p], boxes[p], quads[p], plate_labels[p],
+                   grids[plate_grids[p]], quiet)
         else:
             cx, cy, r = spheres[item - n_seg - n_plates]
             _disc(img, cx, cy, r, shades[2])
@@ -367,7 +471,7 @@ def paint(img, lab, order, segments, thickness, plate_h, boxes, quads, plate_lab
 
 
 @njit(cache=True)
-def plate_warps(K, R, t, ideal, drawn, sizes, cell_px, textures, width, height):
+def plate_warps(K, R, t, ideal, drawn, sizes, cells, width, height):
     """
     Return, per drawn marker, what ``paint`` takes to draw its plate.
 
@@ -383,52 +487,30 @@ def plate_warps(K, R, t, ideal, drawn, sizes, cell_px, textures, width, height):
         The markers drawn.
     sizes : (M,)
         Marker sides (m).
-    cell_px : (L,) int64
-        A marker's side in texture px at each texture level (cells times px a cell).
-    textures : (M, L, 3) int64
-        Per marker and level: texture offset in the atlas, side, border (side 0: not
-        made yet).
+    cells : int
+        Cells along a marker's side.
     width, height : int
         Image size.
 
     Returns
     -------
-    level : (P,) int64
-        The texture level: the finest whose marker side is no smaller than the
-        marker's in the image (its largest coordinate extent along a side).
     plate_h : (P, 3, 3)
-        Homography texture px -> image px: K [r1 r2 t] A, A texture px -> marker plane.
+        Homography grid coordinates -> image px: K [r1 r2 t] A, A the grid (u, v),
+        u, v in [0, cells] over the marker square, to the marker plane.
     boxes : (P, 4) int64
         Image region x0, y0, x1, y1 (ends excluded): the plate's corners' box, a pixel
         wider (two past the ends), within the image; empty off it or where non-finite.
     quads : (P, 4, 2)
         The plate's corners (px, within +-1e6), its label's shape.
-    tex : (P, 2) int64
-        Texture offset and side; side 0 where that level's texture is not made yet
-        (then make it and call again).
 
     """
     n = drawn.shape[0]
-    n_levels = cell_px.shape[0]
-    level = np.empty(n, np.int64)
     plate_h = np.zeros((n, 3, 3))
     boxes = np.zeros((n, 4), np.int64)
     quads = np.empty((n, 4, 2))
-    tex = np.empty((n, 2), np.int64)
     limits = (width, height)
     for j in range(n):
         m = drawn[j]
-        side = 1.0
-        for i in range(4):
-            for c in range(2):
-                d = abs(ideal[m, (i + 1) % 4, c] - ideal[m, i, c])
-                side = np.nan if np.isnan(d) or np.isnan(side) else max(side, d)
-        lv = 0
-        while lv < n_levels - 1 and not cell_px[lv] >= side:   # (NaN: the coarsest)
-            lv += 1
-        level[j] = lv
-        offset, tside, border = textures[m, lv, 0], textures[m, lv, 1], textures[m, lv, 2]
-        tex[j, 0], tex[j, 1] = offset, tside
         for c in range(2):
             lo, hi = np.inf, -np.inf
             finite = True
@@ -443,9 +525,10 @@ def plate_warps(K, R, t, ideal, drawn, sizes, cell_px, textures, width, height):
                 boxes[j, c + 2] = int(min(max(np.ceil(hi) + 2.0, 0.0), limits[c]))
         boxes[j, 2] = max(boxes[j, 2], boxes[j, 0])
         boxes[j, 3] = max(boxes[j, 3], boxes[j, 1])
-        # texture px (x, y) -> marker plane (step x - off, off - step y, 1)
-        step = sizes[m] / cell_px[lv]
-        off = 0.5 * sizes[m] + (border - 0.5) * step
+        # grid (u, v) -> marker plane (step u - half, half - step v, 1): u right and v
+        # down from the marker's top-left corner (OpenCV's first)
+        step = sizes[m] / cells
+        half = 0.5 * sizes[m]
         for r in range(3):
             # row r of K [r1 r2 t]
             p0 = K[r, 0] * R[m, 0, 0] + K[r, 1] * R[m, 1, 0] + K[r, 2] * R[m, 2, 0]
@@ -453,8 +536,8 @@ def plate_warps(K, R, t, ideal, drawn, sizes, cell_px, textures, width, height):
             p2 = K[r, 0] * t[m, 0] + K[r, 1] * t[m, 1] + K[r, 2] * t[m, 2]
             plate_h[j, r, 0] = p0 * step
             plate_h[j, r, 1] = -p1 * step
-            plate_h[j, r, 2] = -p0 * off + p1 * off + p2
-    return level, plate_h, boxes, quads, tex
+            plate_h[j, r, 2] = -p0 * half + p1 * half + p2
+    return plate_h, boxes, quads
 
 
 def warm_up() -> None:
@@ -465,20 +548,17 @@ def warm_up() -> None:
                 np.array([[0.0, 0.0, -1.0]]), np.array([[0.0, 0.0, 2.0]]))
     paint_order(np.array([1.0]), extents[:1], np.zeros(1), np.zeros(0, np.int64),
                 np.zeros((0, 3)), np.zeros((0, 3)))
-    textures = np.zeros((1, 2, 3), np.int64)
-    textures[0, 0] = 0, 4, 1
     fixed = np.eye(3)
     fixed.flags.writeable = False       # a CameraModel's K is read-only
     for K in (np.eye(3), fixed):
         plate_warps(K, np.eye(3).reshape(1, 3, 3), np.array([[0.0, 0.0, 1.0]]),
-                    np.zeros((1, 8, 2)), np.zeros(1, np.int64), np.ones(1),
-                    np.array([6, 12], np.int64), textures, 8, 8)
+                    np.zeros((1, 8, 2)), np.zeros(1, np.int64), np.ones(1), 6, 8, 8)
     img = np.zeros((8, 8), np.uint8)
     h = np.eye(3).reshape(1, 3, 3)
     for lab in (np.zeros((8, 8), np.uint16), np.zeros((0, 0), np.uint16)):
         paint(img, lab, np.arange(3, dtype=np.int64), np.array([[1.0, 1.0, 6.0, 5.0]]),
               np.array([[3, 1]], np.int64), h, np.array([[0, 0, 4, 4]], np.int64),
               np.array([[[0.0, 0.0], [3.0, 0.0], [3.0, 3.0], [0.0, 3.0]]]),
-              np.array([1], np.int64), np.full(16, 200, np.uint8),
-              np.array([[0, 4]], np.int64), np.array([[4.0, 4.0, 2.0]]),
+              np.array([1], np.int64), np.full((1, 4, 4), 200.0),
+              np.zeros(1, np.int64), 1.0, np.array([[4.0, 4.0, 2.0]]),
               np.array([1, 2, 3, 4], np.int64), np.array([5, 6], np.int64))

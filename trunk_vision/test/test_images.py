@@ -41,6 +41,27 @@ def test_corner_refinement_beats_aruco(rendered):
     assert np.median(ours) < 0.25 * np.median(raw)
 
 
+def test_noise_free_rendered_corners_are_refined_to_the_truth():
+    # The renderer samples each pixel over its square, as a camera does: the refined
+    # corners then come within hundredths of a pixel of the truth. (Sampled at the
+    # pixel centres, as before 2026-12-18, they were 0.041 px off at the median and
+    # 0.148 px at p90 on these shapes: the rendering's error, not the detector's.)
+    cfg = RobotConfig.from_yaml(ONE_CAMERA)
+    model = cfg.model()
+    cam = TrunkCamera.from_config(cfg, noise_sigma=0.0)
+    detector = MarkerDetector(ids=range(1, model.n_sections + 1))
+    rng = np.random.default_rng(7)
+    errors = []
+    for _ in range(60):
+        frame = cam.render_frame(model.sample_q(rng))
+        for s, c in detector.detect(frame.image).corners.items():
+            if frame.seen()[s]:
+                errors += list(np.linalg.norm(c - frame.corners[s], axis=1))
+    assert len(errors) >= 200
+    assert np.median(errors) < 0.02
+    assert np.percentile(errors, 90) < 0.08
+
+
 def test_detector_rejects_and_refines():
     cfg = RobotConfig.from_yaml(ONE_CAMERA)
     cam = TrunkCamera.from_config(cfg, seed=1)

@@ -114,9 +114,9 @@ def test_a_warm_fit_under_two_unseen_flags_converges_and_claims_only_what_it_see
 def test_a_plate_seen_obliquely_does_not_send_a_correct_fit_to_cold_starts():
     # A pose that stopped the robot for good in a real-time run of bench_loop (one
     # camera at 955 Hz): holding home, the controller had bent sections 2-4 a little.
-    # Every flag is seen, but the refined corners of flag 3 are 0.3-0.4 px off (the
-    # simulator's rendering: the same without pixel noise). With a
-    # restart bound of 0.3 px every warm fit went to a cold start, which ended
+    # Every flag is seen. The renderer of then sampled pixels at their centres, which
+    # left flag 3's refined corners 0.3-0.4 px off, both long sides tilted the same way.
+    # With a restart bound of 0.3 px every warm fit went to a cold start, which ended
     # NOT_CONVERGED too, so every estimate was withheld and the watchdog held the robot
     # there. The fit is right, and is estimated on every frame set.
     config = RobotConfig.from_yaml(one_camera_config_path())
@@ -136,10 +136,19 @@ def test_a_plate_seen_obliquely_does_not_send_a_correct_fit_to_cold_starts():
     for out in outs[1:]:
         assert out.q is not None, out.status
         assert np.linalg.norm(model.tip_frame(out.q)[:3, 3] - model.tip_frame(q)[:3, 3]) < 1e-3
+    # The images now put every corner within hundredths of a pixel; the case is flag 3
+    # turned by 0.04 rad about its centre (0.6-0.7 px at its corners, 0.35 px RMS after
+    # the fit), such as optics can leave. A restart bound of 0.3 px fails this.
     det = pipeline.track('camera', frame.image, pipeline.expected(q)['camera'])
+    corners = det.corners[3]
+    centre = corners.mean(axis=0)
+    c, s = np.cos(0.04), np.sin(0.04)
+    det.corners[3] = centre + (corners - centre) @ np.array([[c, s], [-s, c]])
     fit = pipeline.fit(*pipeline.observations({'camera': det}), q)
     assert fit.status is EstimateStatus.OK and not pipeline.needs_cold_start(fit)
-    assert max(fit.marker_rms.values()) > 0.3       # the case: one plate's corners are off
+    assert fit.marker_rms[('camera', 3)] > 0.3
+    tip = model.tip_frame(fit.q)[:3, 3] - model.tip_frame(q)[:3, 3]
+    assert np.linalg.norm(tip) < 2e-3
 
 
 class _StubDetector:

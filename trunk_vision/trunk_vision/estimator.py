@@ -54,12 +54,13 @@ RESTART_PX = 1.0
 """
 The default ``restart_px``: a warm fit that leaves some marker's corners off by more
 than this RMS (px) is retried from a cold start. Correct fits of rendered shapes leave
-their worst marker off by up to 0.7 px (the single camera) and 0.9 px (the default
-set) at noise 1, an error that stays without pixel noise. In test_pipeline's case
-(0.3-0.4 px at two corners of a plate seen obliquely) it is the simulator's rendering:
-a 4 x 4 area-sampled rendering of that pose gives 0.03 px. Warm fits on a wrong branch
-leave markers off by pixels. A tighter bound sends correct fits to cold starts that end
-NOT_CONVERGED as well, and the estimate is withheld for as long as the plate is seen so.
+their worst marker off by up to 0.76 px (the single camera) and 0.93 px (the default
+set) at noise 1: markers whose corners the detector could not refine keep ArUco's
+(a small plate seen obliquely, mostly). A camera's optics can leave a plate's corners
+some tenths of a pixel off as well (test_pipeline has such a case). Warm fits on a
+wrong branch leave markers off by pixels. A tighter bound sends correct fits to cold
+starts that end NOT_CONVERGED as well, and the estimate is withheld for as long as the
+plate is seen so.
 """
 
 
