@@ -17,8 +17,9 @@ plate over the pixel's square, as a camera's pixel integrates the light that fal
 it (``kernels._plate``): an edge's grey levels then place it to hundredths of a pixel,
 where sampling at the pixel centres would leave tenths. A collar is drawn as its
 plates only: the faces turned away from the camera are not drawn, and the front faces
-of a convex collar hide its back ones anyway. Nearer things are painted over farther ones (painter's order
-by depth, corrected by the drawn plates' planes, see ``kernels.paint_order``).
+of a convex collar hide its back ones anyway. Nearer things are painted over farther
+ones (painter's order by depth, corrected by the drawn plates' planes, see
+``kernels.paint_order``).
 
 With distortion the scene is rendered in the ideal (undistorted) pinhole image and
 then remapped through maps precomputed with ``CameraModel.undistort_pixels``, so the

@@ -291,8 +291,8 @@ def _plate(img, lab, H, box, quad, label, grid, quiet):
     The map is taken as affine across a pixel, with the plate centre's derivatives
     (the pixel's square spans the same extent of the grid everywhere on the plate),
     and the share of a cell as the product of the shares of its column and its row:
-    exact along a cell's sides, and off by a few grey levels at most where a pixel
-    holds a corner of cells.
+    exact along a cell's sides, and off by up to about ten grey levels (of a step of
+    215) where a pixel holds a corner of cells.
     """
     a, b, c = H[0, 0], H[0, 1], H[0, 2]
     d, e, f = H[1, 0], H[1, 1], H[1, 2]
