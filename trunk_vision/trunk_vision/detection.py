@@ -34,7 +34,7 @@ lost; ``detect`` finds it again.
 from dataclasses import dataclass, field
 import enum
 import inspect
-from typing import Dict, Iterable, List, Mapping, Optional, Tuple
+from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -317,6 +317,10 @@ class MarkerDetector:
             extra.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
             self._detectors.append(cv2.aruco.ArucoDetector(self.dictionary, extra))
         self._bits: Dict[int, np.ndarray] = {}
+        # the stacked cells of the id lists track() was given: a camera's list changes
+        # only when a marker comes or goes, and stacking them costs a tenth of the
+        # compiled tracking of four markers
+        self._stacked_bits: Dict[Tuple[int, ...], np.ndarray] = {}
         # cell centres of the marker in the unit square, row by row: (cells^2, 2)
         g = (np.arange(self.cells) + 0.5) / self.cells
         gx, gy = np.meshgrid(g, g)
@@ -397,6 +401,17 @@ class MarkerDetector:
         status = DetectionStatus.OK if corners else DetectionStatus.NO_MARKERS
         return Detection(corners, raw_corners, refined, (), rejected, True, status)
 
+    def _bits_of(self, marker_ids: Sequence[int]) -> np.ndarray:
+        """Return the ids' cells stacked, (M, cells^2) bool (cached per id list)."""
+        key = tuple(marker_ids)
+        bits = self._stacked_bits.get(key)
+        if bits is None:
+            if len(self._stacked_bits) >= 256:       # bounded: id lists seen long ago go
+                self._stacked_bits.clear()
+            bits = np.stack([self._expected_bits(i) for i in key])
+            self._stacked_bits[key] = bits
+        return bits
+
     def read_errors(self, img: np.ndarray, marker_ids: Iterable[int], corners: np.ndarray,
                     dark: np.ndarray, bright: np.ndarray) -> np.ndarray:
         """
@@ -423,9 +438,8 @@ class MarkerDetector:
         marker_ids = list(marker_ids)
         corners = np.ascontiguousarray(corners, dtype=float).reshape(-1, 4, 2)
         mid = 0.5 * (np.asarray(dark, float) + np.asarray(bright, float))
-        expected = np.stack([self._expected_bits(i) for i in marker_ids])
         return _kernels.read_errors(np.ascontiguousarray(img), corners, self._cell_uv,
-                                    np.ascontiguousarray(mid), expected)
+                                    np.ascontiguousarray(mid), self._bits_of(marker_ids))
 
     def track(self, img: np.ndarray, predicted: Mapping[int, np.ndarray],
               held: Optional[Iterable[int]] = None) -> Detection:
@@ -480,11 +494,14 @@ class MarkerDetector:
             # moved good predictions by 0.7 px for the fine passes to bring back, and
             # confirmed fewer markers. One compiled call per image.
             quads_in = np.stack(quads)
-            near = np.ones(len(ids), bool) if held is None else np.isin(ids, list(held))
+            if held is None:
+                near = np.ones(len(ids), bool)
+            else:
+                held = set(held)
+                near = np.array([i in held for i in ids], bool)
             d = _REFINE_DEFAULTS
             out, codes = _kernels.track_quads(
-                np.ascontiguousarray(img), quads_in, near,
-                np.stack([self._expected_bits(i) for i in ids]), self._cell_uv,
+                np.ascontiguousarray(img), quads_in, near, self._bits_of(ids), self._cell_uv,
                 self.min_side, self.track_pull_in, d['half_width'], d['step'],
                 d['end_margin'], d['samples'], d['min_contrast'], d['min_side_step'],
                 d['max_end_slope'], d['max_profile_residual'], d['max_line_residual'],

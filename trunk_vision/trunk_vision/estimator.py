@@ -287,6 +287,7 @@ class MultiCameraEstimator:
         self._ambiguity_cache = None
         self._scale = np.ones(2 * n)
         self._scale[1::2] = model.section_lengths
+        self._fit_bounds: Dict[int, Tuple[np.ndarray, ...]] = {}
 
     # ------------------------------------------------------------ projection
     @property
@@ -481,7 +482,8 @@ class MultiCameraEstimator:
                 if best is None or cold.reprojection_rms < best.reprojection_rms or \
                         (cold.converged and not best.converged):
                     best = cold
-        inliers = pack.subset([v for v, k in enumerate(pack.keys) if k not in best.outliers])
+        inliers = pack.subset([v for v, k in enumerate(pack.keys)
+                               if k not in best.outliers]) if best.outliers else pack
         key = tuple(inliers.anchors)
         if not (check_ambiguity or best.cold_start):
             flagged = set()
@@ -753,48 +755,63 @@ class MultiCameraEstimator:
         return flagged
 
     # ------------------------------------------------------------ refinement
+    def _bounds(self, n_active: int) -> Tuple[np.ndarray, ...]:
+        """
+        Return the fit's bounds of the joints up to section n_active, and its prior.
+
+        ``(lo, hi, lo_in, hi_in, prior_scale)``: curvatures within 1.05 times their
+        limits (lo_in, hi_in a hair inside, for the start), and a weak prior that keeps
+        the twist of straight sections determined (1e-3 px per rad, per kappa l). Made
+        once per active count (the arrays are only read).
+        """
+        bounds = self._fit_bounds.get(n_active)
+        if bounds is None:
+            na = 2 * n_active
+            kmax = 1.05 * self.model.kappa_limits[:n_active]
+            lo = np.full(na, -np.inf)
+            hi = np.full(na, np.inf)
+            lo[1::2], hi[1::2] = -kmax, kmax
+            bounds = (lo, hi, lo + 1e-9, hi - 1e-9, 1e-3 * self._scale[:na])
+            self._fit_bounds[n_active] = bounds
+        return bounds
+
     def _refine(self, pack: _Pack, q0: np.ndarray, max_iterations: int) -> ShapeEstimate:
         """Fit q to the pack from q0 (Levenberg-Marquardt, Huber); posterior and validity."""
         n = self.model.n_sections
-        na = 2 * pack.n_active
-        # a weak prior keeps the twist of straight sections determined (px per rad)
-        prior_w = 1e-3
-        scale = self._scale[:na]
-        kmax = 1.05 * self.model.kappa_limits[:pack.n_active]
-        lo = np.full(na, -np.inf)
-        hi = np.full(na, np.inf)
-        lo[1::2], hi[1::2] = -kmax, kmax
-        x_prior = np.asarray(q0, dtype=float)[:na].copy()
-        x_start = np.clip(x_prior, lo + 1e-9, hi - 1e-9)
-        q_work = np.asarray(q0, dtype=float).copy()
+        n_active = pack.n_active
+        na = 2 * n_active
+        lo, hi, lo_in, hi_in, prior_scale = self._bounds(n_active)
+        q_work = np.array(q0, dtype=float)
+        x_prior = q_work[:na].copy()
         x, iterations, converged = self._levenberg_marquardt(
-            x_start, q_work, pack, lo, hi, prior_w * scale, x_prior, max_iterations)
+            np.minimum(np.maximum(x_prior, lo_in), hi_in), q_work, pack, lo, hi, prior_scale,
+            x_prior, max_iterations)
         q = q_work.copy()
         q[:na] = x
         q[0:na:2] = np.arctan2(np.sin(q[0:na:2]), np.cos(q[0:na:2]))
         # the RMS, each marker's, the posterior covariance and the stds: one kernel
         rms, marker_e, cov, ok, stds_pos, stds_chord = _kernels.posterior(
             q, self.model.section_lengths, pack.sections, pack.local, pack.meas, pack.KR,
-            pack.Kx, pack.weight, na, prior_w * scale, self.corner_sigma ** 2,
-            pack.n_active)
+            pack.Kx, pack.weight, na, prior_scale, self.corner_sigma ** 2, n_active)
         marker_rms = dict(zip(pack.keys, marker_e.tolist()))
         pos_std = np.full(n, np.inf)
         chord_std = np.full(n, np.inf)
         valid = np.zeros(n, bool)
         end_valid = np.zeros(n, bool)
-        cov_full = np.full((2 * n, 2 * n), 0.0)
-        cov_full[np.diag_indices(2 * n)] = np.inf
+        cov_full = np.diag(np.full(2 * n, np.inf))
         if ok:
             cov_full[:na, :na] = cov
-            pos_std[:pack.n_active], chord_std[:pack.n_active] = stds_pos, stds_chord
+            pos_std[:n_active], chord_std[:n_active] = stds_pos, stds_chord
             # structurally observable: between two observed anchors (the base or
             # section ends) with at most one unobserved end between them
-            anchors = [0] + pack.anchors
-            for s in range(1, pack.n_active + 1):
-                a = max(k for k in anchors if k < s)
-                b = min((k for k in anchors if k >= s), default=None)
-                valid[s - 1] = b is not None and b - a <= 2 and \
-                    chord_std[s - 1] <= self.max_chord_std
+            observed = set(pack.sections.tolist())
+            chord_ok = (stds_chord <= self.max_chord_std).tolist()
+            below = 0                              # the last anchor below s
+            for s in range(1, n_active + 1):
+                above = next((k for k in range(s, n_active + 1) if k in observed), None)
+                valid[s - 1] = above is not None and above - below <= 2 and chord_ok[s - 1]
+                if s in observed:
+                    below = s
             end_valid[:] = np.logical_and.accumulate(valid) & (pos_std <= self.max_position_std)
         status = EstimateStatus.OK if valid.all() else (
             EstimateStatus.PARTIAL if valid.any() else EstimateStatus.FAILED)

@@ -191,6 +191,7 @@ class StateFilter:
         else:
             unmeasured = _per_joint(unmeasured_std, n, 'unmeasured_std')
         self.unmeasured_var = unmeasured ** 2
+        self._kappa_max = model.kappa_limits     # the prediction clips to the limits
         # points of the published uncertainty: every end frame's origin, then the tip
         # frame's unit axes (their derivatives give the tip's angular Jacobian)
         self._sections = np.concatenate([np.arange(1, n + 1), np.full(3, n)])
@@ -296,25 +297,29 @@ class StateFilter:
         var = np.zeros(q.size)
         cuts = {t0, t1}
         # the commands that can change the velocity inside (t0, t1): stamped in
-        # (t0 - command_timeout, t1)
+        # (t0, t1), or timing out in it (stamped in (t0 - command_timeout, t1 -
+        # command_timeout), with a stamp of slack either side for the rounding)
         stamps = self._stamps
-        lo = bisect.bisect_right(stamps, t0 - self.command_timeout)
-        hi = bisect.bisect_left(stamps, t1)
-        for s in stamps[lo:hi]:
-            for b in (s, s + self.command_timeout):
-                if t0 < b < t1:
-                    cuts.add(b)
+        timeout = self.command_timeout
+        starting = stamps[bisect.bisect_right(stamps, t0):bisect.bisect_left(stamps, t1)]
+        lo = max(0, bisect.bisect_left(stamps, t0 - timeout) - 1)
+        ending = stamps[lo:bisect.bisect_right(stamps, t1 - timeout) + 1]
+        cuts.update(starting)
+        cuts.update(b for b in (s + timeout for s in ending) if t0 < b < t1)
         cuts = sorted(cuts)
+        kappa = q[1::2]                             # a view: clipped in place
         for a, b in zip(cuts[:-1], cuts[1:]):
             dt = b - a
             if dt <= 0.0:
                 continue
             c = self.command_at(0.5 * (a + b))      # constant over (a, b)
-            q = self.model.clip_to_limits(q + c * dt)
+            q += c * dt
+            np.minimum(kappa, self._kappa_max, out=kappa)
+            np.maximum(kappa, -self._kappa_max, out=kappa)
             var += (self.process_var + self.slip2 * c * c) * dt
         q[0::2] = wrap_angle(q[0::2])
         P = P.copy()
-        P[np.diag_indices(q.size)] += var
+        P.flat[::q.size + 1] += var
         return q, P
 
     # ------------------------------------------------------------ public API
