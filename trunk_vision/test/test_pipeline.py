@@ -5,8 +5,8 @@ import pytest
 from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import CameraRig
 from trunk_vision import EstimateStatus
-from trunk_vision.detection import Detection
-from trunk_vision.pipeline import VisionPipeline
+from trunk_vision.detection import Detection, DetectionStatus
+from trunk_vision.pipeline import RETRY_LOST_S, VisionPipeline
 
 
 @pytest.fixture(scope='module')
@@ -158,10 +158,12 @@ class _StubDetector:
         self.tracked = set(tracked)
         self.windows = 0
         self.held = []
+        self.tried = []
         self.marker = None
 
     def track(self, image, predicted, held=None):
         self.held.append(None if held is None else set(held))
+        self.tried.append(set(predicted))
         corners = {m: c for m, c in predicted.items() if m in self.tracked}
         lost = tuple(m for m in predicted if m not in self.tracked)
         return Detection(corners, dict(corners), dict.fromkeys(corners, True), lost,
@@ -206,6 +208,53 @@ def test_a_marker_found_only_unrefined_is_not_searched_again_while_its_section_i
     assert stub.windows == 3
     assert weak in det.lost and alone in det.corners and held in det.corners
     assert weak in pipeline.lost[name]           # the full-frame search looks for it
+
+
+def test_a_marker_lost_twice_is_tracked_again_only_every_retry_interval(config):
+    # a marker drawn too small or too oblique to be read is predicted on every frame
+    # and lost on every frame: after two losses in a row tracking tries it only every
+    # RETRY_LOST_S of the frames' stamps, and it stays lost for the full-frame search
+    pipeline = VisionPipeline.from_config(config)
+    name = config.camera_names[0]
+    held, covered = [m.id for m in config.markers.of_section(2)[:2]]
+    stub = _StubDetector(tracked=[held])
+    stub.marker = held                         # the window does not find the covered one
+    pipeline.detectors[name] = stub
+    box = np.array([[20.0, 20.0], [30.0, 20.0], [30.0, 30.0], [20.0, 30.0]])
+    expected = {held: box, covered: box + 40.0}
+    image = np.zeros((128, 128), np.uint8)
+    dt = 0.0015
+    ratio = RETRY_LOST_S / dt                  # tried every ceil(ratio) frame sets
+    assert ratio > 3 and 0.1 < ratio % 1 < 0.9
+    tried_at = []
+    for k in range(30):
+        det = pipeline.track(name, image, expected, k * dt)
+        if covered in stub.tried[-1]:
+            tried_at.append(k)
+        else:
+            assert det.status is DetectionStatus.SOME_LOST
+        assert covered in det.lost and pipeline.lost[name] == (covered,)
+        assert held in det.corners
+    every = int(ratio) + 1
+    assert tried_at[:2] == [0, 1]                # lost once: tried in the next frame set
+    assert np.all(np.diff(tried_at[1:]) == every), tried_at
+    assert det.rejected.get('lost: not tried again yet', 0) == (0 if 29 in tried_at else 1)
+    # once the marker can be read again, the next try confirms it, and it is tried on
+    # every frame set after
+    stub.tracked.add(covered)
+    k = tried_at[-1] + every
+    det = pipeline.track(name, image, expected, k * dt)
+    assert covered in det.corners and pipeline.lost[name] == ()
+    assert pipeline.track(name, image, expected, (k + 1) * dt).corners.keys() == {held, covered}
+    # stamps that go back (a replay started again) do not keep a marker resting
+    stub.tracked.discard(covered)
+    for t in (0.5, 0.501, 0.502, -10.0):
+        pipeline.track(name, image, expected, t)
+    assert covered in stub.tried[-1]
+    # without stamps every frame set tries it
+    for _ in range(3):
+        pipeline.track(name, image, expected)
+        assert covered in stub.tried[-1]
 
 
 def test_markers_lost_or_just_found_start_with_the_wide_pass(config):

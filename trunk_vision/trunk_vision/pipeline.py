@@ -30,7 +30,7 @@ from typing import Dict, Mapping, Optional, Sequence, Set, Tuple
 import numpy as np
 from trunk_kinematics import CameraModel, MarkerSet, TrunkModel
 
-from .detection import corner_sigmas, Detection, MarkerDetector
+from .detection import corner_sigmas, Detection, DetectionStatus, MarkerDetector
 from .estimator import (EstimateStatus, Method, MultiCameraEstimator, RESTART_PX,
                         ShapeEstimate)
 from .state_filter import FilteredState, StateFilter
@@ -39,6 +39,13 @@ FACING_COS = 0.2
 """Markers predicted to face a camera less than this (cosine) are not tracked."""
 BORDER_PX = 2.0
 """Nor those predicted nearer the image edge than this (px)."""
+RETRY_LOST_S = 0.01
+"""A marker tracking has lost in two frame sets in a row is tried again by tracking at
+most this often (s of the frames' stamps); the full-frame search keeps looking for it.
+Most such markers are drawn too small or too oblique to be read (the simulator's
+TOO_SMALL and OBLIQUE): at 955 Hz they were two of a camera's seven predictions and a
+third of the tracking kernel's time on every frame. Below 100 Hz every frame set tries
+them, as before."""
 
 
 @dataclass
@@ -107,6 +114,8 @@ class VisionPipeline:
         """Camera -> the markers its last tracking lost (what the search looks for)."""
         self.weak: Dict[str, Set[int]] = {n: set() for n in self.cameras}
         """Camera -> markers its last window search found only as ArUco's own corners."""
+        self.retry_at: Dict[str, Dict[int, float]] = {n: {} for n in self.cameras}
+        """Camera -> markers lost in two frame sets in a row -> when tracking tries next."""
         self._last_search: Dict[str, float] = {}
 
     @classmethod
@@ -142,6 +151,7 @@ class VisionPipeline:
         self.reacquired = {n: {} for n in self.cameras}
         self.lost = {n: () for n in self.cameras}
         self.weak = {n: set() for n in self.cameras}
+        self.retry_at = {n: {} for n in self.cameras}
         self._last_search = {}
 
     # ------------------------------------------------------------ the steps
@@ -165,7 +175,8 @@ class VisionPipeline:
         return self.estimator.expected_markers(q, FACING_COS, BORDER_PX)
 
     def track(self, name: str, image: np.ndarray,
-              expected: Optional[Mapping[int, np.ndarray]]) -> Detection:
+              expected: Optional[Mapping[int, np.ndarray]],
+              t: Optional[float] = None) -> Detection:
         """
         Return the markers of one camera's image (raw px): tracked, or detected.
 
@@ -182,8 +193,11 @@ class VisionPipeline:
         ArUco's own corners last time (its refinement failed: a small or oblique
         marker, with a hundredth of a refined one's weight in the fit) while another
         marker of its section is tracked in this image: such markers were lost and
-        found again on most frames, each window a millisecond. Without ``expected``,
-        a full-frame detection.
+        found again on most frames, each window a millisecond. With the frame set's
+        stamp ``t`` (s), a marker lost in the last two frame sets is tracked again
+        only once ``RETRY_LOST_S`` has passed since tracking last tried it; until then
+        it is reported lost without a try. Without ``expected``, a full-frame
+        detection.
         """
         detector = self.detectors[name]
         if expected is None:
@@ -194,11 +208,19 @@ class VisionPipeline:
         wanted = dict(expected)
         found, self.reacquired[name] = self.reacquired[name], {}
         wanted.update(found)
+        lost_before = self.lost[name]
+        retry_at = self.retry_at[name]
+        resting: Tuple[int, ...] = ()
+        if t is not None and retry_at:
+            resting = tuple(m for m in wanted if m not in found
+                            and t < retry_at.get(m, t) <= t + RETRY_LOST_S)
+            for m in resting:
+                del wanted[m]
         # the markers held in the camera's last frame set start with the fine passes;
         # the lost ones, and those the search found (a frame set ago), with the wide one
         det = detector.track(image, wanted, held=[
-            m for m in wanted if m not in found and m not in self.lost[name]])
-        fresh = [m for m in det.lost if m not in self.lost[name]]
+            m for m in wanted if m not in found and m not in lost_before])
+        fresh = [m for m in det.lost if m not in lost_before]
         weak, self.weak[name] = self.weak[name], set()
         if weak and fresh:
             held = {self.markers.section_of(m) for m in det.corners}
@@ -208,6 +230,17 @@ class VisionPipeline:
             self._recover(detector, image, det, wanted, fresh)
             self.weak[name] = {m for m in fresh
                                if m in det.corners and not det.refined.get(m, False)}
+        if resting:
+            det.lost = det.lost + resting
+            det.rejected['lost: not tried again yet'] = len(resting)
+            if det.corners:
+                det.status = DetectionStatus.SOME_LOST
+        # markers lost again on a try rest until RETRY_LOST_S has passed; found ones,
+        # and those no longer predicted, are forgotten
+        self.retry_at[name] = {m: retry_at.get(m, 0.0) if m in resting
+                               else t + RETRY_LOST_S
+                               for m in det.lost
+                               if t is not None and m in lost_before and m in expected}
         self.lost[name] = tuple(det.lost)
         return det
 
@@ -356,7 +389,7 @@ class VisionPipeline:
             expected = None if prior is None else self.expected(prior)
             for name, img in images.items():
                 dets[name] = self.track(name, img, None if expected is None
-                                        else expected.get(name, {}))
+                                        else expected.get(name, {}), t)
                 if self.lost[name] and t - last.get(name, -math.inf) >= search_every - 1e-9:
                     last[name] = t
                     self.search(name, img)

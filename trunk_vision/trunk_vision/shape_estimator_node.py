@@ -469,7 +469,7 @@ class ShapeEstimatorNode(Node):
     def _track(self, name: str, frame: _Frame, expected):
         """Return the detection of one camera's frame (tracked, or searched)."""
         slot = self.slots[name]
-        det = self.pipeline.track(name, frame.image, expected)
+        det = self.pipeline.track(name, frame.image, expected, frame.stamp_ns * 1e-9)
         if expected is not None:
             slot.tracked += len(det.corners)
             slot.lost += len(det.lost)
