@@ -229,9 +229,11 @@ class CameraModel:
     def pixels_of_normalised(self, xn: np.ndarray) -> np.ndarray:
         """Return pixels (..., 2) of normalised coordinates (..., 2) through K (skew too)."""
         K = self.K
-        u = K[0, 0] * xn[..., 0] + K[0, 1] * xn[..., 1] + K[0, 2]
-        v = K[1, 1] * xn[..., 1] + K[1, 2]
-        return np.stack([u, v], axis=-1)
+        xn = np.asarray(xn, dtype=float)
+        out = np.empty(xn.shape[:-1] + (2,))  # filled in place: np.stack costs as much
+        out[..., 0] = K[0, 0] * xn[..., 0] + K[0, 1] * xn[..., 1] + K[0, 2]
+        out[..., 1] = K[1, 1] * xn[..., 1] + K[1, 2]
+        return out
 
     def normalised_of_pixels(self, px: np.ndarray) -> np.ndarray:
         """Return normalised coordinates (..., 2) of ideal (undistorted) pixels (..., 2)."""

@@ -56,6 +56,7 @@ _LABELS = np.array([65535, 65534], np.int64)         # tube, sphere; marker i: i
 _NO_LABELS = np.zeros((0, 0), np.uint16)            # kernels.paint's "no label image"
 _AHEAD = np.array([0.0, 0.0, 1.0])         # stands in for points behind the camera
 _SEGMENT_EXTENT = np.array([0, 1, 1, 1])   # a tube segment's bounding points: its ends
+_PREV_CORNER = np.array([3, 0, 1, 2])      # each marker corner's neighbour before it
 MAX_SPHERE_IMAGES = 64.0
 """A sphere whose image radius exceeds this many image sizes is not drawn."""
 MIN_SPHERE_PX = 0.5
@@ -519,11 +520,13 @@ class TrunkCamera:
         ok = z > _NEAR
         safe = np.where(ok, z, 1.0)
         ends = np.rint(cam.pixels_of_normalised(back[:, :2] / safe[:, None]) * _SCALE)
-        ends = np.clip(ends, -2.0 ** 30, 2.0 ** 30) / _SCALE
+        ends = np.minimum(np.maximum(ends, -2.0 ** 30), 2.0 ** 30) / _SCALE
         r_seg = 0.5 * K[0, 0] * self.body_radius * (1.0 / safe[1:] + 1.0 / safe[:-1])
         r_seg = np.minimum(r_seg, 1e5)
         seg = np.flatnonzero(ok[1:] & ok[:-1])
-        segments = np.concatenate([ends[seg], ends[seg + 1]], axis=1)
+        segments = np.empty((seg.size, 4))
+        segments[:, :2] = ends[seg]
+        segments[:, 2:] = ends[seg + 1]
         thickness = np.maximum(1, np.rint(np.stack([2.0 * r_seg[seg], 0.9 * r_seg[seg]],
                                                    axis=1))).astype(np.int64)
         depths = [0.5 * (z[seg + 1] + z[seg])]
@@ -535,14 +538,15 @@ class TrunkCamera:
         t = scene.t_base_marker @ cam.R0.T + cam.x0                              # (M, 3)
         pts = np.matmul(self._marker_points, R.transpose(0, 2, 1)) + t[:, None, :]
         pz = pts[..., 2]
-        front = np.all(pz[:, 4:8] > _NEAR, axis=1)
+        front = (pz[:, 4:8] > _NEAR).all(axis=1)
         pts_safe = np.where((pz > _NEAR)[..., None], pts, _AHEAD)
         ideal = cam.project_camera(pts_safe, distort=False)                      # (M, 13, 2)
         raw = cam.project_camera(pts_safe[:, :8]) if cam.has_distortion else ideal[:, :8]
         marker_px, plate_px = raw[:, :4], raw[:, 4:8]
         normal = R[:, :, 2]
-        cos_view = -np.einsum('mi,mi->m', normal, t) / np.sqrt(np.einsum('mi,mi->m', t, t))
-        sides = np.sqrt(((marker_px - marker_px[:, [3, 0, 1, 2]]) ** 2).sum(axis=2)).min(axis=1)
+        cos_view = -(normal * t).sum(axis=1) / np.sqrt((t * t).sum(axis=1))
+        d = marker_px - marker_px[:, _PREV_CORNER]
+        sides = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2).min(axis=1)
         lo = self.border_margin
         inside = (plate_px.min(axis=(1, 2)) >= lo) & \
             (plate_px[..., 0].max(axis=1) <= W - 1.0 - lo) & \
@@ -565,7 +569,7 @@ class TrunkCamera:
         # obstacles that can appear in the image: centre and radius (px, to 1/16 px)
         mc, radii, r_px = self._spheres_in_view(spheres)
         depths.append(mc[:, 2])
-        extent.append(np.broadcast_to(mc[:, None, :], (radii.size, 4, 3)))
+        extent.append(np.repeat(mc[:, None, :], 4, axis=1))
         pads.append(radii)
         disc = np.empty((radii.size, 3))
         if radii.size:
