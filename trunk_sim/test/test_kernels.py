@@ -153,3 +153,77 @@ def test_tube_segments_and_spheres_are_opencvs_shapes_but_at_their_edges():
     kernel = np.ones((3, 3), np.uint8)
     edges = cv2.dilate(expected, kernel) != cv2.erode(expected, kernel)
     assert not np.any(differ & ~edges)
+
+
+def test_after_warm_up_the_simulator_s_frames_compile_nothing():
+    # the simulator node warms up at start: a kind of array warm_up() missed (a
+    # CameraModel's read-only K, R0 and x0, say) is compiled in the first frames, each
+    # for seconds, while the camera's clock runs
+    from trunk_kinematics import one_camera_config_path, RobotConfig
+    from trunk_kinematics.testing import compiled_signatures, new_signatures
+    from trunk_sim import kernels
+    from trunk_sim.camera import CameraRig
+    warm_up()
+    before = compiled_signatures(kernels)
+    for path in (None, one_camera_config_path()):
+        config = RobotConfig.from_yaml(path)
+        rig = CameraRig.from_config(config, noise_sigma=1.0, seed=3)
+        q = config.model().sample_q(np.random.default_rng(3), bend=0.3)
+        for labels in (False, True):
+            rig.render_all(q, obstacles=[(np.array([0.0, 0.05, 0.3]), 0.03)], labels=labels)
+            rig.render_all(q, labels=labels)
+    assert not new_signatures(before, compiled_signatures(kernels))
+
+
+def test_the_frame_geometry_is_the_camera_models_projection():
+    # the kernels project the tube and the markers as CameraModel does (skew too),
+    # points nearer the camera plane than `near` as if straight ahead
+    from trunk_kinematics import CameraModel
+    from trunk_sim.kernels import marker_points_in_camera, tube_segments, view_codes
+    rng = np.random.default_rng(5)
+    K = np.array([[300.0, 2.0, 120.0], [0.0, 310.0, 130.0], [0.0, 0.0, 1.0]])
+    a = 0.3
+    R0 = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    x0 = np.array([0.01, -0.02, 0.5])
+    cam = CameraModel('c', K, np.zeros(5), 256, 256, R0, x0)
+    back = rng.uniform(-0.2, 0.2, (12, 3))
+    back[5] = np.linalg.solve(R0, -x0)                   # on the camera's centre: no segment
+    segments, thickness, depth, extent = tube_segments(back, cam.R0, cam.x0, cam.K, 0.02,
+                                                       1e-3, 16.0)
+    m = cam.to_camera(back)
+    ok = m[:, 2] > 1e-3
+    keep = np.flatnonzero(ok[1:] & ok[:-1])
+    px = np.rint(cam.project_camera(m[ok], distort=False) * 16.0) / 16.0
+    ends = np.full((12, 2), np.nan)
+    ends[ok] = px
+    assert_array_equal(segments, np.hstack([ends[keep], ends[keep + 1]]))
+    assert np.allclose(depth, 0.5 * (m[keep, 2] + m[keep + 1, 2]))
+    assert np.allclose(extent[:, 0], m[keep]) and np.allclose(extent[:, 3], m[keep + 1])
+    r = 0.5 * 300.0 * 0.02 * (1.0 / m[keep, 2] + 1.0 / m[keep + 1, 2])
+    assert_array_equal(thickness, np.maximum(1, np.rint(np.stack([2.0 * r, 0.9 * r], 1))))
+    # markers: one in front, one with a plate corner behind the camera plane
+    R_bm = np.stack([np.eye(3), np.eye(3)])
+    t_bm = np.stack([np.linalg.solve(R0, [0.0, 0.0, 0.4] - x0),
+                     np.linalg.solve(R0, [0.0, 0.0, 0.005] - x0)])
+    local = rng.uniform(-0.01, 0.01, (2, 13, 3))
+    local[1, 5, 2] = -0.01                               # behind the camera plane
+    R, t, pts, ideal, front, cos_view = marker_points_in_camera(
+        cam.R0, cam.x0, cam.K, R_bm, t_bm, local, 1e-3)
+    assert np.allclose(R, R0 @ R_bm) and np.allclose(t, cam.to_camera(t_bm))
+    assert np.allclose(pts, cam.to_camera(np.einsum('mij,mqj->mqi', R_bm, local) + t_bm[:, None]))
+    assert np.allclose(ideal[0], cam.project_camera(pts[0], distort=False))
+    assert np.allclose(ideal[1, 5], K[:2, 2]) and front.tolist() == [True, False]
+    assert np.allclose(cos_view, -(R[:, :, 2] * t).sum(axis=1) / np.linalg.norm(t, axis=1))
+    # views, the first reason that holds in the order behind, facing away, oblique,
+    # too small, outside (codes 5 .. 1), else seen (0)
+    square = np.array([[100.0, 100.0], [120.0, 100.0], [120.0, 120.0], [100.0, 120.0]])
+    raw = np.tile(np.vstack([square, square + [[-2, -2], [2, -2], [2, 2], [-2, 2]]]),
+                  (7, 1, 1))
+    raw[4, :4] = square[0] + 0.6 * (square - square[0])  # sides of 12 px
+    raw[5, 6] = [254.5, 140.0]                           # a plate corner 0.5 px from the edge
+    raw[6, 5] = np.nan                                   # a plate corner not finite
+    front = np.array([False, True, True, True, True, True, True])
+    cos_view = np.array([0.9, -0.1, 0.1, 0.9, 0.9, 0.9, 0.9])
+    codes = view_codes(raw, front, cos_view, 256, 256, 1.0, 14.0, 0.2,
+                       np.arange(6, dtype=np.int64))
+    assert codes.tolist() == [5, 4, 3, 0, 2, 1, 1]

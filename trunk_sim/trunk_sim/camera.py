@@ -55,8 +55,6 @@ _SHADES = np.array([105, 150, 80, 120], np.int64)    # tube, highlight; sphere, 
 _LABELS = np.array([65535, 65534], np.int64)         # tube, sphere; marker i: i + 1
 _NO_LABELS = np.zeros((0, 0), np.uint16)            # kernels.paint's "no label image"
 _AHEAD = np.array([0.0, 0.0, 1.0])         # stands in for points behind the camera
-_SEGMENT_EXTENT = np.array([0, 1, 1, 1])   # a tube segment's bounding points: its ends
-_PREV_CORNER = np.array([3, 0, 1, 2])      # each marker corner's neighbour before it
 MAX_SPHERE_IMAGES = 64.0
 """A sphere whose image radius exceeds this many image sizes is not drawn."""
 MIN_SPHERE_PX = 0.5
@@ -77,6 +75,8 @@ class PlateView(enum.Enum):
 
 _VIEWS = tuple(PlateView)
 _SEEN, _HIDDEN, _OUTSIDE, _FACING_AWAY, _OBLIQUE, _TOO_SMALL, _BEHIND = range(len(_VIEWS))
+# kernels.view_codes' order of the views (the first reason that holds wins, last first)
+_CODES = np.array([_SEEN, _OUTSIDE, _TOO_SMALL, _OBLIQUE, _FACING_AWAY, _BEHIND], np.int64)
 
 
 @dataclass
@@ -515,50 +515,28 @@ class TrunkCamera:
         lab = np.zeros((H, W), np.uint16) if labels else None
 
         # tube segments: ends (px, rounded to 1/16 px) and thicknesses
-        back = cam.to_camera(scene.backbone)
-        z = back[:, 2]
-        ok = z > _NEAR
-        safe = np.where(ok, z, 1.0)
-        ends = np.rint(cam.pixels_of_normalised(back[:, :2] / safe[:, None]) * _SCALE)
-        ends = np.minimum(np.maximum(ends, -2.0 ** 30), 2.0 ** 30) / _SCALE
-        r_seg = 0.5 * K[0, 0] * self.body_radius * (1.0 / safe[1:] + 1.0 / safe[:-1])
-        r_seg = np.minimum(r_seg, 1e5)
-        seg = np.flatnonzero(ok[1:] & ok[:-1])
-        segments = np.empty((seg.size, 4))
-        segments[:, :2] = ends[seg]
-        segments[:, 2:] = ends[seg + 1]
-        thickness = np.maximum(1, np.rint(np.stack([2.0 * r_seg[seg], 0.9 * r_seg[seg]],
-                                                   axis=1))).astype(np.int64)
-        depths = [0.5 * (z[seg + 1] + z[seg])]
-        extent = [back[seg[:, None] + _SEGMENT_EXTENT]]
-        pads = [np.zeros(seg.size)]
+        # (the scene's arrays may be views: contiguous copies, one kind for the kernels)
+        segments, thickness, seg_depth, seg_extent = kernels.tube_segments(
+            np.ascontiguousarray(scene.backbone), cam.R0, cam.x0, K, self.body_radius,
+            _NEAR, _SCALE)
+        depths = [seg_depth]
+        extent = [seg_extent]
+        pads = [np.zeros(segments.shape[0])]
 
         # markers: every marker's 13 points at once, camera frame
-        R = np.matmul(cam.R0, scene.R_base_marker)                                # (M, 3, 3)
-        t = scene.t_base_marker @ cam.R0.T + cam.x0                              # (M, 3)
-        pts = np.matmul(self._marker_points, R.transpose(0, 2, 1)) + t[:, None, :]
-        pz = pts[..., 2]
-        front = (pz[:, 4:8] > _NEAR).all(axis=1)
-        pts_safe = np.where((pz > _NEAR)[..., None], pts, _AHEAD)
-        ideal = cam.project_camera(pts_safe, distort=False)                      # (M, 13, 2)
-        raw = cam.project_camera(pts_safe[:, :8]) if cam.has_distortion else ideal[:, :8]
-        marker_px, plate_px = raw[:, :4], raw[:, 4:8]
+        R, t, pts, ideal, front, cos_view = kernels.marker_points_in_camera(
+            cam.R0, cam.x0, K, np.ascontiguousarray(scene.R_base_marker),
+            np.ascontiguousarray(scene.t_base_marker), self._marker_points, _NEAR)
+        if cam.has_distortion:
+            pts_safe = np.where((pts[:, :8, 2] > _NEAR)[..., None], pts[:, :8], _AHEAD)
+            raw = cam.project_camera(pts_safe)
+        else:
+            raw = np.ascontiguousarray(ideal[:, :8])
+        marker_px = raw[:, :4]
         normal = R[:, :, 2]
-        cos_view = -(normal * t).sum(axis=1) / np.sqrt((t * t).sum(axis=1))
-        d = marker_px - marker_px[:, _PREV_CORNER]
-        sides = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2).min(axis=1)
-        lo = self.border_margin
-        inside = (plate_px.min(axis=(1, 2)) >= lo) & \
-            (plate_px[..., 0].max(axis=1) <= W - 1.0 - lo) & \
-            (plate_px[..., 1].max(axis=1) <= H - 1.0 - lo)
+        codes = kernels.view_codes(raw, front, cos_view, W, H, self.border_margin,
+                                   self.min_marker_px, self.min_facing_cos, _CODES)
         facing = front & (cos_view > 0.0)
-        # the first reason that holds, in this order (assigned last to first)
-        codes = np.full(front.shape, _SEEN)
-        codes[~inside] = _OUTSIDE
-        codes[sides < self.min_marker_px] = _TOO_SMALL
-        codes[cos_view < self.min_facing_cos] = _OBLIQUE
-        codes[~facing] = _FACING_AWAY
-        codes[~front] = _BEHIND
         drawn = np.flatnonzero(facing)
         depths.append(t[drawn, 2])
         extent.append(pts[drawn, 4:8])
@@ -580,7 +558,8 @@ class TrunkCamera:
         # the plates' planes (normal towards the camera, a point) order them, see
         # kernels.paint_order; the plates are the items after the segments
         order = kernels.paint_order(np.concatenate(depths), np.concatenate(extent),
-                                    np.concatenate(pads), seg.size + np.arange(drawn.size),
+                                    np.concatenate(pads),
+                                    segments.shape[0] + np.arange(drawn.size),
                                     normal[drawn], t[drawn])
         kernels.paint(img, _NO_LABELS if lab is None else lab, order, segments, thickness,
                       plate_h, boxes, quads, drawn + 1, self._grids, drawn,

@@ -540,6 +540,169 @@ def plate_warps(K, R, t, ideal, drawn, sizes, cells, width, height):
     return plate_h, boxes, quads
 
 
+@njit(cache=True)
+def tube_segments(backbone, R0, x0, K, body_radius, near, scale):
+    """
+    Return the tube's segments as ``paint`` draws them, from its backbone points.
+
+    Parameters
+    ----------
+    backbone : (P, 3)
+        Backbone points in the base frame (m).
+    R0, x0 : (3, 3), (3,)
+        Base -> camera: m = R0 X + x0.
+    K : (3, 3)
+        Intrinsics (skew too); ideal pinhole pixels.
+    body_radius : float
+        The tube's radius (m).
+    near : float
+        Points nearer the camera plane (m) end no segment.
+    scale : float
+        Subpixel steps per pixel: the ends are rounded to 1 / scale px.
+
+    Returns
+    -------
+    segments : (S, 4)
+        Ends x0, y0, x1, y1 (px) of the segments whose two ends lie beyond ``near``.
+    thickness : (S, 2) int64
+        Outer and highlight thickness (px): the tube's diameter and 0.9 of its radius
+        at the mean inverse depth of the ends, at least 1.
+    depth : (S,)
+        Mean depth of the ends (m).
+    extent : (S, 4, 3)
+        Bounding points (``paint_order``): the two ends, the second three times.
+
+    """
+    P = backbone.shape[0]
+    back = np.empty((P, 3))
+    ends = np.empty((P, 2))
+    inv = np.empty(P)
+    ok = np.empty(P, np.bool_)
+    lim = 2.0 ** 30
+    for i in range(P):
+        for r in range(3):
+            back[i, r] = R0[r, 0] * backbone[i, 0] + R0[r, 1] * backbone[i, 1] + \
+                R0[r, 2] * backbone[i, 2] + x0[r]
+        z = back[i, 2]
+        ok[i] = z > near
+        safe = z if ok[i] else 1.0
+        inv[i] = 1.0 / safe
+        xn, yn = back[i, 0] / safe, back[i, 1] / safe
+        u = np.rint((K[0, 0] * xn + K[0, 1] * yn + K[0, 2]) * scale)
+        v = np.rint((K[1, 1] * yn + K[1, 2]) * scale)
+        ends[i, 0] = min(max(u, -lim), lim) / scale
+        ends[i, 1] = min(max(v, -lim), lim) / scale
+    n = 0
+    for i in range(P - 1):
+        n += ok[i] and ok[i + 1]
+    segments = np.empty((n, 4))
+    thickness = np.empty((n, 2), np.int64)
+    depth = np.empty(n)
+    extent = np.empty((n, 4, 3))
+    k = 0
+    for i in range(P - 1):
+        if not (ok[i] and ok[i + 1]):
+            continue
+        segments[k, 0], segments[k, 1] = ends[i, 0], ends[i, 1]
+        segments[k, 2], segments[k, 3] = ends[i + 1, 0], ends[i + 1, 1]
+        r_seg = min(0.5 * K[0, 0] * body_radius * (inv[i + 1] + inv[i]), 1e5)
+        thickness[k, 0] = max(1, int(np.rint(2.0 * r_seg)))
+        thickness[k, 1] = max(1, int(np.rint(0.9 * r_seg)))
+        depth[k] = 0.5 * (back[i + 1, 2] + back[i, 2])
+        for c in range(3):
+            extent[k, 0, c] = back[i, c]
+            extent[k, 1, c] = back[i + 1, c]
+            extent[k, 2, c] = back[i + 1, c]
+            extent[k, 3, c] = back[i + 1, c]
+        k += 1
+    return segments, thickness, depth, extent
+
+
+@njit(cache=True)
+def marker_points_in_camera(R0, x0, K, R_base_marker, t_base_marker, points, near):
+    """
+    Return every marker's pose and points in the camera frame, and their ideal pixels.
+
+    ``points (M, Q, 3)`` are each marker's points in its own frame. Returns R (M, 3, 3)
+    and t (M, 3) (marker -> camera), the points (M, Q, 3) in the camera frame, their
+    ideal pinhole pixels (M, Q, 2) (a point nearer the camera plane than ``near`` as if
+    at (0, 0, 1)), whether points 4-7 (the plate's corners) all lie beyond ``near``
+    (M,), and the cosine between each marker's normal and its line of sight (M,).
+    """
+    M, Q = points.shape[0], points.shape[1]
+    R = np.empty((M, 3, 3))
+    t = np.empty((M, 3))
+    pts = np.empty((M, Q, 3))
+    ideal = np.empty((M, Q, 2))
+    front = np.empty(M, np.bool_)
+    cos_view = np.empty(M)
+    for m in range(M):
+        for r in range(3):
+            for c in range(3):
+                R[m, r, c] = R0[r, 0] * R_base_marker[m, 0, c] + \
+                    R0[r, 1] * R_base_marker[m, 1, c] + R0[r, 2] * R_base_marker[m, 2, c]
+            t[m, r] = R0[r, 0] * t_base_marker[m, 0] + R0[r, 1] * t_base_marker[m, 1] + \
+                R0[r, 2] * t_base_marker[m, 2] + x0[r]
+        front[m] = True
+        for j in range(Q):
+            for r in range(3):
+                pts[m, j, r] = R[m, r, 0] * points[m, j, 0] + R[m, r, 1] * points[m, j, 1] + \
+                    R[m, r, 2] * points[m, j, 2] + t[m, r]
+            z = pts[m, j, 2]
+            if 4 <= j < 8 and not z > near:
+                front[m] = False
+            if z > near:
+                xn, yn = pts[m, j, 0] / z, pts[m, j, 1] / z
+            else:
+                xn, yn = 0.0, 0.0
+            ideal[m, j, 0] = K[0, 0] * xn + K[0, 1] * yn + K[0, 2]
+            ideal[m, j, 1] = K[1, 1] * yn + K[1, 2]
+        dot = R[m, 0, 2] * t[m, 0] + R[m, 1, 2] * t[m, 1] + R[m, 2, 2] * t[m, 2]
+        cos_view[m] = -dot / np.sqrt(t[m, 0] ** 2 + t[m, 1] ** 2 + t[m, 2] ** 2)
+    return R, t, pts, ideal, front, cos_view
+
+
+@njit(cache=True)
+def view_codes(raw, front, cos_view, width, height, border, min_side, min_cos, codes):
+    """
+    Return how each camera sees each marker: an index of ``codes`` per marker, (M,).
+
+    ``raw (M, >= 8, 2)`` are the raw pixels of the marker corners (0-3) and the plate
+    corners (4-7). ``codes`` gives the values of: seen, outside (a plate corner nearer
+    the image edge than ``border`` px), too small (a marker side under ``min_side``
+    px), oblique (``cos_view`` under ``min_cos``), facing away (cos_view <= 0 in front),
+    behind (``front`` False); the last that holds wins.
+    """
+    M = raw.shape[0]
+    out = np.empty(M, np.int64)
+    for m in range(M):
+        if not front[m]:
+            out[m] = codes[5]
+            continue
+        if not cos_view[m] > 0.0:
+            out[m] = codes[4]
+            continue
+        if cos_view[m] < min_cos:
+            out[m] = codes[3]
+            continue
+        side = np.inf
+        for i in range(4):
+            p = (i + 3) % 4
+            dx, dy = raw[m, i, 0] - raw[m, p, 0], raw[m, i, 1] - raw[m, p, 1]
+            d = np.sqrt(dx * dx + dy * dy)
+            if d < side or d != d:                 # a NaN side stays (never too small)
+                side = d
+        if side < min_side:
+            out[m] = codes[2]
+            continue
+        inside = True
+        for i in range(4, 8):
+            inside &= raw[m, i, 0] >= border and raw[m, i, 1] >= border and \
+                raw[m, i, 0] <= width - 1.0 - border and raw[m, i, 1] <= height - 1.0 - border
+        out[m] = codes[0] if inside else codes[1]
+    return out
+
+
 def warm_up() -> None:
     """Run every kernel of this module once (compiled, or loaded from the cache)."""
     extents = np.zeros((3, 4, 3))
@@ -549,10 +712,19 @@ def warm_up() -> None:
     paint_order(np.array([1.0]), extents[:1], np.zeros(1), np.zeros(0, np.int64),
                 np.zeros((0, 3)), np.zeros((0, 3)))
     fixed = np.eye(3)
-    fixed.flags.writeable = False       # a CameraModel's K is read-only
-    for K in (np.eye(3), fixed):
+    fixed.flags.writeable = False       # a CameraModel's K, R0 and x0 are read-only
+    fixed_x = np.zeros(3)
+    fixed_x.flags.writeable = False
+    for K, x0 in ((np.eye(3), np.zeros(3)), (fixed, fixed_x)):
         plate_warps(K, np.eye(3).reshape(1, 3, 3), np.array([[0.0, 0.0, 1.0]]),
                     np.zeros((1, 8, 2)), np.zeros(1, np.int64), np.ones(1), 6, 8, 8)
+        tube_segments(np.array([[0.0, 0.0, 1.0], [0.0, 0.1, 1.0]]), K, x0, K, 0.01, 1e-3,
+                      16.0)
+        R, t, pts, ideal, front, cos_view = marker_points_in_camera(
+            K, x0, K, np.eye(3).reshape(1, 3, 3), np.array([[0.0, 0.0, 1.0]]),
+            np.zeros((1, 13, 3)), 1e-3)
+    view_codes(ideal[:, :8], front, cos_view, 8, 8, 1.0, 14.0, 0.2,
+               np.arange(6, dtype=np.int64))
     img = np.zeros((8, 8), np.uint8)
     h = np.eye(3).reshape(1, 3, 3)
     for lab in (np.zeros((8, 8), np.uint16), np.zeros((0, 0), np.uint16)):
