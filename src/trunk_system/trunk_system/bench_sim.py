@@ -8,9 +8,11 @@ Prints:
 - TrunkCamera.render() time per frame (median, p99) at 256 x 256 and 640 x 480 with
   pixel noise on, over random configurations of the default workspace (and
   render_frame(), which also works out occlusion, at 256 x 256);
-- the frame rate the simulator node holds in real time at 955 Hz: the node runs in a
-  subprocess (python -m trunk_sim.simulator_node), this process counts the images
-  it receives on the first camera's image_raw and reads the rate the node reports on /diagnostics;
+- the frame rate the simulator node holds in real time at 955 Hz, with the single
+  camera of one_camera.yaml and with the default four: the node runs in a subprocess
+  (python -m trunk_sim.simulator_node), this process counts the images it receives
+  on the first camera's image_raw and reads the rate the node reports on
+  /diagnostics, and the node's CPU per frame (render plus publish, and the rest);
 - the lockstep rate: frames per second when a stand-in controller (in this process)
   answers every frame at once.
 No asserts: figures only.
@@ -22,7 +24,8 @@ import sys
 import time
 
 import numpy as np
-from trunk_kinematics import default_config_path, diagnostic_names, RobotConfig
+from trunk_kinematics import (default_config_path, diagnostic_names,
+                              one_camera_config_path, RobotConfig)
 from trunk_sim import TrunkCamera
 
 
@@ -63,8 +66,15 @@ def bench_render(frames: int) -> None:
     print(f'(the 955 fps camera period is {1e3 / 955.0:.3f} ms)')
 
 
-def bench_node_realtime(seconds: float) -> None:
-    """Run the node in a subprocess at 955 Hz and count the frames it delivers."""
+def bench_node_realtime(seconds: float, params: str, label: str) -> None:
+    """
+    Run the node (``params``) in a subprocess at 955 Hz; count the frames it delivers.
+
+    Also the node's CPU per frame it reports (user + system from /proc over the counted
+    window, over its frames): rendering, publishing every camera's image and
+    camera_info and the true state, and taking the commands.
+    """
+    from trunk_system.bench_loop import cpu_seconds
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -74,7 +84,7 @@ def bench_node_realtime(seconds: float) -> None:
 
     domain = isolate_dds()
     cmd = [sys.executable, '-m', 'trunk_sim.simulator_node', '--ros-args',
-           '--params-file', default_config_path(), '-p', 'frame_rate:=955.0',
+           '--params-file', params, '-p', 'frame_rate:=955.0',
            '-p', 'pixel_noise:=2.0', '-p', 'diagnostics_period:=1.0']
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
@@ -83,7 +93,7 @@ def bench_node_realtime(seconds: float) -> None:
     stamps = []
     rates = []
     # the first camera of the description: every camera of a frame set shares its stamp
-    first = RobotConfig.from_yaml(default_config_path()).camera_names[0]
+    first = RobotConfig.from_yaml(params).camera_names[0]
     node.create_subscription(Image, f'{first}/image_raw',
                              lambda m: stamps.append(time.monotonic()), SENSOR_QOS)
 
@@ -102,8 +112,12 @@ def bench_node_realtime(seconds: float) -> None:
         while not stamps and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
         start = time.monotonic()
+        cpu = []                   # (wall, CPU s) of the node after the first second
         while time.monotonic() - start < seconds + 1.0:
             executor.spin_once(timeout_sec=0.01)
+            if not cpu and time.monotonic() - start >= 1.0:
+                cpu.append((time.monotonic(), cpu_seconds(proc.pid)))
+        cpu.append((time.monotonic(), cpu_seconds(proc.pid)))
     finally:
         proc.terminate()
         try:
@@ -121,9 +135,11 @@ def bench_node_realtime(seconds: float) -> None:
     received = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 else float('nan')
     steady = rates[1:] if len(rates) > 2 else rates
     reported = float(np.median(steady)) if steady else float('nan')
-    print(f'node real time at 955 Hz: received {received:7.1f} frames/s over '
+    share = (cpu[-1][1] - cpu[0][1]) / max(cpu[-1][0] - cpu[0][0], 1e-9)
+    print(f'node real time at 955 Hz, {label}: received {received:7.1f} frames/s over '
           f'{t[-1] - t[0]:.1f} s (best-effort subscriber in another process); node reports '
-          f'{reported:7.1f} Hz (median of {len(steady)} diagnostics)')
+          f'{reported:7.1f} Hz (median of {len(steady)} diagnostics); its CPU '
+          f'{1e3 * share / reported:.3f} ms per frame ({100 * share:.0f} % of a core)')
 
 
 def bench_lockstep(frames: int) -> None:
@@ -168,7 +184,9 @@ def main() -> int:
     parser.add_argument('--seconds', type=float, default=5.0, help='real-time run length')
     args = parser.parse_args()
     bench_render(args.frames)
-    bench_node_realtime(args.seconds)
+    bench_node_realtime(args.seconds, one_camera_config_path(),
+                        'the single camera (one_camera.yaml)')
+    bench_node_realtime(args.seconds, default_config_path(), 'the default four cameras')
     bench_lockstep(args.frames)
     return 0
 
