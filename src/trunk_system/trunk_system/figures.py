@@ -46,9 +46,11 @@ BENCHMARKS = {
              'the closed loop in real time, one host and two hosts over a veth link'),
     'demo': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag'],
              'the main job, lockstep, default scenario'),
+    # the default set at the highest rate bench_loop found it fused and commanded at
+    # >= 99 % (2026-12-18)
     'demo_realtime': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag',
-                       '--mode', 'realtime', '--rate', '100'],
-                      'the main job in real time at 100 Hz, default scenario'),
+                       '--mode', 'realtime', '--rate', '200'],
+                      'the main job in real time at 200 Hz, default scenario'),
     # the first design's single camera at the paper's 955 Hz, to the goal its flags
     # stay uncovered on the way to
     'demo_one_camera': (['-m', 'trunk_system.demo', '--quiet', '--no-images-in-bag',
