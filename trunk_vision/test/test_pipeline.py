@@ -210,10 +210,8 @@ def test_a_marker_found_only_unrefined_is_not_searched_again_while_its_section_i
     assert weak in pipeline.lost[name]           # the full-frame search looks for it
 
 
-def test_a_marker_lost_twice_is_tracked_again_only_every_retry_interval(config):
-    # a marker drawn too small or too oblique to be read is predicted on every frame
-    # and lost on every frame: after two losses in a row tracking tries it only every
-    # RETRY_LOST_S of the frames' stamps, and it stays lost for the full-frame search
+def _one_held_one_covered(config):
+    """Return a pipeline whose first camera tracks one marker and loses another."""
     pipeline = VisionPipeline.from_config(config)
     name = config.camera_names[0]
     held, covered = [m.id for m in config.markers.of_section(2)[:2]]
@@ -223,6 +221,14 @@ def test_a_marker_lost_twice_is_tracked_again_only_every_retry_interval(config):
     box = np.array([[20.0, 20.0], [30.0, 20.0], [30.0, 30.0], [20.0, 30.0]])
     expected = {held: box, covered: box + 40.0}
     image = np.zeros((128, 128), np.uint8)
+    return pipeline, stub, name, held, covered, box, expected, image
+
+
+def test_a_marker_lost_twice_is_tracked_again_only_every_retry_interval(config):
+    # a marker drawn too small or too oblique to be read is predicted on every frame
+    # and lost on every frame: after two losses in a row tracking tries it only every
+    # RETRY_LOST_S of the frames' stamps, and it stays lost for the full-frame search
+    pipeline, stub, name, held, covered, box, expected, image = _one_held_one_covered(config)
     dt = 0.0015
     ratio = RETRY_LOST_S / dt                  # tried every ceil(ratio) frame sets
     assert ratio > 3 and 0.1 < ratio % 1 < 0.9
@@ -260,15 +266,7 @@ def test_a_marker_lost_twice_is_tracked_again_only_every_retry_interval(config):
 def test_markers_lost_or_just_found_start_with_the_wide_pass(config):
     # a held marker's prediction is close: the fine passes first (cheaper, closer);
     # a lost one's may be far off, and the search's corners are a frame set old
-    pipeline = VisionPipeline.from_config(config)
-    name = config.camera_names[0]
-    held, covered = [m.id for m in config.markers.of_section(2)[:2]]
-    stub = _StubDetector(tracked=[held])
-    stub.marker = held                         # the window does not find the covered one
-    pipeline.detectors[name] = stub
-    box = np.array([[20.0, 20.0], [30.0, 20.0], [30.0, 30.0], [20.0, 30.0]])
-    expected = {held: box, covered: box + 40.0}
-    image = np.zeros((128, 128), np.uint8)
+    pipeline, stub, name, held, covered, box, expected, image = _one_held_one_covered(config)
     pipeline.track(name, image, expected)
     assert stub.held[-1] == {held, covered} and pipeline.lost[name] == (covered,)
     pipeline.track(name, image, expected)
