@@ -19,6 +19,10 @@ SIM_FRAMES = 'frames'
 SIM_FRAMES_MISSED = 'frames missed (real time behind the set rate)'
 """Periods of the set rate that passed without a frame (real-time clock)."""
 SIM_FRAME_RATE = 'frame rate achieved (Hz)'
+SIM_LOCKSTEP_TIMEOUTS = 'lockstep timeouts'
+"""Frames that waited lockstep_timeout for their command and were advanced without it
+(lockstep): each is a frame set published that its estimate or command did not answer
+in time, so lockstep drops what real time would on a loaded machine."""
 
 # the shape estimator's
 EST_FRAME_SETS = 'frame sets'

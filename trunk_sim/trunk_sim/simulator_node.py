@@ -226,7 +226,8 @@ class TrunkSimulator(Node):
         self.waiting = False
         self.counts = {'commands received': 0, 'frames with stale command': 0,
                        'steps clipped velocity': 0, 'steps clipped curvature': 0,
-                       'lockstep timeouts': 0, 'obstacles ignored (over max_obstacles)': 0,
+                       diagnostic_names.SIM_LOCKSTEP_TIMEOUTS: 0,
+                       'obstacles ignored (over max_obstacles)': 0,
                        diagnostic_names.SIM_FRAMES_MISSED: 0}
         self.drops = DropCounter(self, 'velocity commands')
         self.marker_drops = DropCounter(self, 'obstacle markers')
@@ -393,7 +394,7 @@ class TrunkSimulator(Node):
             if self.frame == 0:
                 self._publish_frame()
                 return
-            self.counts['lockstep timeouts'] += 1
+            self.counts[diagnostic_names.SIM_LOCKSTEP_TIMEOUTS] += 1
             self._lockstep_advance()
         except Exception as err:  # noqa: B902 - a callback must not raise
             self.get_logger().error(f'lockstep step failed: {err}')

@@ -169,7 +169,7 @@ def bench_lockstep(frames: int) -> None:
                                   RELIABLE_QOS)
         ros.wait_for_subscribers(pub)
         ros.spin_until(lambda: len(seen) >= frames + 10, timeout=60.0)
-        timeouts = sim.counts['lockstep timeouts']
+        timeouts = sim.counts[diagnostic_names.SIM_LOCKSTEP_TIMEOUTS]
     t = np.array(seen[10:])
     if len(t) > 1:
         rate = (len(t) - 1) / (t[-1] - t[0])

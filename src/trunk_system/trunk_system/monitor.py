@@ -347,10 +347,12 @@ class LoopMonitor(Node):
         """
         Return the frames at each stage of the loop, from the nodes' last /diagnostics.
 
-        The simulator: frame sets published, and periods of the set rate it missed
-        (real time). The estimator: images received (every camera), images replaced
-        in its queue of one before the worker took them (dropped: the worker was
-        busy), frame sets estimated and estimates published. The controller:
+        The simulator: frame sets published, periods of the set rate it missed (real
+        time), and frames it advanced without their answer (lockstep: the command
+        did not come within lockstep_timeout). The estimator: images received (every
+        camera), images replaced in its queue of one before the worker took them
+        (dropped: the worker was busy), frame sets estimated and estimates
+        published. The controller:
         estimates received, commands answering them, and watchdog zeros. Counts
         since each node started (int); nan where a node has not reported.
         """
@@ -375,6 +377,8 @@ class LoopMonitor(Node):
         counts = {
             'simulator frame sets published': num(sim, d.SIM_FRAMES),
             'simulator frames missed (behind the set rate)': num(sim, d.SIM_FRAMES_MISSED),
+            'simulator lockstep time-outs (advanced unanswered)': num(
+                sim, d.SIM_LOCKSTEP_TIMEOUTS),
             'estimator images received': total(d.est_received),
             'estimator images dropped (replaced before use)': total(d.est_replaced),
             'estimator frame sets estimated': num(est, d.EST_FRAME_SETS),
