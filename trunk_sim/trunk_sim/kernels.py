@@ -1,9 +1,10 @@
 """
 Compiled kernels of the renderer (numba, ROS-free).
 
-The painting order of a frame's items (``paint_order``) and the painting itself
-(``paint``): a few dozen items and a few plates, whose loops, and the per-item OpenCV
-calls, cost more in Python than the drawing itself at the camera's rate.
+A frame's geometry (``tube_segments``, ``marker_points_in_camera``, ``view_codes``),
+the painting order of its items (``paint_order``) and the painting itself (``paint``):
+a few dozen items and a few plates, whose loops, and the numpy and OpenCV calls per
+item, cost more in Python than the arithmetic itself at the camera's rate.
 ``warm_up()`` runs each kernel once (the machine code is cached, ``cache=True``, see
 trunk_kinematics.kernels).
 """
