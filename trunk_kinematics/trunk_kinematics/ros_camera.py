@@ -15,7 +15,7 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, Image
 
 from .camera import CameraModel, check_distortion, check_intrinsics
-from .ros_interface import same_serialized
+from .ros_interface import same_serialized, stamp_bytes
 
 
 def image_msg(img: np.ndarray, stamp: TimeMsg, frame_id: str) -> Image:
@@ -58,7 +58,6 @@ class ImageEncoder:
         where = raw.find(sample.tobytes())
         if where < 0:
             raise RuntimeError('ImageEncoder: the pixels are not found in the sample')
-        self._order = '<' if raw[1] == 1 else '>'
         self._head, self._middle = raw[:4], raw[12:where]
         self._tail = raw[where + sample.size:]
         check = rng.integers(0, 256, self.shape, dtype=np.uint8)
@@ -71,8 +70,9 @@ class ImageEncoder:
         if img.shape != self.shape or img.dtype != np.uint8:
             raise ValueError(f'ImageEncoder: a {self.shape} uint8 image, got {img.shape} '
                              f'{img.dtype}')
-        return b''.join((self._head, struct.pack(self._order + 'iI', stamp.sec, stamp.nanosec),
-                         self._middle, np.ascontiguousarray(img).tobytes(), self._tail))
+        # the array's buffer is joined as it is: one copy of the pixels
+        return b''.join((self._head, stamp_bytes(self._head, stamp), self._middle,
+                         np.ascontiguousarray(img), self._tail))
 
 
 def image_to_mono(msg: Image) -> Tuple[Optional[np.ndarray], Optional[str]]:

@@ -342,7 +342,8 @@ class JointStateEncoder:
         raw = serialize_message(self._message(TimeMsg(sec=1, nanosec=2), fields))
         self._order = '<' if raw[1] == 1 else '>'
         self._values = struct.Struct(f'{self._order}{n}d')
-        self._stamp = struct.Struct(f'{self._order}iI')
+        self._given = tuple(k for k, f in enumerate(('position', 'velocity'))
+                            if getattr(self, f))        # encode's arguments to pack
         # the constant pieces between the stamp and each field's doubles
         self._pieces: List[bytes] = []
         at = 12
@@ -366,10 +367,10 @@ class JointStateEncoder:
     def encode(self, stamp: TimeMsg, position: Optional[Sequence[float]] = None,
                velocity: Optional[Sequence[float]] = None) -> bytes:
         """Return the serialized JointState of this stamp and these values (len(names))."""
-        parts = [self._head, self._stamp.pack(stamp.sec, stamp.nanosec)]
-        values = [v for f, v in (('position', position), ('velocity', velocity))
-                  if getattr(self, f)]
-        if len(values) != len(self._pieces) - 1 or any(v is None for v in values):
+        parts = [self._head, stamp_bytes(self._head, stamp)]
+        given = (position, velocity)
+        values = [given[k] for k in self._given]
+        if any(v is None for v in values) or sum(v is not None for v in given) != len(values):
             raise ValueError('encode takes exactly the fields the encoder was made for')
         for piece, v in zip(self._pieces, values):
             parts.append(piece)
@@ -424,6 +425,21 @@ def raw_without_stamp(raw: bytes) -> bytes:
     return bytes(raw[:4]) + bytes(raw[12:])
 
 
+_STAMPS = {'<': struct.Struct('<iI'), '>': struct.Struct('>iI')}
+
+
+def stamp_bytes(raw: bytes, stamp: TimeMsg) -> bytes:
+    """
+    Return the CDR bytes of ``stamp`` in the byte order of the serialized message ``raw``.
+
+    builtin_interfaces/Time is an int32 sec and a uint32 nanosec; in a message that
+    starts with a std_msgs/Header they are bytes 4-12, after the encapsulation header
+    (whose second byte says the order: 1 little-endian). The encoders below pack every
+    stamp with this.
+    """
+    return _STAMPS['<' if raw[1] == 1 else '>'].pack(stamp.sec, stamp.nanosec)
+
+
 def restamped(raw: bytes, stamp: TimeMsg) -> bytes:
     """
     Return a serialized message that starts with a std_msgs/Header, with another stamp.
@@ -431,8 +447,7 @@ def restamped(raw: bytes, stamp: TimeMsg) -> bytes:
     A message whose other fields stay (a camera's camera_info) is serialized once and
     restamped for every frame, instead of being converted by rclpy every time.
     """
-    order = '<' if raw[1] == 1 else '>'
-    return b''.join((raw[:4], struct.pack(order + 'iI', stamp.sec, stamp.nanosec), raw[12:]))
+    return b''.join((raw[:4], stamp_bytes(raw, stamp), raw[12:]))
 
 
 def stamp_to_seconds(stamp: TimeMsg) -> float:
