@@ -377,8 +377,7 @@ class LoopMonitor(Node):
         counts = {
             'simulator frame sets published': num(sim, d.SIM_FRAMES),
             'simulator frames missed (behind the set rate)': num(sim, d.SIM_FRAMES_MISSED),
-            'simulator lockstep time-outs (advanced unanswered)': num(
-                sim, d.SIM_LOCKSTEP_TIMEOUTS),
+            'simulator lockstep time-outs (unanswered)': num(sim, d.SIM_LOCKSTEP_TIMEOUTS),
             'estimator images received': total(d.est_received),
             'estimator images dropped (replaced before use)': total(d.est_replaced),
             'estimator frame sets estimated': num(est, d.EST_FRAME_SETS),
