@@ -33,6 +33,17 @@ def wrap_scalar(a: float) -> float:
 
 
 @njit(cache=True)
+def pixel_of_normalised(K, xn, yn):
+    """
+    Return the pixel (u, v) of normalised image coordinates through K (3, 3), skew too.
+
+    CameraModel.pixels_of_normalised's formula, for one point in compiled callers (the
+    renderer's geometry, the estimator's predicted corners).
+    """
+    return K[0, 0] * xn + K[0, 1] * yn + K[0, 2], K[1, 1] * yn + K[1, 2]
+
+
+@njit(cache=True)
 def f_scalar(theta: float) -> float:
     """(cos(theta) - 1) / theta, exact at 0: -sin(theta/2)^2 / (theta/2)."""
     half = 0.5 * theta

@@ -11,6 +11,7 @@ trunk_kinematics.kernels).
 
 from numba import njit
 import numpy as np
+from trunk_kinematics.kernels import pixel_of_normalised
 
 
 @njit(cache=True)
@@ -588,9 +589,8 @@ def tube_segments(backbone, R0, x0, K, body_radius, near, scale):
         ok[i] = z > near
         safe = z if ok[i] else 1.0
         inv[i] = 1.0 / safe
-        xn, yn = back[i, 0] / safe, back[i, 1] / safe
-        u = np.rint((K[0, 0] * xn + K[0, 1] * yn + K[0, 2]) * scale)
-        v = np.rint((K[1, 1] * yn + K[1, 2]) * scale)
+        u, v = pixel_of_normalised(K, back[i, 0] / safe, back[i, 1] / safe)
+        u, v = np.rint(u * scale), np.rint(v * scale)
         ends[i, 0] = min(max(u, -lim), lim) / scale
         ends[i, 1] = min(max(v, -lim), lim) / scale
     n = 0
@@ -656,8 +656,7 @@ def marker_points_in_camera(R0, x0, K, R_base_marker, t_base_marker, points, nea
                 xn, yn = pts[m, j, 0] / z, pts[m, j, 1] / z
             else:
                 xn, yn = 0.0, 0.0
-            ideal[m, j, 0] = K[0, 0] * xn + K[0, 1] * yn + K[0, 2]
-            ideal[m, j, 1] = K[1, 1] * yn + K[1, 2]
+            ideal[m, j, 0], ideal[m, j, 1] = pixel_of_normalised(K, xn, yn)
         dot = R[m, 0, 2] * t[m, 0] + R[m, 1, 2] * t[m, 1] + R[m, 2, 2] * t[m, 2]
         cos_view[m] = -dot / np.sqrt(t[m, 0] ** 2 + t[m, 1] ** 2 + t[m, 2] ** 2)
     return R, t, pts, ideal, front, cos_view

@@ -886,8 +886,7 @@ def expected_corners(q, lengths, sections, local, normals, R0, x0, K, distortion
                 radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
                 xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
                 yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-                u = K[c, 0, 0] * xd + K[c, 0, 1] * yd + K[c, 0, 2]
-                v = K[c, 1, 1] * yd + K[c, 1, 2]
+                u, v = _kin.pixel_of_normalised(K[c], xd, yd)
                 px[c, m, p, 0] = u
                 px[c, m, p, 1] = v
                 if not (u >= margin and v >= margin and u <= w_max and v <= h_max):
