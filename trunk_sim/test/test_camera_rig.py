@@ -117,6 +117,30 @@ def test_a_sphere_hides_a_collar_marker(cfg):
     assert blocked.image[v, u] != clear.image[v, u]
 
 
+def test_a_non_finite_shape_renders_an_empty_frame_and_never_raises(cfg):
+    # the renderer's compiled geometry takes whatever the scene holds: non-finite
+    # joints put every point at NaN, which must draw nothing and see nothing, and a
+    # huge curvature still gives a frame (the robot clips q before it gets here)
+    rig = CameraRig.from_config(cfg, noise_sigma=0.0)
+    n = cfg.model().n_joints
+    background = {c.name: c.background for c in rig}
+    for bad in (np.nan, np.inf, -np.inf):
+        q = np.zeros(n)
+        q[1] = q[2] = bad
+        for labels in (False, True):
+            for name, frame in rig.render_all(q, labels=labels).items():
+                assert set(frame.view.values()) == {PlateView.BEHIND}, name
+                assert not any(frame.visible.values())
+                assert frame.image.min() == frame.image.max() == background[name], name
+    q = np.zeros(n)
+    q[1::2] = 1e300
+    frames = rig.render_all(q)
+    for c in rig:
+        assert frames[c.name].image.shape == (c.height, c.width)
+    assert all(v is not PlateView.SEEN or np.all(np.isfinite(f.corners[i]))
+               for f in frames.values() for i, v in f.view.items())
+
+
 def test_hostile_obstacles_are_skipped_and_never_raise(cfg):
     rig = CameraRig.from_config(cfg)
     q = np.zeros(cfg.model().n_joints)
