@@ -156,17 +156,22 @@ class LoopWatch:
 
 
 def closed_loop_nodes(output_dir: str, domain: int, frame_rate: float, params_file: str,
-                      sim_parameters=None, pixel_noise: float = 1.0):
-    """Return the main job's simulator, estimator and controller as a NodeSet (not started)."""
+                      sim_parameters=None, pixel_noise: float = 1.0,
+                      one_process: bool = False):
+    """
+    Return the main job's simulator, estimator and controller as a NodeSet (not started).
+
+    ``one_process``: the estimator and the controller as trunk_system's
+    estimator_controller (one child of that name).
+    """
+    from trunk_system.nodesets import add_estimator_and_controller
     from trunk_tools.launch import NodeSet
     nodes = NodeSet(output_dir, domain_id=domain)
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params_file,
                    parameters={'frame_rate': float(frame_rate), 'clock_mode': 'lockstep',
                                'pixel_noise': float(pixel_noise), **(sim_parameters or {})})
-    nodes.add_node('shape_estimator', 'trunk_vision', 'shape_estimator',
-                   params_file=params_file, parameters={'use_sim_time': True})
-    nodes.add_node('controller', 'trunk_controller', 'controller', params_file=params_file,
-                   parameters={'use_sim_time': True})
+    add_estimator_and_controller(nodes, params_file, {'use_sim_time': True},
+                                 {'use_sim_time': True}, one_process=one_process)
     return nodes
 
 

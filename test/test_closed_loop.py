@@ -10,6 +10,8 @@ and obstacle and records the ground truth (for evaluation only).
   sim time) from camera images alone, log ||e|| falls at the rate beta sets (the fitted
   slope over the exponential phase within 20 % of -lambda), and the estimates' tip
   error against the truth of the same stamp stays small.
+- The same with the estimator and the controller in one process (trunk_system's
+  estimator_controller): it converges, every frame estimated and answered.
 - Killing the estimator mid-run: no non-zero command answers anything after the last
   estimate, the watchdog's zero commands start input_timeout after it, the simulated
   robot stops once its command_timeout has passed too; restarting the estimator
@@ -196,6 +198,37 @@ def test_lockstep_loop_converges_at_the_rate_beta_sets(tmp_path, measure):
     measure('lambda', lam)
     assert slope is not None
     assert 0.8 * lam <= -slope <= 1.2 * lam, (slope, lam)
+
+
+def test_the_loop_converges_with_estimator_and_controller_in_one_process(tmp_path, measure):
+    env = dds_domain('closed loop: one process')
+    domain = int(env['ROS_DOMAIN_ID'])
+    params, cfg, model, p_d, obstacles, lam = _scenario()
+    nodes = closed_loop_nodes(str(tmp_path / 'logs'), domain, FRAME_RATE, params,
+                              one_process=True)
+    with LoopWatch(domain, cfg, p_d, obstacles, watch_images=False) as watch, nodes:
+        t_first = _first_estimate_time(watch, nodes)
+
+        def subscribed():
+            try:
+                return dict(watch.probe.get_subscriber_names_and_types_by_node(
+                    'trunk_controller', '/'))
+            except NodeNameNonExistentError:  # not discovered yet
+                return {}
+
+        # the controller answers the estimates handed over in the process, and takes
+        # its goal and obstacles from the middleware
+        assert wait_until(lambda: '/trunk/goal_pose' in subscribed(), 20.0), subscribed()
+        assert '/trunk/joint_states' not in subscribed(), subscribed()
+        time_to_converge = _run_until_converged(watch, nodes, t_first,
+                                                _Held(watch, model, p_d))
+        measure('time_to_converge_s', time_to_converge)
+        measure('counts', watch.monitor.counts())
+        counts = watch.monitor.counts()
+    # lockstep: every frame estimated and answered
+    assert counts['estimates'] > 100 and counts['commands'] >= counts['estimates'] - 5, counts
+    errors, n_est = _estimation_tip_errors(model, watch)
+    assert np.median(errors) < 0.0036 * model.total_length
 
 
 def test_killing_the_estimator_stops_the_robot_and_restart_resumes(tmp_path, measure):

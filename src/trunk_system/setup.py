@@ -22,6 +22,7 @@ setup(
         'console_scripts': [
             'calibrate_cameras = trunk_system.calibrate:main',
             'demo = trunk_system.demo:main',
+            'estimator_controller = trunk_system.composed:main',
             'run_nodes = trunk_system.nodesets:main',
             'param_docs = trunk_system.param_docs:main',
             'refresh_figures = trunk_system.figures:main',

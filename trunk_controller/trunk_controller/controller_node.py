@@ -67,7 +67,7 @@ The node clock may be simulated time (use_sim_time); every age and timer uses it
 import math
 import threading
 import time
-from typing import Optional, Tuple
+from typing import Callable, Collection, List, Optional, Tuple
 
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -148,8 +148,16 @@ _GOAL_LOG_PERIOD = 1.0
 class ControllerNode(Node):
     """Turns joint estimates into velocity commands towards the goal pose."""
 
-    def __init__(self, **kwargs) -> None:
-        """Declare parameters, build the controller, create the endpoints."""
+    def __init__(self, subscribe_estimates: bool = True,
+                 foreign_parameters: Collection[str] = (), **kwargs) -> None:
+        """
+        Declare parameters, build the controller, create the endpoints.
+
+        ``subscribe_estimates`` False: no trunk/joint_states subscription; the
+        estimates come from a node of the same process through ``take_estimate``.
+        ``foreign_parameters``: names given to the process that belong to such a node
+        (not refused here as unknown). Other keyword arguments go to rclpy's Node.
+        """
         super().__init__(NODE_NAME, **kwargs)
         self.config = declare_robot_parameters(self)
         self.model = self.config.model()
@@ -177,7 +185,7 @@ class ControllerNode(Node):
         # other callback runs in the executor, and each holds this lock throughout
         self._lock = threading.Lock()
         watch_table(self, self.table, self._locked(self._apply), validate=self._validate)
-        refuse_unknown_parameters(self)
+        refuse_unknown_parameters(self, allowed_names=foreign_parameters)
 
         self.goal: Optional[np.ndarray] = None
         self.goals = 0
@@ -209,23 +217,28 @@ class ControllerNode(Node):
         # the estimates are taken by a thread of the node's own, not through the executor
         # (whose Python wait-set rebuild per callback cost as much as the answer)
         self.intake = DirectIntake(self)
-        self.intake.subscribe(JointState, 'trunk/joint_states', self._locked(self.on_estimate),
-                              RELIABLE_QOS)
+        if subscribe_estimates:
+            self.intake.subscribe(JointState, 'trunk/joint_states',
+                                  self._locked(self.on_estimate), RELIABLE_QOS)
+        self.command_listeners: List[Callable[[TimeMsg, np.ndarray], None]] = []
+        """Called with (stamp, qdot) after each command is published (same process)."""
         self.create_subscription(PoseStamped, 'trunk/goal_pose', self._locked(self.on_goal),
                                  LATCHED_QOS)
         self.create_subscription(MarkerArray, 'trunk/obstacles',
                                  self._locked(self.on_obstacles), LATCHED_QOS)
         self.command_mode = values['command_mode']
-        self._pending: Optional[JointState] = None
+        self._pending: Optional[tuple] = None     # (stamp, q, problem), 'timer' mode
         self.skipped = 0
         if self.command_mode == 'timer':
             self.create_timer(1.0 / values['command_rate'], self._locked(self._on_command_timer))
         self.create_timer(values['watchdog_period'], self._locked(self.watchdog))
         self.create_timer(values['diagnostics_period'], self._locked(self.publish_diagnostics))
         self._running = True
-        self._worker = threading.Thread(target=self._take_estimates, name='estimates',
-                                        daemon=True)
-        self._worker.start()
+        self._worker = None
+        if subscribe_estimates:
+            self._worker = threading.Thread(target=self._take_estimates, name='estimates',
+                                            daemon=True)
+            self._worker.start()
         self.get_logger().info(
             f'trunk_controller: {self.model.n_sections} sections, lambda = '
             f'{self.controller.lam:g} 1/s, subtask {self.controller.subtask}, '
@@ -244,7 +257,8 @@ class ControllerNode(Node):
         """Stop the estimates' thread, then destroy the node."""
         self._running = False
         self.intake.wake()
-        self._worker.join(timeout=2.0)
+        if self._worker is not None:
+            self._worker.join(timeout=2.0)
         return super().destroy_node()
 
     # ------------------------------------------------------------- parameters
@@ -342,25 +356,46 @@ class ControllerNode(Node):
 
     def on_estimate(self, msg: JointState) -> None:
         """Answer one estimate at once, or keep it for the command timer ('timer' mode)."""
+        try:
+            q, problem = joint_state_vector(msg, self.names)
+        except Exception as err:  # noqa: B902 - nothing may raise out of a callback
+            q, problem = None, f'error {type(err).__name__}: {err}'
+        self._on_estimate(msg.header.stamp, q, problem)
+
+    def take_estimate(self, stamp: TimeMsg, q: np.ndarray) -> None:
+        """
+        Answer an estimate handed over by a node of the same process (its q, its stamp).
+
+        As ``on_estimate``, without the message: called in the handing node's thread,
+        under this node's lock.
+        """
+        with self._lock:
+            self._on_estimate(stamp, q, None)
+
+    def _on_estimate(self, stamp: TimeMsg, q: Optional[np.ndarray], problem) -> None:
         self.received += 1
         if self.command_mode == 'timer':
             if self._pending is not None:
                 self.skipped += 1
-            self._pending = msg
+            self._pending = (stamp, q, problem)
             return
-        self._command(msg)
+        self._command(stamp, q, problem)
 
     def _on_command_timer(self) -> None:
         """'timer' mode: answer the newest estimate received since the last tick."""
-        msg, self._pending = self._pending, None
-        if msg is not None:
-            self._command(msg)
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            self._command(*pending)
 
-    def _command(self, msg: JointState) -> None:
-        """Publish one command for one estimate (zero when invalid, stale or no goal)."""
+    def _command(self, stamp: TimeMsg, q: Optional[np.ndarray], problem) -> None:
+        """
+        Publish one command for one estimate (zero when invalid, stale or no goal).
+
+        ``problem``: why q was refused (a JointStateProblem or a string), or None.
+        """
         now = self.get_clock().now()
         try:
-            out, stamp = self._answer(msg, now)
+            out, stamp = self._answer(stamp, q, problem, now)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             self.estimate_drops.drop(f'error {type(err).__name__}: {err}')
             out = ControllerOutput(np.zeros(self.model.n_joints),
@@ -368,31 +403,31 @@ class ControllerNode(Node):
             stamp = now.to_msg()
         self._publish(out, stamp)
 
-    def _answer(self, msg: JointState, now: Time) -> Tuple[ControllerOutput, TimeMsg]:
+    def _answer(self, stamp_msg: TimeMsg, q: Optional[np.ndarray], problem,
+                now: Time) -> Tuple[ControllerOutput, TimeMsg]:
         """Return the command for one estimate and the stamp it carries."""
         n = self.model.n_joints
         invalid = ControllerOutput(np.zeros(n), ControllerStatus.HALTED_INVALID_INPUT)
         stale = ControllerOutput(np.zeros(n), ControllerStatus.HALTED_STALE_INPUT)
-        sec, nanosec = msg.header.stamp.sec, msg.header.stamp.nanosec
+        sec, nanosec = stamp_msg.sec, stamp_msg.nanosec
         if sec < 0 or nanosec >= 10 ** 9:
             # a malformed stamp is not passed on: the zero command carries the clock's
             self.estimate_drops.drop('malformed stamp')
             return invalid, now.to_msg()
         stamp = Time(seconds=sec, nanoseconds=nanosec, clock_type=now.clock_type)
-        q, problem = joint_state_vector(msg, self.names)
         if problem is not None:
-            self.estimate_drops.drop(problem.value)
-            return invalid, msg.header.stamp
+            self.estimate_drops.drop(getattr(problem, 'value', problem))
+            return invalid, stamp_msg
         age = (now - stamp).nanoseconds * 1e-9
         # a clock that has not started (sim time before the first /clock) cannot tell
         # the future: such an estimate is judged by its receipt alone
         if now.nanoseconds > 0 and -age > self.future_tolerance:
             self.estimate_drops.drop('stamp in the future')
-            return invalid, msg.header.stamp
+            return invalid, stamp_msg
         if age > self.input_timeout:
             self.estimate_drops.drop('stale stamp')
             self._held = True
-            return stale, msg.header.stamp
+            return stale, stamp_msg
         if self.last_receipt is not None and now < self.last_receipt:
             # the node clock itself went back (a restarted simulation, a bag played
             # again): the earlier stamps belong to the old run of the clock
@@ -401,7 +436,7 @@ class ControllerNode(Node):
             self.clock_restarts += 1
         if self.last_stamp is not None and stamp < self.last_stamp:
             self.estimate_drops.drop('stamp before the previous estimate')
-            return invalid, msg.header.stamp
+            return invalid, stamp_msg
         self.last_stamp = stamp
         self.last_receipt = now
         if self._held:
@@ -410,9 +445,9 @@ class ControllerNode(Node):
             self.controller.restart_progress_window(stamp.nanoseconds * 1e-9)
             self._held = False
         if self.goal is None:
-            return ControllerOutput(np.zeros(n), ControllerStatus.NO_GOAL), msg.header.stamp
+            return ControllerOutput(np.zeros(n), ControllerStatus.NO_GOAL), stamp_msg
         out = self.controller.step(q, self.goal, self.obstacles, t=stamp.nanoseconds * 1e-9)
-        return out, msg.header.stamp
+        return out, stamp_msg
 
     def watchdog(self) -> None:
         """
@@ -438,6 +473,8 @@ class ControllerNode(Node):
         """Publish the command (and the group command when enabled)."""
         self.last = out
         self.command_pub.publish(self.command_encoder.encode(stamp, velocity=out.qdot))
+        for listener in self.command_listeners:
+            listener(stamp, out.qdot)
         if self.publish_group:
             self.group_pub.publish(Float64MultiArray(data=[float(v) for v in out.qdot]))
         self.commands += 1

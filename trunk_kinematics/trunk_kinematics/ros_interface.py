@@ -14,7 +14,8 @@ import os
 import struct
 import sys
 import time
-from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import (Any, Callable, Collection, Dict, Iterable, List, Optional, Sequence,
+                    Tuple)
 
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -226,14 +227,17 @@ def _overrides(node: Node) -> Dict[str, Parameter]:
 _ROS_PREFIXES = ('qos_overrides.',)
 
 
-def refuse_unknown_parameters(node: Node, allowed_prefixes: Sequence[str] = ()) -> None:
+def refuse_unknown_parameters(node: Node, allowed_prefixes: Sequence[str] = (),
+                              allowed_names: Collection[str] = ()) -> None:
     """
     Refuse, by name, start values that the node has not declared (a misspelt name).
 
     Call it at the end of the node's ``__init__``: every name given to the node (its
     own section and the ``/**`` section of the parameters file, ``-p``, or
-    ``parameter_overrides``) must be one it declared, or start with one of
-    ``allowed_prefixes`` (names the node reads later or leaves to others).
+    ``parameter_overrides``) must be one it declared, one of ``allowed_names`` (those
+    of another node of the same process: ``-p`` gives a name to every node of a
+    process), or start with one of ``allowed_prefixes`` (names the node reads later
+    or leaves to others).
 
     Raises
     ------
@@ -243,8 +247,9 @@ def refuse_unknown_parameters(node: Node, allowed_prefixes: Sequence[str] = ()) 
     """
     overrides = _overrides(node)
     prefixes = tuple(allowed_prefixes) + _ROS_PREFIXES
-    unknown = sorted(name for name in overrides
-                     if not node.has_parameter(name) and not name.startswith(prefixes))
+    allowed = frozenset(allowed_names)
+    unknown = sorted(name for name in overrides if not node.has_parameter(name)
+                     and name not in allowed and not name.startswith(prefixes))
     if unknown:
         more = f' (and {len(unknown) - 1} more: {", ".join(unknown[1:])})' \
             if len(unknown) > 1 else ''
@@ -660,14 +665,16 @@ def _params_file_problem(args: Sequence[str]) -> Optional[str]:
     return None
 
 
-def spin_node(node_factory: Callable[[], Node], args=None, executor_factory=None) -> int:
+def spin_node(node_factory: Callable[[], Any], args=None, executor_factory=None) -> int:
     """
     Run a node in Jazzy's main() shape: init, spin one executor, clean shutdown.
 
-    A bad start is reported in one line and the process exits with status 2: a
-    node whose construction raises anything (a ParamError naming the parameter,
-    a ValueError of a core, rclpy's parameter exceptions), or an rclpy.init that
-    fails (a missing or unparsable --params-file).
+    ``node_factory`` returns a node, or a sequence of nodes that share the process and
+    the executor (it destroys those it made when a later one fails). A bad start is
+    reported in one line and the process exits with status 2: a node whose
+    construction raises anything (a ParamError naming the parameter, a ValueError of
+    a core, rclpy's parameter exceptions), or an rclpy.init that fails (a missing or
+    unparsable --params-file).
     """
     logger = rclpy.logging.get_logger('trunk')
     problem = _params_file_problem(sys.argv if args is None else args)
@@ -680,21 +687,23 @@ def spin_node(node_factory: Callable[[], Node], args=None, executor_factory=None
     except Exception as err:  # noqa: B902 - rcl raises RCLError and others: one line
         logger.fatal(f'refusing to start: {_one_line(err)}')
         return 2
-    node = None
+    nodes: List[Node] = []
     code = 0
     try:
         try:
-            node = node_factory()
+            made = node_factory()
         except Exception as err:  # noqa: B902 - any bad configuration: one line, rc 2
             logger.fatal(f'refusing to start: {_one_line(err)}')
             return 2
+        nodes = [made] if isinstance(made, Node) else list(made)
         executor = executor_factory() if executor_factory else SingleThreadedExecutor()
-        executor.add_node(node)
+        for node in nodes:
+            executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if node is not None:
+        for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -78,7 +78,7 @@ import os
 import sys
 import threading
 import time
-from typing import Dict, List, Optional
+from typing import Callable, Collection, Dict, List, Optional
 
 from builtin_interfaces.msg import Time as TimeMsg
 import cv2
@@ -201,8 +201,16 @@ class _CameraSlot:
 class ShapeEstimatorNode(Node):
     """Track the markers in every camera's images and publish q, tip and section poses."""
 
-    def __init__(self, **kwargs) -> None:
-        """Declare parameters, check the description, create the endpoints and workers."""
+    def __init__(self, subscribe_commands: bool = True,
+                 foreign_parameters: Collection[str] = (), **kwargs) -> None:
+        """
+        Declare parameters, check the description, create the endpoints and workers.
+
+        ``subscribe_commands`` False: no trunk/velocity_command subscription; the
+        commands come from a node of the same process through ``take_command``.
+        ``foreign_parameters``: names given to the process that belong to such a node
+        (not refused here as unknown). Other keyword arguments go to rclpy's Node.
+        """
         super().__init__('shape_estimator', **kwargs)
         self.config = declare_robot_parameters(self)
         self.model = self.config.model()
@@ -213,7 +221,7 @@ class ShapeEstimatorNode(Node):
         self.values = declare_table(self, ESTIMATOR_NODE_PARAMETERS)
         """The parameters' current values (coerced), updated after each accepted set."""
         watch_table(self, ESTIMATOR_NODE_PARAMETERS, self.values.update)
-        refuse_unknown_parameters(self)
+        refuse_unknown_parameters(self, allowed_names=foreign_parameters)
         p = self.values.get
 
         ref_path = p('reference_file')
@@ -277,8 +285,11 @@ class ShapeEstimatorNode(Node):
             self.intake.subscribe(CameraInfo, f'{name}/camera_info',
                                   lambda raw, n=name: self.on_camera_info(n, raw),
                                   SENSOR_QOS, raw=True)
-        self.intake.subscribe(JointState, 'trunk/velocity_command', self.on_command,
-                              RELIABLE_QOS)
+        if subscribe_commands:
+            self.intake.subscribe(JointState, 'trunk/velocity_command', self.on_command,
+                                  RELIABLE_QOS)
+        self.estimate_listeners: List[Callable[[TimeMsg, np.ndarray], None]] = []
+        """Called with (stamp, q) in the worker after each trunk/joint_states (same process)."""
         self.create_service(Trigger, 'capture_reference', self.on_capture_reference)
         self.create_timer(p('diagnostics_period'), self.publish_diagnostics)
 
@@ -397,17 +408,26 @@ class ShapeEstimatorNode(Node):
         """Give the filter the commanded q dot at its stamp."""
         try:
             qdot, problem = joint_state_vector(msg, self.names, 'velocity')
-            reason = None if problem is None else problem.value
-            stamp = msg.header.stamp
-            if reason is None:
-                reason = self._stamp_problem(stamp, None)
-            if reason is not None:
-                self.command_drops.drop(reason)
+            if problem is not None:
+                self.command_drops.drop(problem.value)
                 return
-            with self._lock:
-                self.pipeline.add_command(stamp.sec + 1e-9 * stamp.nanosec, qdot)
+            self.take_command(msg.header.stamp, qdot)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             self.command_drops.drop(f'error {type(err).__name__}: {err}')
+
+    def take_command(self, stamp: TimeMsg, qdot: np.ndarray) -> None:
+        """
+        Give the filter a commanded q dot at its stamp (a malformed or future one dropped).
+
+        ``on_command``'s path, and that of a controller in the same process, which
+        hands over each command it publishes (in its own thread).
+        """
+        reason = self._stamp_problem(stamp, None)
+        if reason is not None:
+            self.command_drops.drop(reason)
+            return
+        with self._lock:
+            self.pipeline.add_command(stamp.sec + 1e-9 * stamp.nanosec, qdot)
 
     def on_capture_reference(self, request, response):
         """Make the next frame set the reference images (at q_ref)."""
@@ -519,6 +539,8 @@ class ShapeEstimatorNode(Node):
         self.joint_pub.publish(self.joint_encoder.encode(stamp, position=q))
         self.counts['published'] += 1
         self.frame_times.append(time.perf_counter() - t_start)
+        for listener in self.estimate_listeners:
+            listener(stamp, q)
         # the poses are built only for topics someone listens to (at the camera's rate
         # they cost a tenth of a frame set)
         tip, cov, sections = (p.get_subscription_count() > 0 for p in
@@ -668,13 +690,20 @@ class ShapeEstimatorNode(Node):
             self, diagnostic_names.ESTIMATOR, level, message, values, extra=extra))
 
 
+SWITCH_INTERVAL_S = 5e-4
+"""
+The interpreter's switch interval of a process that runs this node (s).
+
+The worker, the cold start, the search and the executor share the interpreter: hand
+it over every 0.5 ms, not Python's 5 ms (measured when image callbacks ran in the
+executor beside the worker, one camera at 955 Hz: 52-60 % of the frames estimated
+against 40-44 %; not measured again since the worker takes the images).
+"""
+
+
 def main(args=None) -> int:
     """Run the node (ros2 run trunk_vision shape_estimator)."""
-    # the worker, the cold start, the search and the executor share the interpreter:
-    # hand it over every 0.5 ms, not Python's 5 ms (measured when image callbacks ran
-    # in the executor beside the worker, one camera at 955 Hz: 52-60 % of the frames
-    # estimated against 40-44 %; not measured again since the worker takes the images)
-    sys.setswitchinterval(5e-4)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     return spin_node(ShapeEstimatorNode, args)
 
 

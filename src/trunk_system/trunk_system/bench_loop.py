@@ -18,10 +18,15 @@ true tip reached the goal (1 mm, 0.5 deg) by the end, and the CPU of every proce
 
 - ``one``: the first design's single camera (one_camera.yaml) at --rate (955 Hz, the
   paper's camera), the controller answering each estimate at once;
+- ``one-process``: the same with the estimator and the controller in one process
+  (trunk_system's estimator_controller: the estimate and the command handed over in
+  memory, still published);
 - ``timer``: the same with the controller's command timer at the camera rate
   (``command_mode: timer``), which answers the newest estimate on each tick;
 - ``default``: the default four cameras, at rates from --rate down until >= 99 % of
-  the frame sets are fused and commanded: the highest such rate.
+  the frame sets are fused and commanded: the highest such rate;
+- ``default-one-process``: the same search with the estimator and the controller in
+  one process.
 
 Figures only; no asserts.
 """
@@ -36,6 +41,7 @@ from typing import Dict, Optional
 
 from trunk_kinematics import diagnostic_names
 from trunk_system import bench_link
+from trunk_system.nodesets import add_estimator_and_controller
 from trunk_system.workspace import workspace_root
 from trunk_tools.dds import apply_dds_environment
 from trunk_tools.launch import NodeSet, wait_until
@@ -63,7 +69,7 @@ def cpu_seconds(pid: int) -> float:
 
 def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, noise: float,
              command_mode: str = 'estimate', out: Optional[str] = None,
-             domain: Optional[int] = None) -> Dict[str, object]:
+             domain: Optional[int] = None, one_process: bool = False) -> Dict[str, object]:
     """Run the loop in real time at ``rate`` and return its figures (see the module doc)."""
     import math
 
@@ -85,10 +91,9 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params,
                    parameters={'frame_rate': rate, 'clock_mode': 'realtime',
                                'pixel_noise': noise})
-    nodes.add_node('shape_estimator', 'trunk_vision', 'shape_estimator', params_file=params,
-                   parameters={'debug_period': 0.0})
-    nodes.add_node('controller', 'trunk_controller', 'controller', params_file=params,
-                   parameters={'command_mode': command_mode, 'command_rate': rate})
+    add_estimator_and_controller(nodes, params, {'debug_period': 0.0},
+                                 {'command_mode': command_mode, 'command_rate': rate},
+                                 one_process=one_process)
     context = rclpy.Context()
     rclpy.init(domain_id=domain, context=context)
     # no parameter services or rosout: fewer entities make each executor wake-up cheaper
@@ -99,7 +104,7 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
     spin = threading.Thread(target=executor.spin, daemon=True)
     spin.start()
     result: Dict[str, object] = {'rate': rate, 'cameras': len(cfg.cameras),
-                                 'command_mode': command_mode}
+                                 'command_mode': command_mode, 'one_process': one_process}
     try:
         nodes.start()
         # the loop is closed once an estimate has come (the controller's watchdog
@@ -183,8 +188,8 @@ def main(argv=None) -> int:
                    help='measured seconds per rate of the default set search')
     p.add_argument('--warmup', type=float, default=3.0, help='seconds before measuring')
     p.add_argument('--noise', type=float, default=1.0, help='pixel noise (grey levels)')
-    p.add_argument('--cases', nargs='+', default=['one', 'timer', 'default'],
-                   choices=['one', 'timer', 'default'])
+    cases = ['one', 'one-process', 'timer', 'default', 'default-one-process']
+    p.add_argument('--cases', nargs='+', default=cases, choices=cases)
     p.add_argument('--out', default=None, help='folder for the logs')
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS_DOMAIN_ID of the runs (default: a random one in 1..100 per case)')
@@ -201,18 +206,29 @@ def main(argv=None) -> int:
         rows.append(('one camera, a command per estimate',
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
                               args.noise, 'estimate', args.out, args.domain_id)))
+    if 'one-process' in args.cases:
+        rows.append(('one camera, estimator and controller in one process',
+                     run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
+                              args.noise, 'estimate', args.out, args.domain_id,
+                              one_process=True)))
     if 'timer' in args.cases:
         rows.append(('one camera, command timer at the camera rate',
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
                               args.noise, 'timer', args.out, args.domain_id)))
-    best = None
-    if 'default' in args.cases:
+    best = {}
+    for case, one_process, label in (('default', False, 'default set (4 cameras)'),
+                                     ('default-one-process', True,
+                                      'default set, one estimator-controller process')):
+        if case not in args.cases:
+            continue
+        best[label] = None
         for rate in [r for r in SEARCH_RATES if r <= args.rate]:
             r = run_case(default, DEFAULT_SET_GOAL_Q, rate, args.search_duration, args.warmup,
-                         args.noise, 'estimate', args.out, args.domain_id)
-            rows.append((f'default set (4 cameras) at {rate:g} Hz', r))
+                         args.noise, 'estimate', args.out, args.domain_id,
+                         one_process=one_process)
+            rows.append((f'{label} at {rate:g} Hz', r))
             if 'error' not in r and min(r['estimated_share'], r['commanded_share']) >= TARGET:
-                best = rate
+                best[label] = rate
                 break
     print('| case | rate set (Hz) | images/s | estimated | commanded '
           '| latency image -> command median / p99 (ms) | tip error at the end '
@@ -220,9 +236,9 @@ def main(argv=None) -> int:
     print('|---|---|---|---|---|---|---|---|')
     for label, r in rows:
         print(_row(label, r))
-    if 'default' in args.cases:
-        print(f'\nthe default set: highest rate with >= {100 * TARGET:.0f} % of frame sets '
-              'fused and commanded: ' + (f'{best:g} Hz' if best else 'none of '
+    for label, rate in best.items():
+        print(f'\n{label}: highest rate with >= {100 * TARGET:.0f} % of frame sets '
+              'fused and commanded: ' + (f'{rate:g} Hz' if rate else 'none of '
                                          + ', '.join(f'{r:g}' for r in SEARCH_RATES)))
     print("\n| case | what the estimator's /diagnostics said last |")
     print('|---|---|')

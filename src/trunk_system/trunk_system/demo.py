@@ -4,9 +4,10 @@ The main job: the simulated closed loop of the paper's Section 5, recorded and r
 Starts, as separate processes over DDS (as a launch file would), the simulator
 (trunk_sim/simulator: robot + camera), the shape estimator (trunk_vision/
 shape_estimator: q from images alone), the controller (trunk_controller/controller)
-and the recorder; publishes a goal pose and obstacles; shows progress; stops
-everything cleanly when the tip has converged (or at the time limit); writes the run
-report (plots and summary.json) from the bag; prints a summary.
+and the recorder (with ``--one-process`` the estimator and the controller as one
+process: trunk_system/estimator_controller); publishes a goal pose and obstacles;
+shows progress; stops everything cleanly when the tip has converged (or at the time
+limit); writes the run report (plots and summary.json) from the bag; prints a summary.
 
 The goals come one after another: the next when the true tip has converged (1 mm and
 0.5 deg held 0.2 s of the loop's clock) or that goal's time limit has passed. The run
@@ -84,6 +85,10 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                    help="lockstep: the simulator waits for each frame's command (sim "
                         'time, deterministic); realtime: wall-clock frames at --rate')
     p.add_argument('--rate', type=float, default=955.0, help='camera frame rate (Hz)')
+    p.add_argument('--one-process', action='store_true',
+                   help='the estimator and the controller in one process '
+                        '(estimator_controller: estimates and commands handed over in '
+                        'memory; a --controller-param both nodes declare goes to both)')
     p.add_argument('--method', choices=['refined', 'homography'], default='refined',
                    help='shape estimation method')
     p.add_argument('--duration', type=float, default=10.0,
@@ -170,6 +175,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     from trunk_kinematics import default_config_path, RobotConfig
 
     from trunk_system.monitor import GoalSequencer, LoopMonitor
+    from trunk_system.nodesets import add_estimator_and_controller
     from trunk_system.report import VIDEO_FPS, write_report
     from trunk_system.video import DEBUG_IMAGE_TOPIC
 
@@ -205,12 +211,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     debug_period = 1.0 / VIDEO_FPS
     if not lockstep:
         debug_period = max(debug_period, REALTIME_DEBUG_PERIOD)
-    nodes.add_node('shape_estimator', 'trunk_vision', 'shape_estimator', params_file=params,
-                   parameters={**common, 'method': args.method, 'diagnostics_period': 0.05,
-                               'debug_period': debug_period})
     # frequent controller diagnostics: the sequencer watches its status
-    nodes.add_node('controller', 'trunk_controller', 'controller', params_file=params,
-                   parameters={**common, 'diagnostics_period': 0.05, **overrides})
+    add_estimator_and_controller(
+        nodes, params, {**common, 'method': args.method, 'diagnostics_period': 0.05,
+                        'debug_period': debug_period},
+        {**common, 'diagnostics_period': 0.05, **overrides}, one_process=args.one_process)
     topics = [f'/{c}/camera_info' for c in cfg.camera_names] + [
         '/trunk/joint_states', '/trunk/joint_states_true', '/trunk/velocity_command',
         '/trunk/goal_pose', '/trunk/obstacles', '/trunk/tip_pose', '/trunk/section_poses',

@@ -3,7 +3,7 @@ Node sets for a real setup: the stand-in for launch files.
 
 Usage::
 
-    src/run_nodes real [--params YAML] [--remap FROM:=TO ...] [--out DIR]
+    src/run_nodes real [--one-process] [--params YAML] [--remap FROM:=TO ...] [--out DIR]
     src/run_nodes estimator [...]
     src/run_nodes sim [...]        # the simulator alone, for a controller elsewhere
     src/run_nodes vision-host [--sim] [--lockstep] [--transport udp] [...]   # machine 1
@@ -11,7 +11,9 @@ Usage::
 
 - ``real``: the shape estimator and the controller, against a real camera driver's
   ``camera/image_raw`` + ``camera/camera_info`` and a robot that takes
-  ``trunk/velocity_command`` (remap them to your drivers' topics with --remap);
+  ``trunk/velocity_command`` (remap them to your drivers' topics with --remap); with
+  ``--one-process`` the two as one process (``estimator_controller``, README "Real
+  time"), which hands the estimates and commands over in memory;
 - ``estimator``: the shape estimator alone (shape sensing only);
 - ``sim``: the simulator alone (real-time clock).
 - ``vision-host``: the machine by the cameras: the shape estimator, on a camera
@@ -40,7 +42,7 @@ import os
 import sys
 import time
 
-from typing import Mapping, Optional, Sequence
+from typing import List, Mapping, Optional, Sequence
 
 from trunk_system.workspace import workspace_root
 from trunk_tools.launch import Launcher, NodeSet, Reason
@@ -48,6 +50,8 @@ from trunk_tools.launch import Launcher, NodeSet, Reason
 SIMULATOR = ('simulator', 'trunk_sim', 'simulator')
 ESTIMATOR = ('shape_estimator', 'trunk_vision', 'shape_estimator')
 CONTROLLER = ('controller', 'trunk_controller', 'controller')
+ESTIMATOR_CONTROLLER = ('estimator_controller', 'trunk_system', 'estimator_controller')
+"""The shape estimator and the controller in one process (trunk_system.composed)."""
 SETS = {
     'real': [ESTIMATOR, CONTROLLER],
     'estimator': [ESTIMATOR],
@@ -60,12 +64,38 @@ HOST_SETS = ('vision-host', 'control-host')
 DISCOVERY_RANGES = ('SUBNET', 'LOCALHOST', 'OFF', 'SYSTEM_DEFAULT')
 
 
+def add_estimator_and_controller(nodes: NodeSet, params_file: str,
+                                 estimator: Optional[Mapping[str, object]] = None,
+                                 controller: Optional[Mapping[str, object]] = None,
+                                 one_process: bool = False, **kwargs) -> List[str]:
+    """
+    Add the shape estimator and the controller to ``nodes``; return the children's names.
+
+    Two children (shape_estimator, controller), or with ``one_process`` one
+    (estimator_controller), which gets both parameter maps as ``-p``: each node takes
+    the names it declares, and a name both declare goes to both (``controller``'s value
+    when the two maps differ). ``kwargs`` go to every ``add_node`` (remaps, env, prefix).
+    """
+    if one_process:
+        child, package, executable = ESTIMATOR_CONTROLLER
+        values = dict(estimator or {}, **(controller or {}))
+        nodes.add_node(child, package, executable, params_file=params_file,
+                       parameters=values or None, **kwargs)
+        return [child]
+    for (child, package, executable), values in ((ESTIMATOR, estimator),
+                                                 (CONTROLLER, controller)):
+        nodes.add_node(child, package, executable, params_file=params_file,
+                       parameters=values or None, **kwargs)
+    return [ESTIMATOR[0], CONTROLLER[0]]
+
+
 def build(name: str, params: str, remaps: Mapping[str, str], out: str,
           parameters: Optional[Mapping[str, object]] = None, sim: bool = False,
           lockstep: bool = False, transport: Optional[str] = None,
           discovery_range: Optional[str] = None, prefix: Sequence[str] = (),
           nodes: Optional[NodeSet] = None, domain_id: Optional[int] = None,
-          node_parameters: Optional[Mapping[str, Mapping[str, object]]] = None) -> NodeSet:
+          node_parameters: Optional[Mapping[str, Mapping[str, object]]] = None,
+          one_process: bool = False) -> NodeSet:
     """
     Return the NodeSet ``name`` (not started), or add its nodes to ``nodes``.
 
@@ -99,6 +129,9 @@ def build(name: str, params: str, remaps: Mapping[str, str], out: str,
         Add to this set instead of making one (out, transport, domain_id unused).
     domain_id : int, optional
         ROS_DOMAIN_ID of a new set (default: the environment's).
+    one_process : bool
+        real: the estimator and the controller in one process (estimator_controller;
+        ``node_parameters`` of shape_estimator and controller both go to it).
 
     """
     host = name in HOST_SETS
@@ -112,16 +145,27 @@ def build(name: str, params: str, remaps: Mapping[str, str], out: str,
         nodes = NodeSet(out, domain_id=domain_id, localhost=not host,
                         transport=transport or ('udp' if host else None))
     env = {} if discovery_range is None else {'ROS_AUTOMATIC_DISCOVERY_RANGE': discovery_range}
-    members = ([SIMULATOR] if sim else []) + SETS[name]
-    for child, package, executable in members:
+    if one_process and name != 'real':
+        raise ValueError(f'one_process applies to real only, not {name!r}')
+
+    def values_of(child: str) -> dict:
         values = dict(parameters or {})
         values.update((node_parameters or {}).get(child, {}))
         if lockstep and child == 'simulator':
             values['clock_mode'] = 'lockstep'
         elif lockstep:
             values['use_sim_time'] = True
+        return values
+
+    members = ([SIMULATOR] if sim else []) + SETS[name]
+    if one_process:
+        add_estimator_and_controller(nodes, params, values_of(ESTIMATOR[0]),
+                                     values_of(CONTROLLER[0]), one_process=True,
+                                     remaps=remaps, env=env, prefix=prefix)
+        members = [m for m in members if m not in (ESTIMATOR, CONTROLLER)]
+    for child, package, executable in members:
         nodes.add_node(child, package, executable, params_file=params, remaps=remaps,
-                       parameters=values or None, env=env, prefix=prefix)
+                       parameters=values_of(child) or None, env=env, prefix=prefix)
     return nodes
 
 
@@ -145,6 +189,10 @@ def main(argv=None) -> int:
     p.add_argument('--lockstep', action='store_true',
                    help='the simulator in lockstep publishing /clock, the other nodes on '
                    'sim time (give it on both hosts)')
+    p.add_argument('--one-process', action='store_true',
+                   help='real: the estimator and the controller in one process '
+                   '(estimator_controller: the estimates and commands between them handed '
+                   'over in memory, still published)')
     p.add_argument('--transport', choices=['shm', 'udp'], default=None,
                    help='Fast DDS profile: shm (one host) or udp (hosts on a network; '
                    'the default of vision-host and control-host)')
@@ -154,6 +202,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.sim and args.set != 'vision-host':
         p.error('--sim applies to vision-host only')
+    if args.one_process and args.set != 'real':
+        p.error('--one-process applies to real only')
     remaps = {}
     for r in args.remap:
         if ':=' not in r:
@@ -172,8 +222,10 @@ def main(argv=None) -> int:
     out = args.out or os.path.join(workspace_root(), 'log', 'nodes', args.set)
     nodes = build(args.set, params, remaps, out, parameters or None, sim=args.sim,
                   lockstep=args.lockstep, transport=args.transport,
-                  discovery_range=args.discovery_range, node_parameters=per_node)
-    unknown = set(per_node) - set(nodes.children)
+                  discovery_range=args.discovery_range, node_parameters=per_node,
+                  one_process=args.one_process)
+    unknown = set(per_node) - set(nodes.children) - (
+        {ESTIMATOR[0], CONTROLLER[0]} if args.one_process else set())
     if unknown:
         p.error(f'--param for {sorted(unknown)}: not a node of {args.set} '
                 f'({", ".join(nodes.children)})')
