@@ -138,6 +138,15 @@ def _estimation_tip_errors(model, watch):
     return np.array(errors), int(sum(t >= first for t in t_est))
 
 
+def _controller_subscriptions(watch) -> dict:
+    """Return the controller node's subscribed topics (empty until it is discovered)."""
+    try:
+        return dict(watch.probe.get_subscriber_names_and_types_by_node(
+            'trunk_controller', '/'))
+    except NodeNameNonExistentError:  # not discovered yet
+        return {}
+
+
 def _controller_sees_no_ground_truth(watch, nodes):
     """Check the controller's command line and the ROS graph: it reads only estimates."""
     command = nodes.children['controller'].command
@@ -146,11 +155,7 @@ def _controller_sees_no_ground_truth(watch, nodes):
                    arg.startswith('/trunk/joint_states:=') for arg in command), command
 
     def subscribed():
-        try:
-            return dict(watch.probe.get_subscriber_names_and_types_by_node(
-                'trunk_controller', '/'))
-        except NodeNameNonExistentError:  # not discovered yet
-            return {}
+        return _controller_subscriptions(watch)
 
     assert wait_until(lambda: '/trunk/joint_states' in subscribed(), 20.0), subscribed()
     topics = subscribed()
@@ -210,11 +215,7 @@ def test_the_loop_converges_with_estimator_and_controller_in_one_process(tmp_pat
         t_first = _first_estimate_time(watch, nodes)
 
         def subscribed():
-            try:
-                return dict(watch.probe.get_subscriber_names_and_types_by_node(
-                    'trunk_controller', '/'))
-            except NodeNameNonExistentError:  # not discovered yet
-                return {}
+            return _controller_subscriptions(watch)
 
         # the controller answers the estimates handed over in the process, and takes
         # its goal and obstacles from the middleware

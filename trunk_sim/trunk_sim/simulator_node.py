@@ -463,21 +463,27 @@ class TrunkSimulator(Node):
         q = self.robot.q
         scene = self.rig.scene(q)
         out = []       # (camera name, serialized Image)
-        # the occlusion bookkeeping (a label image per camera) only for a subscriber
+        # the occlusion bookkeeping (a label image per camera, and the message: 9 us a
+        # frame) only for a subscriber
         truth = self.seen_pub.get_subscription_count() > 0
-        seen = DiagnosticArray()
-        seen.header.stamp = stamp
+        seen = None
+        if truth:
+            seen = DiagnosticArray()
+            seen.header.stamp = stamp
         for cam in self.rig:
             name = cam.name
-            status = DiagnosticStatus(level=DiagnosticStatus.OK, name=name,
-                                      hardware_id=cam.camera.frame_id)
-            seen.status.append(status)
-            if name in self.silent_cameras:
-                status.message = 'silent'
-                continue
-            if name in self.blank_cameras:
-                status.message = 'blank'
-                out.append((name, self._image_encoders[name].encode(self._black[name], stamp)))
+            status = None
+            if truth:
+                status = DiagnosticStatus(level=DiagnosticStatus.OK, name=name,
+                                          hardware_id=cam.camera.frame_id)
+                seen.status.append(status)
+            if name in self.silent_cameras or name in self.blank_cameras:
+                silent = name in self.silent_cameras
+                if status is not None:
+                    status.message = 'silent' if silent else 'blank'
+                if not silent:
+                    out.append((name, self._image_encoders[name].encode(self._black[name],
+                                                                        stamp)))
                 continue
             t0 = time.perf_counter()
             result = cam.render_scene(scene, self._spheres, labels=truth)

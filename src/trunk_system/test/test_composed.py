@@ -108,3 +108,25 @@ def test_a_name_neither_node_declares_is_refused(ros):
         make_nodes(context=ros.context, parameter_overrides=_overrides(input_timeuot=0.5))
     with pytest.raises(ParamError, match='debug_perid'):
         make_nodes(context=ros.context, parameter_overrides=_overrides(debug_perid=0.0))
+
+
+def test_the_real_set_as_one_process_gives_it_both_nodes_parameters(tmp_path):
+    from trunk_kinematics import default_config_path
+    from trunk_system.nodesets import build, main
+
+    params = default_config_path()
+    per_node = {'shape_estimator': {'debug_period': 0.0},
+                'controller': {'command_mode': 'timer'}}
+    two = build('real', params, {}, str(tmp_path / 'two'), node_parameters=per_node)
+    assert list(two.children) == ['shape_estimator', 'controller']
+    one = build('real', params, {'camera/image_raw': '/cam/image'}, str(tmp_path / 'one'),
+                node_parameters=per_node, lockstep=True, one_process=True)
+    assert list(one.children) == ['estimator_controller']
+    command = one.children['estimator_controller'].command
+    for arg in ('debug_period:=0.0', 'command_mode:=timer', 'use_sim_time:=true',
+                'camera/image_raw:=/cam/image'):
+        assert arg in command, command
+    with pytest.raises(ValueError, match='real only'):
+        build('estimator', params, {}, str(tmp_path / 'x'), one_process=True)
+    with pytest.raises(SystemExit):
+        main(['estimator', '--one-process'])
