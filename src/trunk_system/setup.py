@@ -29,6 +29,7 @@ setup(
             'bench_controller = trunk_system.bench_controller:main',
             'bench_kinematics = trunk_system.bench_kinematics:main',
             'bench_loop = trunk_system.bench_loop:main',
+            'bench_publish = trunk_system.bench_publish:main',
             'bench_link = trunk_system.bench_link:main',
             'watch = trunk_system.watch:main',
             'bench_record = trunk_system.bench_record:main',

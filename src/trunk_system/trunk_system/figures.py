@@ -38,6 +38,7 @@ BENCHMARKS = {
     'controller_timing': (['src/bench_controller.py'], 'velocity() per call'),
     'record': (['src/bench_record.py'], 'recorder at 955 Hz'),
     'loop': (['src/bench_loop.py', '--duration', '10'], 'the closed loop in real time'),
+    'publish': (['src/bench_publish.py'], "publish() of the loop's messages per reader"),
     'fuzz': (['src/fuzz_nodes.py', '--per-topic', '10000'],
              'malformed messages on every subscription of the running nodes'),
     'eval_loop': (['src/eval_loop.py'],
