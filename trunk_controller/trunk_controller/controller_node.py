@@ -7,15 +7,18 @@ computed by ``SetpointController.step`` (paper [34] with a filtered pseudoinvers
 limits and null-space subtasks). With ``command_mode: timer`` a timer at
 ``command_rate`` answers the newest estimate instead (src/bench_loop.py compares the
 two). The estimates are taken and answered by a thread of the node's own
-(``DirectIntake``), not through the executor; the watchdog, goal, obstacle,
-parameter and diagnostics callbacks run in the executor, all under one lock. A
+(``DirectIntake``), not through the executor, or, in one process with the estimator
+(trunk_system's estimator_controller), handed over by its worker
+(``take_estimate``); the watchdog, goal, obstacle, parameter and diagnostics
+callbacks run in the executor, all under one lock. A
 watchdog zeroes the command when estimates stop. The time the robot is held
 so (or by stale estimates) does not count towards GOAL_UNREACHABLE: the core's stall
 window starts again with the next accepted estimate.
 
 Subscriptions
 -------------
-trunk/joint_states (sensor_msgs/JointState, position = q), reliable depth 10.
+trunk/joint_states (sensor_msgs/JointState, position = q), reliable depth 10 (not
+    subscribed with ``subscribe_estimates=False``: estimator_controller).
     Refused (counted, zero command): wrong names or length, non-finite values, a
     malformed stamp (sec < 0 or nanosec >= 1e9; the zero command then carries the
     clock's now), a stamp later than the node clock by more than future_tolerance

@@ -13,7 +13,8 @@ corners predicted at the frame's stamp (``MarkerDetector.track``: windows around
 prediction, no search; one camera after another), undistorts them through each
 camera's model, and fits q to every camera's corners at once
 (``MultiCameraEstimator``, a warm start). The state filter (``StateFilter``)
-predicts q from the commanded q dot (``trunk/velocity_command``) and corrects it
+predicts q from the commanded q dot (``trunk/velocity_command``, or handed over by a
+controller in the same process: ``take_command``) and corrects it
 with each fit: a section unseen for some frames keeps its predicted value while its
 uncertainty grows, and the estimate is published while every section end's position
 std stays within ``max_position_std``. Cold starts (no prior yet, or a warm fit that
@@ -33,7 +34,7 @@ clock itself went back: then the filter starts afresh) are dropped and counted.
 size, validated (a bad one never replaces a good one); the pose stays the parameters'.
 trunk/velocity_command (sensor_msgs/JointState, velocity = q dot): the filter's input;
 wrong names or lengths, non-finite values, malformed or future stamps are dropped and
-counted.
+counted. Not subscribed with ``subscribe_commands=False`` (estimator_controller).
 
 Every refused message is counted in /diagnostics and warned about (rate-limited); no
 callback raises.

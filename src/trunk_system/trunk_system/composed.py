@@ -13,7 +13,10 @@ handed over in memory instead of through the middleware:
   trunk/velocity_command (``ShapeEstimatorNode.take_command``); the estimator does not
   subscribe to trunk/velocity_command.
 
-Both topics are still published, for the robot, recorders and monitors. At the camera's
+Both topics are still published, for the robot, recorders and monitors. The
+estimator's filter hears only this controller's commands: run the two apart where
+something else commands the robot too (their filter then takes every command on the
+topic). At the camera's
 rate this saves the two messages' middleware round trips (a write to one more reader
 and a take, about 35 us each way here: README, "Real time"), one process's wake-up per
 frame, and their CPU on a machine the simulator or a camera driver shares. The two
