@@ -1,5 +1,6 @@
 """The shape_estimator node in-process: several cameras' rendered images in, q out."""
 
+import os
 import threading
 import time
 
@@ -181,6 +182,17 @@ def test_the_search_for_lost_markers_runs_at_most_every_search_period(ros):
     # once per camera per period at most, whatever the frame rate (it was woken by
     # every image before, and searched at the frame rate)
     assert len(done) <= len(THREE) * ((t_end - t_start) / period + 1)
+
+
+@pytest.mark.parametrize('nice', [0, 5])
+def test_the_search_thread_runs_search_nice_below_the_worker(ros, nice):
+    base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    node = ros.add(ShapeEstimatorNode(context=ros.context,
+                                      parameter_overrides=_overrides(search_nice=nice)))
+    assert ros.spin_until(lambda: node.search_tid is not None, 5.0)
+    assert os.getpriority(os.PRIO_PROCESS, node.search_tid) == min(19, base + nice)
+    # the worker, which tracks and fits, keeps the process's priority
+    assert os.getpriority(os.PRIO_PROCESS, node._worker.native_id) == base
 
 
 def test_malformed_images_and_camera_info_survived(ros):

@@ -64,11 +64,11 @@ Parameters
 The shared robot, markers and cameras description (read only), and the table
 ESTIMATOR_NODE_PARAMETERS (names, defaults, ranges and descriptions; the README lists
 them): method, reference_file, debug_period, diagnostics_period, publish_partial,
-use_filter, sync_window, set_timeout, silent_after, search_period, corner_sigma,
-restart_px, process_std, max_position_std, command_timeout, future_tolerance. Start
-values are checked at start (a bad or unknown name stops the node with one line naming
-it), changes are validated on set and applied after set (the filter, the estimator's
-warm start and the reference stay).
+use_filter, sync_window, set_timeout, silent_after, search_period, search_nice,
+corner_sigma, restart_px, process_std, max_position_std, command_timeout,
+future_tolerance. Start values are checked at start (a bad or unknown name stops the
+node with one line naming it), changes are validated on set and applied after set (the
+filter, the estimator's warm start and the reference stay).
 
 """
 
@@ -147,6 +147,11 @@ ESTIMATOR_NODE_PARAMETERS = ParamTable([
     ParamSpec('search_period', ParamType.FLOAT, 0.05,
               'Full-frame search for lost markers, at most this often per camera (wall s).',
               range=(1e-3, 3600.0)),
+    ParamSpec('search_nice', ParamType.INT, 10,
+              "The search thread's niceness above the node's (Linux; 0: the same): the "
+              'search for lost markers yields the CPU to tracking and to the other '
+              'processes of the host, and takes what is left.', read_only=True,
+              range=(0, 19)),
     ParamSpec('corner_sigma', ParamType.FLOAT, 0.1,
               'Corner noise (px) assumed for the fit covariance.', read_only=True,
               range=(1e-4, 100.0)),
@@ -265,6 +270,7 @@ class ShapeEstimatorNode(Node):
         self.last_status = 'waiting for images'
         self._cold_busy = False
         self._last_search = {}
+        self.search_tid: Optional[int] = None   # the search thread's, once it runs
 
         self.joint_pub = self.create_publisher(JointState, 'trunk/joint_states', RELIABLE_QOS)
         self.tip_pub = self.create_publisher(PoseStamped, 'trunk/tip_pose', RELIABLE_QOS)
@@ -586,6 +592,16 @@ class ShapeEstimatorNode(Node):
 
     def _search(self) -> None:
         """Search the newest image of each camera for its lost markers, off the tracking path."""
+        # a background job: below the worker's priority (and the camera driver's) by
+        # search_nice (the README's "The closed loop in real time" gives the runs)
+        self.search_tid = threading.get_native_id()
+        nice = self.values['search_nice']
+        if nice and hasattr(os, 'setpriority'):
+            try:
+                base = os.getpriority(os.PRIO_PROCESS, self.search_tid)
+                os.setpriority(os.PRIO_PROCESS, self.search_tid, min(19, base + nice))
+            except OSError as err:
+                self.get_logger().warning(f'search_nice not applied: {err}')
         # its own event, not the frames' condition: that one is notified on every
         # image, which made the search run at the frame rate instead of search_period
         while not self._stopping.wait(timeout=float(self.values['search_period'])):
