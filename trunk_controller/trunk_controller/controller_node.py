@@ -9,9 +9,9 @@ limits and null-space subtasks). With ``command_mode: timer`` a timer at
 two). The estimates are taken and answered by a thread of the node's own
 (``DirectIntake``), not through the executor, or, in one process with the estimator
 (trunk_system's estimator_controller), handed over by its worker
-(``take_estimate``); the watchdog, goal, obstacle, parameter and diagnostics
-callbacks run in the executor, all under one lock. A
-watchdog zeroes the command when estimates stop. The time the robot is held
+(``take_estimate``); a thread of its own runs the watchdog, which zeroes the
+command when estimates stop; the goal, obstacle, parameter and diagnostics
+callbacks run in the executor; all hold one lock. The time the robot is held
 so (or by stale estimates) does not count towards GOAL_UNREACHABLE: the core's stall
 window starts again with the next accepted estimate.
 
@@ -45,8 +45,8 @@ trunk/velocity_command (sensor_msgs/JointState, velocity = qdot, names phi1,
     kappa1, ...), reliable depth 10: one per estimate received, with its stamp; zero
     when the estimate is refused or there is no goal yet; and, while no valid
     estimate has been received for input_timeout (by the node clock at receipt,
-    whatever the stamps), zeros every watchdog_period (stamped with the node clock's
-    now) until estimates return. Always finite and within velocity_limits.
+    whatever the stamps), zeros every watchdog_period of wall time (stamped with the
+    node clock's now) until estimates return. Always finite and within velocity_limits.
 velocity_controller/commands (std_msgs/Float64MultiArray), when
     publish_group_command is true: the same vector, for a ros2_control
     JointGroupVelocityController (remap the topic to the controller's).
@@ -135,7 +135,8 @@ _NODE_PARAMETERS = [
               "Rate of the command timer in 'timer' mode (Hz).", read_only=True,
               range=(0.1, 1e5)),
     ParamSpec('watchdog_period', ParamType.FLOAT, 0.02,
-              'Period of the watchdog and of its zero commands (s).', read_only=True,
+              'Period of the watchdog and of its zero commands (s of wall time; the ages it '
+              'judges are of the node clock).', read_only=True,
               range=(1e-3, 10.0)),
     ParamSpec('diagnostics_period', ParamType.FLOAT, 1.0, 'Period of /diagnostics (s).',
               read_only=True, range=(0.01, 3600.0)),
@@ -234,7 +235,6 @@ class ControllerNode(Node):
         self.skipped = 0
         if self.command_mode == 'timer':
             self.create_timer(1.0 / values['command_rate'], self._locked(self._on_command_timer))
-        self.create_timer(values['watchdog_period'], self._locked(self.watchdog))
         self.create_timer(values['diagnostics_period'], self._locked(self.publish_diagnostics))
         self._running = True
         self._worker = None
@@ -242,6 +242,10 @@ class ControllerNode(Node):
             self._worker = threading.Thread(target=self._take_estimates, name='estimates',
                                             daemon=True)
             self._worker.start()
+        self._stopping = threading.Event()
+        self._watchdog = threading.Thread(target=self._run_watchdog, name='watchdog',
+                                          args=(values['watchdog_period'],), daemon=True)
+        self._watchdog.start()
         self.get_logger().info(
             f'trunk_controller: {self.model.n_sections} sections, lambda = '
             f'{self.controller.lam:g} 1/s, subtask {self.controller.subtask}, '
@@ -256,12 +260,34 @@ class ControllerNode(Node):
         while self._running and self.intake.serve(0.1, 'estimates'):
             pass
 
+    def _run_watchdog(self, period: float) -> None:
+        """
+        Run ``watchdog`` every ``period`` s of wall time, under the lock (never raises).
+
+        A thread of its own, not an executor timer: each wake-up of rclpy's executor
+        cost 1.2 ms of this node's interpreter (6 % of a core at 50 Hz). The watchdog
+        judges ages by the node clock; it waits while that clock has not started (sim
+        time before the first /clock), as a timer on it would.
+        """
+        while not self._stopping.wait(period):
+            try:
+                if self.get_clock().now().nanoseconds == 0:
+                    continue
+                with self._lock:
+                    self.watchdog()
+            except Exception as err:  # noqa: B902 - the watchdog must survive anything
+                if not self.context.ok():
+                    return
+                self.get_logger().error(f'watchdog failed: {err}', throttle_duration_sec=2.0)
+
     def destroy_node(self) -> bool:
-        """Stop the estimates' thread, then destroy the node."""
+        """Stop the estimates' and the watchdog's threads, then destroy the node."""
         self._running = False
+        self._stopping.set()
         self.intake.wake()
         if self._worker is not None:
             self._worker.join(timeout=2.0)
+        self._watchdog.join(timeout=2.0)
         return super().destroy_node()
 
     # ------------------------------------------------------------- parameters
