@@ -11,7 +11,7 @@ from trunk_controller import (clearance_penalty, ControllerStatus, filtered_pseu
 from trunk_controller.simulation import obstacle_scenario, simulate
 from trunk_kinematics import kernels as kin
 from trunk_kinematics import quaternion_from_matrix, RobotConfig, rot_x, rot_y, rot_z
-from trunk_kinematics.testing import compiled_signatures, new_signatures
+from trunk_kinematics.testing import compiled_signatures, in_fresh_interpreter, new_signatures
 
 CFG = RobotConfig.from_yaml()
 MODEL = CFG.model()
@@ -439,7 +439,12 @@ def test_goal_from_pose_survives_huge_quaternions():
 def test_after_warm_up_the_law_compiles_nothing():
     # the node warms up at start: no step of the law may then compile a new kind of
     # its kernels (seconds on a slow machine, in the loop), whatever form its input
-    # takes (lists, strided views) and whichever branch it takes
+    # takes (lists, strided views) and whichever branch it takes (checked in a fresh
+    # interpreter, where no earlier test has compiled that kind)
+    assert not in_fresh_interpreter(_new_signatures_of_the_law)
+
+
+def _new_signatures_of_the_law():
     warm_up()
     before = compiled_signatures(kernels, kin)
     rng = np.random.default_rng(5)
@@ -454,4 +459,4 @@ def test_after_warm_up_the_law_compiles_nothing():
             controller.compute(strided, list(p_d), obstacles, escape=k < 3,
                                least_squares=k == 5)
             controller.step(q, p_d, obstacles, t=0.01 * k)
-    assert not new_signatures(before, compiled_signatures(kernels, kin))
+    return new_signatures(before, compiled_signatures(kernels, kin))

@@ -13,7 +13,8 @@ Waits are bounded: ``spin_until`` spins the harness's one executor until a condi
 holds or the time-out passes, and returns whether the condition held.
 
 ``compiled_signatures`` and ``new_signatures`` tell the tests whether a call compiled a
-new kind of a numba kernel (after ``warm_up()``, nothing in a node's loop may).
+new kind of a numba kernel (after ``warm_up()``, nothing in a node's loop may);
+``in_fresh_interpreter`` runs such a check where no earlier test has compiled anything.
 """
 
 import os
@@ -42,6 +43,21 @@ def new_signatures(before: Dict[str, Set[str]], after: Dict[str, Set[str]]
                    ) -> Dict[str, Set[str]]:
     """Return the signatures in ``after`` that ``before`` lacks (both compiled_signatures)."""
     return {k: v - before.get(k, set()) for k, v in after.items() if v - before.get(k, set())}
+
+
+def in_fresh_interpreter(func: Callable, *args):
+    """
+    Return ``func(*args)`` run in a new Python process (multiprocessing's spawn).
+
+    For checks that depend on what the process compiled or loaded before: in a test
+    session, an earlier test's call can compile the very kind a check means to catch.
+    ``func`` must be a module-level function (the child imports its module) and its
+    result picklable.
+    """
+    import multiprocessing
+
+    with multiprocessing.get_context('spawn').Pool(1) as pool:
+        return pool.apply(func, args)
 
 
 def test_domain_id(salt: str = '') -> int:

@@ -158,7 +158,13 @@ def test_tube_segments_and_spheres_are_opencvs_shapes_but_at_their_edges():
 def test_after_warm_up_the_simulator_s_frames_compile_nothing():
     # the simulator node warms up at start: a kind of array warm_up() missed (a
     # CameraModel's read-only K, R0 and x0, say) is compiled in the first frames, each
-    # for seconds, while the camera's clock runs
+    # for seconds, while the camera's clock runs (checked in a fresh interpreter, where
+    # no earlier test has compiled that kind)
+    from trunk_kinematics.testing import in_fresh_interpreter
+    assert not in_fresh_interpreter(_new_signatures_of_the_simulator_s_frames)
+
+
+def _new_signatures_of_the_simulator_s_frames():
     from trunk_kinematics import one_camera_config_path, RobotConfig
     from trunk_kinematics.testing import compiled_signatures, new_signatures
     from trunk_sim import kernels
@@ -172,7 +178,7 @@ def test_after_warm_up_the_simulator_s_frames_compile_nothing():
         for labels in (False, True):
             rig.render_all(q, obstacles=[(np.array([0.0, 0.05, 0.3]), 0.03)], labels=labels)
             rig.render_all(q, labels=labels)
-    assert not new_signatures(before, compiled_signatures(kernels))
+    return new_signatures(before, compiled_signatures(kernels))
 
 
 def test_the_frame_geometry_is_the_camera_models_projection():

@@ -7,7 +7,7 @@ from numpy.testing import assert_allclose
 from rclpy.serialization import serialize_message
 from trunk_kinematics import kernels as kin, RobotConfig
 from trunk_kinematics.ros_camera import image_msg, mono_from_raw
-from trunk_kinematics.testing import compiled_signatures, new_signatures
+from trunk_kinematics.testing import compiled_signatures, in_fresh_interpreter, new_signatures
 from trunk_sim.camera import CameraRig
 from trunk_vision import kernels, warm_up
 from trunk_vision.detection import MarkerDetector, refine_quads, RefineStatus
@@ -79,6 +79,12 @@ def test_after_warm_up_the_node_s_frames_compile_nothing():
     # The shape estimator node warms up at start; its images then come from ROS
     # messages, read-only views of their bytes, which numba types apart from writable
     # arrays: a kind warm_up() missed is compiled in the first frames, seconds each.
+    # In a fresh interpreter: in the test session, test_fusion's calls compiled the
+    # read-only kind of expected_corners that warm_up() missed, and hid it here.
+    assert not in_fresh_interpreter(_new_signatures_of_the_node_s_frames)
+
+
+def _new_signatures_of_the_node_s_frames():
     warm_up()
     before = compiled_signatures(kernels, kin)
     config = RobotConfig.from_yaml()
@@ -97,4 +103,4 @@ def test_after_warm_up_the_node_s_frames_compile_nothing():
         pipeline.step(0.01 * k, images)
         for name, image in images.items():
             pipeline.search(name, image)
-    assert not new_signatures(before, compiled_signatures(kernels, kin))
+    return new_signatures(before, compiled_signatures(kernels, kin))

@@ -956,7 +956,10 @@ def warm_up() -> None:
                   np.array([True, False]))
     filter_output(q, lengths, np.array([1, 2, 2, 2, 2]),
                   np.vstack([np.zeros((2, 3)), np.eye(3)]), np.eye(4), 2)
-    expected_corners(q, lengths, sections, local, np.tile([0.0, 0.0, 1.0], (2, 1)),
+    # the estimator passes its MarkerSet's corners, which are read-only
+    shared = local.copy()
+    shared.flags.writeable = False
+    expected_corners(q, lengths, sections, shared, np.tile([0.0, 0.0, 1.0], (2, 1)),
                      np.eye(3)[None], np.array([[0.0, 0.0, 1.0]]),
                      np.array([[[500.0, 0.0, 128.0], [0.0, 500.0, 128.0], [0.0, 0.0, 1.0]]]),
                      np.zeros((1, 5)), np.array([[256, 256]], np.int64), 0.2, 2.0)
