@@ -45,8 +45,8 @@ trunk/velocity_command (sensor_msgs/JointState, velocity = qdot, names phi1,
     kappa1, ...), reliable depth 10: one per estimate received, with its stamp; zero
     when the estimate is refused or there is no goal yet; and, while no valid
     estimate has been received for input_timeout (by the node clock at receipt,
-    whatever the stamps), zeros every watchdog_period of wall time (stamped with the
-    node clock's now) until estimates return. Always finite and within velocity_limits.
+    whatever the stamps), zeros every watchdog_period (stamped with the node clock's
+    now) until estimates return. Always finite and within velocity_limits.
 velocity_controller/commands (std_msgs/Float64MultiArray), when
     publish_group_command is true: the same vector, for a ros2_control
     JointGroupVelocityController (remap the topic to the controller's).
@@ -135,8 +135,8 @@ _NODE_PARAMETERS = [
               "Rate of the command timer in 'timer' mode (Hz).", read_only=True,
               range=(0.1, 1e5)),
     ParamSpec('watchdog_period', ParamType.FLOAT, 0.02,
-              'Period of the watchdog and of its zero commands (s of wall time; the ages it '
-              'judges are of the node clock).', read_only=True,
+              'Period of the watchdog and of its zero commands (s of the node clock).',
+              read_only=True,
               range=(1e-3, 10.0)),
     ParamSpec('diagnostics_period', ParamType.FLOAT, 1.0, 'Period of /diagnostics (s).',
               read_only=True, range=(0.01, 3600.0)),
@@ -262,17 +262,28 @@ class ControllerNode(Node):
 
     def _run_watchdog(self, period: float) -> None:
         """
-        Run ``watchdog`` every ``period`` s of wall time, under the lock (never raises).
+        Run ``watchdog`` every ``period`` s of the node clock, under the lock (never raises).
 
         A thread of its own, not an executor timer: each wake-up of rclpy's executor
-        cost 1.2 ms of this node's interpreter (6 % of a core at 50 Hz). The watchdog
-        judges ages by the node clock; it waits while that clock has not started (sim
-        time before the first /clock), as a timer on it would.
+        cost 1.2 ms of this node's interpreter (6 % of a core at 50 Hz). It looks at the
+        node clock every half period of wall time and runs the watchdog once that clock
+        has moved a period on, as a timer on the clock would: with sim time, not while
+        the clock stands (a lockstep frame waiting for its answer, which a zero command
+        stamped with it would give), nor before it has started.
         """
-        while not self._stopping.wait(period):
+        period_ns = int(period * 1e9)
+        last = None
+        while not self._stopping.wait(period / 2.0):
             try:
-                if self.get_clock().now().nanoseconds == 0:
+                now = self.get_clock().now().nanoseconds
+                if now == 0 or (last is not None and 0 <= now - last < period_ns):
                     continue
+                # a clock that jumped a period or more on owes one more run (a timer's
+                # catch-up), not one per period it jumped
+                if last is None or now < last:
+                    last = now
+                else:
+                    last = max(last + period_ns, now - period_ns)
                 with self._lock:
                     self.watchdog()
             except Exception as err:  # noqa: B902 - the watchdog must survive anything
