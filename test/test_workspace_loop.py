@@ -19,11 +19,10 @@ import time
 from conftest import (closed_loop_nodes, dds_domain, log_tails, LoopWatch, NotConverged,
                       wait_until)
 import numpy as np
-from rcl_interfaces.msg import Parameter as ParameterMsg
-from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from trunk_controller.controller import task_error
 from trunk_kinematics import default_config_path, one_camera_config_path, RobotConfig
+from trunk_kinematics.ros_interface import RemoteParameters
 from trunk_sim.camera import TrunkCamera
 
 FRAME_RATE = 240.0
@@ -89,17 +88,14 @@ def _run(watch, nodes, model, p_d, on_time=None):
 
 def _set_cameras(watch, node_name, name, value, timeout=10.0):
     """Set a running node's string-list parameter through its set_parameters service."""
-    client = watch.probe.create_client(SetParameters, f'/{node_name}/set_parameters')
+    remote = RemoteParameters(watch.probe, node_name)
     try:
-        assert client.wait_for_service(timeout_sec=timeout), node_name
-        param = Parameter(name, Parameter.Type.STRING_ARRAY, list(value))
-        msg = ParameterMsg(name=name, value=param.get_parameter_value())
-        future = client.call_async(SetParameters.Request(parameters=[msg]))
+        assert remote.client.wait_for_service(timeout_sec=timeout), node_name
+        future = remote.request([Parameter(name, Parameter.Type.STRING_ARRAY, list(value))])
         assert wait_until(future.done, timeout), f'{node_name}/set_parameters'
-        result = future.result().results[0]
-        assert result.successful, result.reason
+        assert RemoteParameters.refusals(future) == []
     finally:
-        watch.probe.destroy_client(client)
+        remote.destroy()
 
 
 def test_the_single_camera_cannot_follow_this_goal():

@@ -10,7 +10,7 @@ from rclpy.parameter import Parameter
 from trunk_kinematics import load_parameters, testing
 from trunk_kinematics.params import ParamError, ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_interface import (declare_table, refuse_unknown_parameters,
-                                            watch_table)
+                                            RemoteParameters, watch_table)
 from trunk_kinematics.testing import RosHarness
 
 TABLE = ParamTable([
@@ -83,6 +83,24 @@ def test_on_set_validates_and_post_set_applies(ros):
     assert result.successful
     assert applied == [{'fx': 400.0}]
     assert not node.set_parameters([Parameter('rate', value=20)])[0].successful
+
+
+def test_remote_parameters_set_through_the_service_and_report_refusals(ros):
+    node = _node(ros)
+    declare_table(node, TABLE)
+    watch_table(node, TABLE, lambda changes: None)
+    probe = ros.node('probe')
+    remote = RemoteParameters(probe, 'table_node')
+    missing = RemoteParameters(probe, '/no_such_node')
+    assert missing.request([Parameter('fx', value=1.0)]) is None   # no service: no call
+    assert ros.spin_until(remote.client.service_is_ready, timeout=10.0)
+    future = remote.request([Parameter('fx', value=400.0), Parameter('mode', value='c')])
+    assert ros.spin_until(future.done, timeout=10.0)
+    assert node.get_parameter('fx').value == 400.0
+    refused = RemoteParameters.refusals(future)
+    assert len(refused) == 1 and 'mode' in refused[0], refused
+    remote.destroy()
+    missing.destroy()
 
 
 def test_unknown_names_are_refused_by_name(ros):

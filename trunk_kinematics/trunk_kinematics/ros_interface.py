@@ -23,6 +23,7 @@ from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
+from rcl_interfaces.srv import SetParameters
 import rclpy
 from rclpy.callback_groups import CallbackGroup
 from rclpy.exceptions import InvalidParameterValueException
@@ -639,6 +640,39 @@ def _fmt(v: object) -> str:
     if isinstance(v, float):
         return f'{v:.6g}'
     return str(v)
+
+
+# ------------------------------------------------------------------ other nodes' parameters
+class RemoteParameters:
+    """
+    Set parameters of another node through its set_parameters service (``ros2 param set``).
+
+    ``request`` never blocks: it returns the call's future, or None while the service is
+    not there yet; ``refusals`` reads the reasons out of a done future. The caller's node
+    must be spun (an executor, or ``spin_until_future_complete``) for the future to
+    complete.
+    """
+
+    def __init__(self, node: Node, target: str) -> None:
+        self.node = node
+        self.target = target if target.startswith('/') else '/' + target
+        self.client = node.create_client(SetParameters, f'{self.target}/set_parameters')
+
+    def request(self, parameters: Sequence[Parameter]):
+        """Ask for these parameters; return the future of the answer, or None (no service)."""
+        if not self.client.service_is_ready():
+            return None
+        request = SetParameters.Request(parameters=[p.to_parameter_msg() for p in parameters])
+        return self.client.call_async(request)
+
+    @staticmethod
+    def refusals(future) -> List[str]:
+        """Return the reasons of the parameters a done ``request`` future says were refused."""
+        return [r.reason or 'refused' for r in future.result().results if not r.successful]
+
+    def destroy(self) -> None:
+        """Destroy the service client."""
+        self.node.destroy_client(self.client)
 
 
 # ------------------------------------------------------------------ main()

@@ -121,6 +121,56 @@ def test_lockstep_constant_command_advances_exactly(ros):
     assert node.drops.total == 0
 
 
+def test_paused_lockstep_waits_and_resumes_on_the_grid(ros):
+    # started paused, no frame comes until cleared; paused in the run, sim time stands
+    # (the frame waiting is answered, not advanced) and resumes on the same grid
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(
+        clock_mode='lockstep', lockstep_timeout=0.05, paused=True)))
+    probe = Probe(ros, node.model.joint_names())
+    probe.answer = np.full(node.model.n_joints, 0.1)
+    assert ros.wait_for_subscribers(probe.pub)
+    ros.spin_for(0.5)                            # ten lockstep time-outs
+    assert node.frame == 0 and probe.truth == []
+    assert node.set_parameters([Parameter('paused', value=False)])[0].successful
+    assert ros.spin_until(lambda: len(probe.truth) >= 10, timeout=10.0)
+    assert node.set_parameters([Parameter('paused', value=True)])[0].successful
+    ros.spin_for(0.1)                            # what was in flight lands
+    frames, q = node.frame, node.robot.q.copy()
+    timeouts = node.counts[diagnostic_names.SIM_LOCKSTEP_TIMEOUTS]
+    ros.spin_for(0.5)
+    assert node.frame == frames
+    assert node.counts[diagnostic_names.SIM_LOCKSTEP_TIMEOUTS] == timeouts
+    assert_array_equal(node.robot.q, q)
+    assert node.set_parameters([Parameter('paused', value=False)])[0].successful
+    assert ros.spin_until(lambda: len(probe.truth) >= frames + 10, timeout=10.0)
+    # every frame once, on the grid of dt, across the pause
+    stamps = [_ns(m.header.stamp) for m in probe.truth]
+    assert_allclose(np.diff(stamps), 1e9 / 955.0, atol=1.0)
+
+
+def test_paused_realtime_publishes_nothing_and_the_robot_stands(ros):
+    node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(
+        frame_rate=200.0, command_timeout=100.0)))
+    names = node.model.joint_names()
+    probe = Probe(ros, names)
+    assert ros.wait_for_subscribers(probe.pub)
+    qdot = np.full(node.model.n_joints, 0.2)
+    probe.pub.publish(make_joint_state(names, Time(), velocity=qdot))
+    assert ros.spin_until(lambda: len(probe.images) >= 5, timeout=10.0)
+    assert node.set_parameters([Parameter('paused', value=True)])[0].successful
+    ros.spin_for(0.1)
+    images, q = len(probe.images), node.robot.q.copy()
+    ros.spin_for(0.5)                            # a hundred periods
+    assert len(probe.images) == images
+    assert_array_equal(node.robot.q, q)
+    t0 = time.monotonic()
+    assert node.set_parameters([Parameter('paused', value=False)])[0].successful
+    assert ros.spin_until(lambda: len(probe.images) >= images + 5, timeout=10.0)
+    # the pause is not integrated: the robot moved only for the time since it resumed
+    moved = np.max(np.abs(node.robot.q - q))
+    assert 0.0 < moved <= 0.2 * (time.monotonic() - t0) + 1e-9
+
+
 def test_stale_command_stops_the_robot(ros):
     timeout = 0.02
     node = ros.add(TrunkSimulator(context=ros.context, parameter_overrides=_overrides(

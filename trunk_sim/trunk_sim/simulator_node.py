@@ -25,7 +25,10 @@ carry the same stamp.
   with use_sim_time.
 
 In both modes a command received more than ``command_timeout`` (sim time) ago counts
-as zero: the robot stops, as a real drive's watchdog would stop it.
+as zero: the robot stops, as a real drive's watchdog would stop it. While ``paused``
+is true no frame comes and the robot stands (in lockstep sim time stands too, and the
+frame waiting is answered once it is cleared): started paused, the simulator lets a
+recorder and the other nodes subscribe before frame 0 (``src/run_demo`` does so).
 
 Subscriptions
 -------------
@@ -160,6 +163,10 @@ SIMULATOR_PARAMETERS = ParamTable([
     ParamSpec('silent_cameras', ParamType.STR_LIST, (),
               'Cameras that publish nothing (neither image nor camera_info); names among '
               'the cameras, settable at run time.'),
+    ParamSpec('paused', ParamType.BOOL, False,
+              'No frame while true: the robot stands, and in lockstep sim time with it '
+              '(the frame waiting is answered once cleared); settable at run time. Start '
+              'with it true to let recorders and other nodes subscribe before frame 0.'),
     ParamSpec('max_obstacles', ParamType.INT, 64,
               'Obstacle spheres beyond this many in one message are ignored (counted, '
               'warned about).', range=(0, 100000)),
@@ -212,6 +219,7 @@ class TrunkSimulator(Node):
         self.blank_cameras = frozenset(values['blank_cameras'] or ())
         self.silent_cameras = frozenset(values['silent_cameras'] or ())
         self.max_obstacles = values['max_obstacles']
+        self.paused = values['paused']
         self.obstacles = []              # the kept spheres, (centre (3,), radius)
         self._spheres = Spheres.of([])
         self._obstacle_warned = -math.inf
@@ -325,6 +333,24 @@ class TrunkSimulator(Node):
                 self.silent_cameras = frozenset(value)
             elif name == 'max_obstacles':
                 self.max_obstacles = value
+            elif name == 'paused':
+                self._set_paused(value)
+
+    def _set_paused(self, paused: bool) -> None:
+        """Pause, or resume where it stood: lockstep answers the frame left waiting."""
+        was, self.paused = self.paused, paused
+        if paused or not was:
+            return
+        self.get_logger().info(f'resumed at frame {self.frame}')
+        if not self.lockstep:
+            self._last_tick = None       # the pause is not integrated: the robot stood
+            return
+        if self.frame == 0:
+            self._publish_frame()
+        elif self.waiting and self.command_stamp == self._stamp_tuple(self.sim_ns):
+            self._lockstep_advance()     # answered while paused
+        else:
+            self.timeout_timer.reset()   # a full lockstep_timeout for the answer
 
     # ---------------------------------------------------------------- input
     def _now_ns(self) -> int:
@@ -342,7 +368,8 @@ class TrunkSimulator(Node):
             stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
             self.command_stamp = stamp
             self.command_received_ns = self._now_ns()
-            if self.lockstep and self.waiting and stamp == self._stamp_tuple(self.sim_ns):
+            if self.lockstep and self.waiting and not self.paused and \
+                    stamp == self._stamp_tuple(self.sim_ns):
                 self._lockstep_advance()
         except Exception as err:  # noqa: B902 - a callback must not raise
             self.drops.drop(f'unusable: {type(err).__name__}: {err}')
@@ -391,6 +418,8 @@ class TrunkSimulator(Node):
 
     def _on_lockstep_timeout(self) -> None:
         try:
+            if self.paused:
+                return
             if self.frame == 0:
                 self._publish_frame()
                 return
@@ -429,6 +458,8 @@ class TrunkSimulator(Node):
 
     def _on_realtime_tick(self) -> None:
         try:
+            if self.paused:
+                return
             now = time.monotonic()
             if self._last_tick is not None:
                 # periods that passed without a frame: the node could not keep the rate
