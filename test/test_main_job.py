@@ -17,6 +17,10 @@ subtask:=none'``, for checking that this test fails) comes within the margin too
 The controller's clearance margin and beta are read from the node itself, built
 in-process with the default YAML's parameters (the YAML's value or the declared
 default).
+
+The bag holds the whole run: the ground truth of every frame from frame 0 (the
+simulator starts paused until the recorder has subscribed), and at least as many
+estimates as the estimator's last /diagnostics counted published.
 """
 
 import glob
@@ -28,8 +32,10 @@ import subprocess
 from conftest import dds_domain, ROOT
 import numpy as np
 from trunk_controller.controller_node import ControllerNode
-from trunk_kinematics import default_config_path, load_parameters
+from trunk_kinematics import default_config_path, load_parameters, RobotConfig
 from trunk_kinematics.testing import RosHarness
+from trunk_sim.simulator_node import LOCKSTEP_START_NS
+from trunk_system.report import load_run
 
 TIMEOUT = 2100.0  # s; the bound of a stuck run (run_demo's wall limit + 5 min), not timing
 PLOTS = ['error_norm.png', 'task_pose.png', 'joints.png', 'estimation_error.png',
@@ -72,6 +78,13 @@ def test_readme_main_job_exits_0_and_leaves_bag_plots_summary(tmp_path, measure)
 
     with open(out / 'summary.json', encoding='utf-8') as f:
         summary = json.load(f)
+    run = load_run(str(bag), RobotConfig.from_yaml(default_config_path()).model()
+                   .joint_names())
+    frames = np.round((run.t_true - run.t_true[0]) * summary['frame_rate_set_hz']).astype(int)
+    assert run.t_true[0] == LOCKSTEP_START_NS * 1e-9, run.t_true[:5]
+    assert np.array_equal(frames, np.arange(len(frames))), 'frames missing from the bag'
+    published = summary['frames_by_stage']['estimator estimates published']
+    assert len(run.t_est) >= published, (len(run.t_est), published)
     without = summary['model_only']['without_subtask']
     for key in ('time_to_converge_s', 'final_position_error_mm', 'min_clearance_m',
                 'log_error_slope_over_minus_lambda', 'wall_time_s',

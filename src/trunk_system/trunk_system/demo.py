@@ -56,6 +56,8 @@ DEFAULT_OBSTACLE = [0.094, -0.1815, 0.4143, 0.04]
 DEFAULT_GOAL_Q = DEFAULT_GOALS_Q[0]
 """One goal for the single-goal runs (bench_loop, the workspace tests): the first of the
 sequence, 0.41 m from home with |kappa l| up to 0.46 rad, the obstacle beside its way."""
+RECORDER_WAIT_S = 60.0
+"""Longest wall time (s) the paused simulator waits for the recorder's subscriptions."""
 REALTIME_DEBUG_PERIOD = 0.1
 """Least time (s) between two debug images in real time (the report's video repeats
 frames between them)."""
@@ -196,8 +198,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     apply_dds_environment(domain)
     lockstep = args.mode == 'lockstep'
     # frequent diagnostics of every node: the summary counts the frames at each stage
+    # paused until the recorder has subscribed to everything (RecorderGate)
     sim_params = {'frame_rate': args.rate, 'clock_mode': args.mode,
-                  'pixel_noise': args.noise, 'diagnostics_period': 0.05}
+                  'pixel_noise': args.noise, 'diagnostics_period': 0.05, 'paused': True}
     common = {'use_sim_time': lockstep}
     nodes = NodeSet(os.path.join(out, 'logs'), domain_id=domain)
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params,
@@ -230,6 +233,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     executor.add_node(monitor)
     spin = threading.Thread(target=executor.spin, daemon=True)
     spin.start()
+    gate = RecorderGate(monitor, topics)
     wall_start = time.monotonic()
     angle_tol = math.radians(args.angle_tol)
     sequencer = GoalSequencer(goals, args.duration, args.hold, args.stale_limit,
@@ -245,6 +249,8 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     def done() -> bool:
         now = time.monotonic()
+        if not gate.poll():
+            return now - wall_start > args.wall_limit
         err = monitor.true_error()
         t = None if err is None else err[0]
         if not sequencer.records:
@@ -271,6 +277,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         err = monitor.true_error()
         c = monitor.counts()
         goal = sequencer.current
+        if not gate.resumed:
+            print(f'[run_demo] {elapsed:5.1f} s wall: waiting for the recorder to subscribe '
+                  f'({len(gate.topics) - len(gate.missing())} of {len(gate.topics)} '
+                  'topics)', flush=True)
+            return
         if err is None or goal is None:
             print(f'[run_demo] {elapsed:5.1f} s wall: waiting for the simulator '
                   f'(images {c["images"]})', flush=True)
@@ -325,6 +336,62 @@ def main(argv: Optional[List[str]] = None) -> int:
                            model_check=(goals, obstacles, args.duration))
     print_summary(summary, monitor_counts, monitor_latency, extra, out)
     return 0 if converged else 1
+
+
+class RecorderGate:
+    """
+    Hold the simulator (started ``paused``) until the recorder has subscribed.
+
+    The recorder subscribes to a topic once it has seen its publishers, and the loop does
+    not wait for it: started together, the first frames could go unrecorded, and the
+    report would count them as frames without an estimate. Once the recorder has
+    subscribed to every topic it records the simulator is resumed, and frame 0 and the
+    first estimates go into the bag. ``poll`` is called from the launcher's loop; after
+    ``limit`` s of wall time the simulator is resumed anyway, with a warning naming the
+    topics missing.
+    """
+
+    def __init__(self, node, topics, recorder: str = 'trunk_recorder',
+                 simulator: str = 'trunk_sim', limit: float = RECORDER_WAIT_S) -> None:
+        from trunk_kinematics.ros_interface import RemoteParameters
+        self.node = node
+        self.topics = list(topics)
+        self.recorder = recorder
+        self.limit = limit
+        self.remote = RemoteParameters(node, simulator)
+        self.started = time.monotonic()
+        self.future = None
+        self.resumed = False
+
+    def missing(self) -> List[str]:
+        """Return the topics the recorder has not subscribed to yet."""
+        return [t for t in self.topics
+                if not any(info.node_name == self.recorder
+                           for info in self.node.get_subscriptions_info_by_topic(t))]
+
+    def poll(self) -> bool:
+        """Resume the simulator once the recorder is ready; return whether it runs."""
+        from rclpy.parameter import Parameter
+        if self.resumed:
+            return True
+        if self.future is None:
+            missing = self.missing()
+            if missing:
+                if time.monotonic() - self.started < self.limit:
+                    return False
+                print(f'[run_demo] the recorder has not subscribed to {missing} after '
+                      f'{self.limit:g} s: starting without them', file=sys.stderr, flush=True)
+                self.topics = []
+            self.future = self.remote.request([Parameter('paused', value=False)])
+            return False
+        if not self.future.done():
+            return False
+        refused = self.remote.refusals(self.future)
+        if refused:
+            raise RuntimeError(f'the simulator refused to resume: {refused}')
+        self.resumed = True
+        self.remote.destroy()
+        return True
 
 
 def loop_rate(args, stages: dict, counts: dict, wall: float) -> float:
