@@ -82,7 +82,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
-from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
+from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector,
+                                            declare_robot_parameters,
                                             declare_table, diagnostic_array, DirectIntake,
                                             DropCounter, holding, joint_state_vector,
                                             JointStateEncoder, LATCHED_QOS,
@@ -406,11 +407,12 @@ class ControllerNode(Node):
         """
         Answer an estimate handed over by a node of the same process (its q, its stamp).
 
-        As ``on_estimate``, without the message: called in the handing node's thread,
-        under this node's lock.
+        As ``on_estimate``, without the message (q is checked as a message's would be):
+        called in the handing node's thread, under this node's lock.
         """
+        q, problem = checked_vector(q, self.model.n_joints)
         with self._lock:
-            self._on_estimate(stamp, q, None)
+            self._on_estimate(stamp, q, problem)
 
     def _on_estimate(self, stamp: TimeMsg, q: Optional[np.ndarray], problem) -> None:
         self.received += 1

@@ -285,6 +285,20 @@ def joint_state_vector(msg: JointState, names: Sequence[str], field: str = 'posi
             return None, JointStateProblem.WRONG_NAMES
         index = {name: i for i, name in enumerate(msg.name)}
         vec = np.array([values[index[name]] for name in names], dtype=float)
+    return checked_vector(vec, n)
+
+
+def checked_vector(values, n: int
+                   ) -> Tuple[Optional[np.ndarray], Optional[JointStateProblem]]:
+    """
+    Return ``values`` as a float vector of length ``n``, or the reason it is refused.
+
+    The checks of ``joint_state_vector`` on a vector without a message: the path of a
+    q or q dot handed over between nodes of one process.
+    """
+    vec = np.asarray(values, dtype=float)
+    if vec.shape != (n,):
+        return None, JointStateProblem.WRONG_LENGTH
     if not np.all(np.isfinite(vec)):
         return None, JointStateProblem.NOT_FINITE
     return vec, None

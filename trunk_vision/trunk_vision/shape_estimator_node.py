@@ -94,7 +94,8 @@ from std_srvs.srv import Trigger
 from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_from_info, mono_from_raw
-from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
+from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector,
+                                            declare_robot_parameters,
                                             declare_table, diagnostic_array, DirectIntake,
                                             DropCounter,
                                             joint_state_vector, JointStateEncoder, pose_array,
@@ -427,8 +428,13 @@ class ShapeEstimatorNode(Node):
         Give the filter a commanded q dot at its stamp (a malformed or future one dropped).
 
         ``on_command``'s path, and that of a controller in the same process, which
-        hands over each command it publishes (in its own thread).
+        hands over each command it publishes (in its own thread; q dot is checked as a
+        message's would be).
         """
+        qdot, problem = checked_vector(qdot, self.model.n_joints)
+        if problem is not None:
+            self.command_drops.drop(problem.value)
+            return
         reason = self._stamp_problem(stamp, None)
         if reason is not None:
             self.command_drops.drop(reason)

@@ -103,6 +103,31 @@ def test_estimates_go_to_the_controller_and_commands_to_the_filter_in_memory(ros
     assert_array_equal(at[0], qdot)
 
 
+def test_a_bad_vector_handed_over_is_refused_as_a_message_would_be(ros):
+    # the hand-overs skip the messages, not their checks: a non-finite or short q (or
+    # q dot) is counted and answered with a zero, never raised into the other node
+    estimator, controller = (ros.add(n) for n in make_nodes(
+        context=ros.context, parameter_overrides=_overrides(debug_period=0.0)))
+    got = []
+    controller.command_listeners.append(lambda stamp, qdot: got.append(qdot))
+    n = controller.model.n_joints
+    stamp = controller.get_clock().now().to_msg()
+    bad_q = np.full(n, 0.1)
+    bad_q[3] = np.nan
+    controller.take_estimate(stamp, bad_q)
+    controller.take_estimate(stamp, np.zeros(n - 1))
+    assert len(got) == 2 and not any(np.any(v) for v in got), got
+    assert controller.last.status.name == 'HALTED_INVALID_INPUT'
+    assert controller.estimate_drops.counts == {'non-finite value': 1,
+                                                'wrong number of values': 1}
+    kept = len(estimator.state_filter.commands)
+    estimator.take_command(stamp, np.full(n, np.inf))
+    estimator.take_command(stamp, np.zeros(n + 1))
+    assert estimator.command_drops.counts == {'non-finite value': 1,
+                                              'wrong number of values': 1}
+    assert len(estimator.state_filter.commands) == kept
+
+
 def test_a_name_neither_node_declares_is_refused(ros):
     with pytest.raises(ParamError, match='input_timeuot'):
         make_nodes(context=ros.context, parameter_overrides=_overrides(input_timeuot=0.5))
