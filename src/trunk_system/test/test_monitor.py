@@ -84,3 +84,16 @@ def test_the_full_monitor_decodes_estimates_commands_and_truth():
     # the last true state's stamp (every one was watched from the start)
     assert err is not None and err[0] == pytest.approx(105.000005)
     assert len(monitor.truth) == 6
+
+
+def test_converged_since_is_measured_to_the_last_state_it_looked_at():
+    _, _, monitor = _frames_estimates_commands(light=False)
+    # every true state is the goal's (q = 0): within tolerance from the first, at 100 s
+    held = monitor.converged_since(1e-3, math.radians(0.5))
+    assert monitor.judged_until == pytest.approx(105.000005)
+    assert held == pytest.approx(monitor.judged_until - 100.0)
+    # a state off the goal that comes later belongs to the next answer, and ends the hold
+    monitor.truth.append((106.0, np.full(len(monitor.names), 0.5)))
+    assert monitor.judged_until == pytest.approx(105.000005)
+    assert monitor.converged_since(1e-3, math.radians(0.5)) is None
+    assert monitor.judged_until == 106.0

@@ -258,6 +258,9 @@ def main(argv: Optional[List[str]] = None) -> int:
                 return now - wall_start > args.wall_limit
             sequencer.start(t, now)
         held = monitor.converged_since(args.position_tol, angle_tol)
+        # the goal ends at the state held was measured to, not at a later one that
+        # came in between (the report judges the same window from the bag)
+        t = monitor.judged_until if monitor.judged_until is not None else t
         with monitor.lock:
             statuses = monitor.controller_status[seen['statuses']:]
             seen['statuses'] += len(statuses)

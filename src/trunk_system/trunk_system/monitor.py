@@ -183,6 +183,9 @@ class LoopMonitor(Node):
         """(stamp (s, the controller's clock), status name) of each controller report."""
         self.estimate_times: List[float] = []
         """Stamps (s) of the estimates received, in arrival order."""
+        self.judged_until: Optional[float] = None
+        """Stamp (s) of the last true state ``converged_since`` looked at: the time its
+        answer is measured to (more states may have come since)."""
         self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
                                  RELIABLE_QOS)
         self.publish_setpoint()
@@ -325,6 +328,8 @@ class LoopMonitor(Node):
                 self._conv_index = getattr(self, '_goal_index', 0)
             new = self.truth[self._conv_index:]
             self._conv_index = len(self.truth)
+            if self.truth:
+                self.judged_until = self.truth[-1][0]
         for t, q in new:
             e = task_error(self.model.task_pose(q), self.p_d)
             if np.linalg.norm(e[:3]) < position_tol and np.linalg.norm(e[3:]) < angle_tol:
@@ -332,9 +337,9 @@ class LoopMonitor(Node):
                     self._conv_start = t
             else:
                 self._conv_start = None
-        if self._conv_start is None or not self.truth:
+        if self._conv_start is None or self.judged_until is None:
             return None
-        return self.truth[-1][0] - self._conv_start
+        return self.judged_until - self._conv_start
 
     def counts(self) -> Dict[str, int]:
         """Return how many images, estimates, commands and true states arrived."""

@@ -82,8 +82,9 @@ def run(args) -> Dict[str, object]:
                 first = _first_estimate_stamp(monitor)
                 now = monitor.true_error()
                 if held is not None and held >= hold and first is not None:
+                    # held is measured to judged_until (now may be a later state)
                     result.update(converged=True,
-                                  time_to_converge_s=now[0] - held - first)
+                                  time_to_converge_s=monitor.judged_until - held - first)
                     break
                 if first is not None and now is not None and now[0] - first > args.sim_limit:
                     break
