@@ -22,7 +22,8 @@ carry the same stamp.
   it integrates that command over dt and publishes frame k + 1 (one command per frame
   set, whatever the number of cameras). On a time-out it goes on with the latest
   command it has. Runs are deterministic and go as fast as the loop answers. Other nodes run
-  with use_sim_time.
+  with use_sim_time. A thread of the node's own takes the commands and advances the
+  frames (a DirectIntake, as in realtime), not the executor.
 
 In both modes a command received more than ``command_timeout`` (sim time) ago counts
 as zero: the robot stops, as a real drive's watchdog would stop it. While ``paused``
@@ -254,14 +255,10 @@ class TrunkSimulator(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
         self.clock_pub = (self.create_publisher(ClockMsg, '/clock', CLOCK_QOS)
                           if self.lockstep else None)
-        self.intake = None
-        if self.lockstep:
-            self.create_subscription(JointState, 'trunk/velocity_command',
-                                     self._locked(self.on_command), RELIABLE_QOS)
-        else:
-            self.intake = DirectIntake(self)
-            self.intake.subscribe(JointState, 'trunk/velocity_command',
-                                  self._locked(self.on_command), RELIABLE_QOS)
+        # the frame thread (below) takes the commands itself, not the executor
+        self.intake = DirectIntake(self)
+        self.intake.subscribe(JointState, 'trunk/velocity_command',
+                              self._locked(self.on_command), RELIABLE_QOS)
         self.create_subscription(MarkerArray, 'trunk/obstacles',
                                  self._locked(self.on_obstacles), LATCHED_QOS)
         # camera_info serialized once and restamped, images encoded straight to bytes: at
@@ -274,21 +271,20 @@ class TrunkSimulator(Node):
         self._black = {c.name: np.zeros((c.height, c.width), np.uint8) for c in self.rig}
 
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        if self.lockstep:
-            # fires when a frame has waited lockstep_timeout for its command; reset
-            # at every frame. The first firing publishes frame 0.
-            self.timeout_timer = self.create_timer(
-                values['lockstep_timeout'], self._locked(self._on_lockstep_timeout),
-                clock=self._steady)
         self.create_timer(values['diagnostics_period'], self._locked(self.publish_diagnostics),
                           clock=self._steady)
+        self.lockstep_timeout = values['lockstep_timeout']
+        # lockstep: when the frame waiting has waited lockstep_timeout for its command
+        # (wall s); set again at every frame. Frame 0 comes once the first has passed.
+        self._deadline = time.monotonic() + self.lockstep_timeout
         self._running = True
-        self._frames = None
-        if not self.lockstep:
-            self._last_tick = None
-            self._frames = threading.Thread(target=self._run_frames, name='frames',
-                                            daemon=True)
-            self._frames.start()
+        self._last_tick = None
+        # one thread publishes the frames and takes the commands, in either mode: the
+        # executor's wake-up per command cost the lockstep simulator a sixth of its CPU
+        self._frames = threading.Thread(
+            target=self._run_lockstep if self.lockstep else self._run_frames, name='frames',
+            daemon=True)
+        self._frames.start()
         sizes = ', '.join(f'{c.name} {c.width}x{c.height}' for c in self.rig)
         self.get_logger().info(
             f'trunk_sim: {self.model.n_sections} sections, {len(self.config.markers)} '
@@ -300,7 +296,7 @@ class TrunkSimulator(Node):
         return holding(self._lock, callback)
 
     def destroy_node(self) -> bool:
-        """Stop the frame thread (realtime), then destroy the node."""
+        """Stop the frame thread, then destroy the node."""
         self._running = False
         if getattr(self, '_frames', None) is not None:
             self.intake.wake()
@@ -313,8 +309,10 @@ class TrunkSimulator(Node):
         for name, value in changes.items():
             if name == 'command_timeout':
                 self.command_timeout = value
-            elif name == 'lockstep_timeout' and self.lockstep:
-                self.timeout_timer.timer_period_ns = int(value * 1e9)
+            elif name == 'lockstep_timeout':
+                self.lockstep_timeout = value
+                self._deadline = time.monotonic() + value
+                self.intake.wake()           # the frame thread waits for the new deadline
             elif name == 'max_joint_velocity':
                 self.robot.max_joint_velocity[:] = value
             elif name == 'actuator_time_constant':
@@ -350,7 +348,8 @@ class TrunkSimulator(Node):
         elif self.waiting and self.command_stamp == self._stamp_tuple(self.sim_ns):
             self._lockstep_advance()     # answered while paused
         else:
-            self.timeout_timer.reset()   # a full lockstep_timeout for the answer
+            self._deadline = time.monotonic() + self.lockstep_timeout   # a full one
+        self.intake.wake()
 
     # ---------------------------------------------------------------- input
     def _now_ns(self) -> int:
@@ -434,6 +433,21 @@ class TrunkSimulator(Node):
         self._step(self.current_command(), self.dt)
         self.sim_ns = self._frame_ns(self.frame)
         self._publish_frame()
+
+    def _run_lockstep(self) -> None:
+        """Take the commands as they come (each answer advances a frame) and time the waits."""
+        while self._running and self.context.ok():
+            wait = self._deadline - time.monotonic()
+            if wait > 0.0:
+                # returns when a command came (on_command, which may advance the frame
+                # and so move the deadline), on a wake-up, or when the time is up
+                if not self.intake.serve(wait, 'velocity commands'):
+                    return
+                continue
+            with self._lock:
+                # paused, the time-outs go on doing nothing, a lockstep_timeout apart
+                self._deadline = time.monotonic() + self.lockstep_timeout
+                self._on_lockstep_timeout()
 
     def _run_frames(self) -> None:
         """Publish a frame every period and take the commands between (realtime)."""
@@ -531,7 +545,7 @@ class TrunkSimulator(Node):
         self._diag_frames += 1
         self.waiting = self.lockstep
         if self.lockstep:
-            self.timeout_timer.reset()
+            self._deadline = time.monotonic() + self.lockstep_timeout
         for name, msg in out:
             self.image_pubs[name].publish(msg)
             self.info_pubs[name].publish(restamped(self.camera_infos[name], stamp))
