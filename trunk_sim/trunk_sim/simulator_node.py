@@ -340,6 +340,7 @@ class TrunkSimulator(Node):
         if paused or not was:
             return
         self.get_logger().info(f'resumed at frame {self.frame}')
+        self.intake.wake()               # the frame thread waits for the new state
         if not self.lockstep:
             self._last_tick = None       # the pause is not integrated: the robot stood
             return
@@ -349,7 +350,6 @@ class TrunkSimulator(Node):
             self._lockstep_advance()     # answered while paused
         else:
             self._deadline = time.monotonic() + self.lockstep_timeout   # a full one
-        self.intake.wake()
 
     # ---------------------------------------------------------------- input
     def _now_ns(self) -> int:
@@ -453,6 +453,13 @@ class TrunkSimulator(Node):
         """Publish a frame every period and take the commands between (realtime)."""
         deadline = time.monotonic()
         while self._running and self.context.ok():
+            if self.paused:
+                # no frame to time: take the commands until resumed (_set_paused wakes
+                # this wait), then start a new grid
+                if not self.intake.serve(0.1, 'velocity commands'):
+                    return
+                deadline = time.monotonic()
+                continue
             wait = deadline - time.monotonic()
             # returns when a command came (handed to on_command) or the time is up; a
             # frame that is due (or late: no wait) first takes the commands that came
@@ -473,7 +480,7 @@ class TrunkSimulator(Node):
     def _on_realtime_tick(self) -> None:
         try:
             if self.paused:
-                return
+                return                   # paused since the frame thread looked, under the lock
             now = time.monotonic()
             if self._last_tick is not None:
                 # periods that passed without a frame: the node could not keep the rate

@@ -419,7 +419,7 @@ class ShapeEstimatorNode(Node):
             if problem is not None:
                 self.command_drops.drop(problem.value)
                 return
-            self.take_command(msg.header.stamp, qdot)
+            self._add_command(msg.header.stamp, qdot)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             self.command_drops.drop(f'error {type(err).__name__}: {err}')
 
@@ -427,14 +427,18 @@ class ShapeEstimatorNode(Node):
         """
         Give the filter a commanded q dot at its stamp (a malformed or future one dropped).
 
-        ``on_command``'s path, and that of a controller in the same process, which
-        hands over each command it publishes (in its own thread; q dot is checked as a
-        message's would be).
+        The path of a controller in the same process, which hands over each command it
+        publishes (in its own thread); q dot is checked as ``on_command`` checks a
+        message's, and both go on to ``_add_command``.
         """
         qdot, problem = checked_vector(qdot, self.model.n_joints)
         if problem is not None:
             self.command_drops.drop(problem.value)
             return
+        self._add_command(stamp, qdot)
+
+    def _add_command(self, stamp: TimeMsg, qdot: np.ndarray) -> None:
+        """Give the filter a checked q dot, unless its stamp is malformed or future."""
         reason = self._stamp_problem(stamp, None)
         if reason is not None:
             self.command_drops.drop(reason)

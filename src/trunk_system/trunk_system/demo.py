@@ -365,6 +365,7 @@ class RecorderGate:
         self.started = time.monotonic()
         self.future = None
         self.resumed = False
+        self.gave_up = False
 
     def missing(self) -> List[str]:
         """Return the topics the recorder has not subscribed to yet."""
@@ -378,13 +379,13 @@ class RecorderGate:
         if self.resumed:
             return True
         if self.future is None:
-            missing = self.missing()
+            missing = [] if self.gave_up else self.missing()
             if missing:
                 if time.monotonic() - self.started < self.limit:
                     return False
                 print(f'[run_demo] the recorder has not subscribed to {missing} after '
                       f'{self.limit:g} s: starting without them', file=sys.stderr, flush=True)
-                self.topics = []
+                self.gave_up = True
             self.future = self.remote.request([Parameter('paused', value=False)])
             return False
         if not self.future.done():
