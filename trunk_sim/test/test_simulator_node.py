@@ -131,6 +131,10 @@ def test_paused_lockstep_waits_and_resumes_on_the_grid(ros):
     assert ros.wait_for_subscribers(probe.pub)
     ros.spin_for(0.5)                            # ten lockstep time-outs
     assert node.frame == 0 and probe.truth == []
+    # a value that is not a bool is refused with the table's reason, and changes nothing
+    result = node.set_parameters([Parameter('paused', value='no')])[0]
+    assert not result.successful and 'paused' in result.reason, result.reason
+    assert node.paused is True
     assert node.set_parameters([Parameter('paused', value=False)])[0].successful
     assert ros.spin_until(lambda: len(probe.truth) >= 10, timeout=10.0)
     assert node.set_parameters([Parameter('paused', value=True)])[0].successful
