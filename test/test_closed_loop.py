@@ -247,6 +247,10 @@ def test_killing_the_estimator_stops_the_robot_and_restart_resumes(tmp_path, mea
         input_timeout, watchdog = ctrl['input_timeout'], ctrl['watchdog_period']
         command_timeout = sim['command_timeout']
         _first_estimate_time(watch, nodes)
+        # the monitor takes the true states in batches of its own thread: the first may
+        # come after the probe's first estimate (seen so on a loaded machine)
+        _wait(nodes, lambda: watch.monitor.true_error() is not None, START_LIMIT,
+              'the first true state')
         e_start = watch.monitor.true_error()[1]
 
         # the loop is moving: the true tip error has fallen by 30 %
