@@ -102,5 +102,5 @@ def _new_signatures_of_the_node_s_frames():
         pipeline.add_command(0.01 * k, np.zeros(model.n_joints))
         pipeline.step(0.01 * k, images)
         for name, image in images.items():
-            pipeline.search(name, image)
+            pipeline.search(name, image, 0.01 * k)
     return new_signatures(before, compiled_signatures(kernels, kin))

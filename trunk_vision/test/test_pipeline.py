@@ -6,7 +6,7 @@ from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import CameraRig
 from trunk_vision import EstimateStatus
 from trunk_vision.detection import Detection, DetectionStatus
-from trunk_vision.pipeline import RETRY_LOST_S, VisionPipeline
+from trunk_vision.pipeline import RETRY_LOST_S, SEARCH_REST_S, VisionPipeline
 
 
 @pytest.fixture(scope='module')
@@ -160,6 +160,7 @@ class _StubDetector:
         self.held = []
         self.tried = []
         self.marker = None
+        self.refined = False
 
     def track(self, image, predicted, held=None):
         self.held.append(None if held is None else set(held))
@@ -170,10 +171,12 @@ class _StubDetector:
                          full_frame=False)
 
     def detect(self, image):
-        # the window around one marker: ArUco's corners only (refinement refused)
+        # the window around one marker (or the whole image): ArUco's corners only
+        # (refinement refused), unless ``refined``
         self.windows += 1
         square = np.array([[4.0, 4.0], [12.0, 4.0], [12.0, 12.0], [4.0, 12.0]])
-        return Detection({self.marker: square}, {self.marker: square}, {self.marker: False})
+        return Detection({self.marker: square}, {self.marker: square},
+                         {self.marker: self.refined})
 
 
 def test_a_marker_found_only_unrefined_is_not_searched_again_while_its_section_is_held(config):
@@ -278,3 +281,55 @@ def test_markers_lost_or_just_found_start_with_the_wide_pass(config):
     assert stub.held[-1] == {held} and pipeline.lost[name] == ()
     pipeline.track(name, image, expected)
     assert stub.held[-1] == {held, covered}
+
+
+def test_a_lost_marker_rests_from_the_full_frame_search_between_fruitless_searches(config):
+    # most lost markers are too small to refine, or covered, for seconds: a marker the
+    # search finds only as ArUco's corners is looked for again after 0.1, 0.2, 0.4 s,
+    # then every 0.8 s of stamps, and the camera is not searched in between
+    pipeline, stub, name, held, covered, box, expected, image = _one_held_one_covered(config)
+    first, longest = SEARCH_REST_S
+    stub.marker = covered
+    dt = 0.01
+
+    def run(k0, k1, wanted):
+        searched = []
+        for k in range(k0, k1):
+            pipeline.track(name, image, wanted, k * dt)
+            before = pipeline.searches[name]
+            pipeline.search(name, image, k * dt)
+            if pipeline.searches[name] > before:
+                searched.append(k * dt)
+        return np.array(searched)
+
+    searched = run(0, 250, expected)
+    assert pipeline.lost[name] == (covered,)
+    rests = [min(longest, first * 2 ** i) for i in range(len(searched) - 1)]
+    # (the first frame set's window gave the marker; it is lost from the second)
+    assert np.isclose(searched[0], dt) and len(searched) == 6, searched
+    assert np.allclose(np.diff(searched), rests, atol=1.01 * dt), (searched, rests)
+    # a marker lost afresh is looked for at once; then the camera's lost markers rest
+    # together (the search looked for both), not one after another
+    other = config.markers.of_section(3)[0].id
+    both = {**expected, other: box + [80.0, 0.0]}
+    searched = run(250, 400, both)
+    assert pipeline.lost[name] == (covered, other)
+    assert np.isclose(searched[0], 2.5), searched
+    assert np.all(np.diff(searched) >= first - 1.01 * dt), searched
+    until = {m: r[1] for m, r in pipeline.search_rest[name].items()}
+    assert until.keys() == {covered, other} and until[covered] == until[other]
+    # found refined (it can be tracked from there): its rest ends, and when tracking
+    # loses it again it is looked for at once
+    stub.refined = True
+    k = int(round(until[covered] / dt)) + 1
+    assert pipeline.search(name, image, k * dt) == 1
+    assert covered not in pipeline.search_rest[name]
+    stub.refined = False
+    pipeline.track(name, image, both, (k + 1) * dt)
+    assert covered in pipeline.lost[name]
+    assert len(run(k + 2, k + 3, both)) == 1
+    # without stamps, every call searches
+    before = pipeline.searches[name]
+    for _ in range(3):
+        pipeline.search(name, image)
+    assert pipeline.searches[name] == before + 3

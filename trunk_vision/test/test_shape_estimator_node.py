@@ -161,12 +161,12 @@ def test_the_search_for_lost_markers_runs_at_most_every_search_period(ros):
     node = ros.add(ShapeEstimatorNode(context=ros.context,
                                       parameter_overrides=_overrides(search_period=period)))
     searches = []
-    node.pipeline.search = lambda name, img: searches.append((name, time.monotonic()))
+    node.pipeline.search = lambda name, img, t=None: searches.append((name, time.monotonic()))
     real_track = node._track
 
     def track_losing(name, frame, expected):
         det = real_track(name, frame, expected)
-        node.slots[name].search_image = frame.image    # as if a marker were lost each time
+        node.slots[name].search_image = frame.image, 0.0   # as if a marker were lost each time
         return det
 
     node._track = track_losing

@@ -46,6 +46,18 @@ Most such markers are drawn too small or too oblique to be read (the simulator's
 TOO_SMALL and OBLIQUE): at 955 Hz they were two of a camera's seven predictions and a
 third of the tracking kernel's time on every frame. Below 100 Hz every frame set tries
 them, as before."""
+SEARCH_REST_S = (0.1, 0.8)
+"""A lost marker that a full-frame search looked for and did not find refined (ArUco's
+own corners only, which tracking cannot confirm, or not at all) is not looked for again
+for the first of these times (s of the frames' stamps), doubled after each such search
+up to the second; a camera whose lost markers all rest is not searched. A freshly lost
+marker is looked for at once. Most lost markers are drawn a few pixels wide (ArUco
+reads them, refinement does not) or are covered by another plate, for seconds at a
+time, and each search is a full-frame detection of a millisecond or two: on
+bench_vision's motion through the default set (1500 frame sets at 200 Hz), 2-4 % of
+the searches found a marker that tracking could take on, and the rests cut the
+searches from 585 to 206 (553 to 298 on another seed) with the same estimates.
+Tracking's own tries (RETRY_LOST_S) go on while a marker rests."""
 
 
 @dataclass
@@ -116,6 +128,11 @@ class VisionPipeline:
         """Camera -> markers its last window search found only as ArUco's own corners."""
         self.retry_at: Dict[str, Dict[int, float]] = {n: {} for n in self.cameras}
         """Camera -> markers lost in two frame sets in a row -> when tracking tries next."""
+        self.search_rest: Dict[str, Dict[int, Tuple[int, float]]] = {
+            n: {} for n in self.cameras}
+        """Camera -> lost marker -> (fruitless searches in a row, stamp it rests until)."""
+        self.searches: Dict[str, int] = dict.fromkeys(self.cameras, 0)
+        """Camera -> full-frame searches run."""
         self._last_search: Dict[str, float] = {}
 
     @classmethod
@@ -152,6 +169,7 @@ class VisionPipeline:
         self.lost = {n: () for n in self.cameras}
         self.weak = {n: set() for n in self.cameras}
         self.retry_at = {n: {} for n in self.cameras}
+        self.search_rest = {n: {} for n in self.cameras}
         self._last_search = {}
 
     # ------------------------------------------------------------ the steps
@@ -264,19 +282,39 @@ class VisionPipeline:
                 det.refined[m] = found.refined.get(m, False)
                 det.lost = tuple(i for i in det.lost if i != m)
 
-    def search(self, name: str, image: np.ndarray) -> int:
+    def search(self, name: str, image: np.ndarray, t: Optional[float] = None) -> int:
         """
         Search a camera's whole image for the markers its tracking lost.
 
         Those found are tracked from where they were found in that camera's next
-        frame set. Returns how many were found.
+        frame set. With the image's stamp ``t`` (s), lost markers rest between
+        fruitless searches (SEARCH_REST_S), and the image is not searched while all
+        of them rest; without it, every lost marker is looked for. Returns how many
+        were found.
         """
         lost = set(self.lost.get(name, ()))
-        if not lost:
+        first, longest = SEARCH_REST_S
+        # a marker tracked again for a while starts afresh when it is lost again; one
+        # that tracking confirms now and then (a borderline one) keeps its rests
+        rest = {m: r for m, r in self.search_rest.get(name, {}).items()
+                if m in lost or (t is not None and t <= r[1] + longest)}
+        self.search_rest[name] = rest
+        due = lost if t is None else {m for m in lost if m not in rest or rest[m][1] <= t}
+        if not due:
             return 0
-        found = self.detectors[name].detect(image).corners
-        again = {m: c for m, c in found.items() if m in lost}
+        self.searches[name] = self.searches.get(name, 0) + 1
+        det = self.detectors[name].detect(image)
+        again = {m: c for m, c in det.corners.items() if m in lost}
         self.reacquired[name].update(again)
+        if t is not None:
+            # every lost marker was looked for: those not due rest afresh from now too,
+            # so that the camera's lost markers come due together, not one after another
+            for m in lost:
+                if m in again and det.refined.get(m, False):
+                    rest.pop(m, None)
+                else:
+                    misses = rest.get(m, (0, t))[0] + (m in due)
+                    rest[m] = (misses, t + min(longest, first * 2.0 ** (misses - 1)))
         return len(again)
 
     def observations(self, detections: Mapping[str, Detection]
@@ -376,8 +414,9 @@ class VisionPipeline:
         ``images`` (camera -> (H, W) uint8), or ``corners`` (camera -> id -> raw px:
         detections given, e.g. exact projections, refined quality). The search for lost
         markers runs on the same image, at most every ``search_every`` s of t per
-        camera; a cold start runs at once, and that frame set's estimate is withheld
-        (the node withholds it while its cold thread runs).
+        camera (and its lost markers rest between fruitless searches); a cold start
+        runs at once, and that frame set's estimate is withheld (the node withholds it
+        while its cold thread runs).
         """
         last = self._last_search
         prior = self.prior(t)
@@ -392,7 +431,7 @@ class VisionPipeline:
                                         else expected.get(name, {}), t)
                 if self.lost[name] and t - last.get(name, -math.inf) >= search_every - 1e-9:
                     last[name] = t
-                    self.search(name, img)
+                    self.search(name, img, t)
         obs, sigmas = self.observations(dets)
         if prior is None and self.method is Method.REFINED:
             self.cold(t, obs, sigmas)

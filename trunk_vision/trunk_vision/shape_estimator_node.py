@@ -79,7 +79,7 @@ import os
 import sys
 import threading
 import time
-from typing import Callable, Collection, Dict, List, Optional
+from typing import Callable, Collection, Dict, List, Optional, Tuple
 
 from builtin_interfaces.msg import Time as TimeMsg
 import cv2
@@ -198,7 +198,7 @@ class _CameraSlot:
         self.replaced = 0
         self.tracked = 0
         self.lost = 0
-        self.search_image: Optional[np.ndarray] = None
+        self.search_image: Optional[Tuple[np.ndarray, float]] = None   # (image, stamp s)
         self.last_stamp_ns: Optional[int] = None   # of the newest image accepted
         self.drops: Optional[DropCounter] = None
         self.info_drops: Optional[DropCounter] = None
@@ -511,7 +511,7 @@ class ShapeEstimatorNode(Node):
             slot.tracked += len(det.corners)
             slot.lost += len(det.lost)
             if det.lost:
-                slot.search_image = frame.image
+                slot.search_image = frame.image, frame.stamp_ns * 1e-9
         return det
 
     def _estimate_set(self, frames: Dict[str, _Frame]) -> None:
@@ -616,11 +616,11 @@ class ShapeEstimatorNode(Node):
         # image, which made the search run at the frame rate instead of search_period
         while not self._stopping.wait(timeout=float(self.values['search_period'])):
             for name, slot in self.slots.items():
-                img, slot.search_image = slot.search_image, None
-                if img is None:
+                newest, slot.search_image = slot.search_image, None
+                if newest is None:
                     continue
                 try:
-                    self.pipeline.search(name, img)
+                    self.pipeline.search(name, *newest)
                 except Exception:  # noqa: B902 - the search must survive anything
                     continue
 
@@ -708,6 +708,7 @@ class ShapeEstimatorNode(Node):
             values[diagnostic_names.est_replaced(name)] = slot.replaced
             values[f'{name} markers tracked'] = slot.tracked
             values[f'{name} markers lost'] = slot.lost
+            values[f'{name} full-frame searches'] = self.pipeline.searches.get(name, 0)
         for k, v in sorted(self.no_estimate.items()):
             values[f'no estimate ({k})'] = v
         extra = self.command_drops.key_values()
