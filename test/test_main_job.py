@@ -35,6 +35,7 @@ from trunk_controller.controller_node import ControllerNode
 from trunk_kinematics import default_config_path, load_parameters, RobotConfig
 from trunk_kinematics.testing import RosHarness
 from trunk_sim.simulator_node import LOCKSTEP_START_NS
+from trunk_system.monitor import SIM_MISSED
 from trunk_system.report import load_run
 
 TIMEOUT = 2100.0  # s; the bound of a stuck run (run_demo's wall limit + 5 min), not timing
@@ -85,6 +86,12 @@ def test_readme_main_job_exits_0_and_leaves_bag_plots_summary(tmp_path, measure)
     assert np.array_equal(frames, np.arange(len(frames))), 'frames missing from the bag'
     published = summary['frames_by_stage']['estimator estimates published']
     assert len(run.t_est) >= published, (len(run.t_est), published)
+    # the summary counts what the bag holds (not what run_demo's own monitor took in
+    # time), and leaves out real time's row of missed periods
+    row = next(line for line in proc.stdout.splitlines()
+               if 'frames / estimates / commands' in line)
+    assert row.split()[-5::2] == [str(len(a)) for a in (run.t_true, run.t_est, run.t_cmd)], row
+    assert SIM_MISSED not in summary['frames_by_stage'], summary['frames_by_stage']
     without = summary['model_only']['without_subtask']
     for key in ('time_to_converge_s', 'final_position_error_mm', 'min_clearance_m',
                 'log_error_slope_over_minus_lambda', 'wall_time_s',

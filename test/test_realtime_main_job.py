@@ -36,6 +36,7 @@ from conftest import dds_domain, ROOT
 import pytest
 from trunk_kinematics import RobotConfig
 from trunk_system.bench_link import GOAL_Q
+from trunk_system.monitor import SIM_TIMEOUTS
 
 RATE = 30.0
 DURATION = 60.0  # s of loop time for the goal
@@ -82,6 +83,7 @@ def test_realtime_summary_accounts_for_every_stage(run):
     answered = stages['controller commands answering estimates']
     assert published > RATE, stages            # the loop ran for more than a second
     assert stages['simulator frames missed (behind the set rate)'] >= 0, stages
+    assert SIM_TIMEOUTS not in stages, stages    # lockstep's row
     assert 0 < received <= cameras * (published + slack), stages
     assert 0 <= dropped <= received, stages
     # every frame set the worker took was estimated, from images received and kept

@@ -176,7 +176,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from trunk_kinematics import default_config_path, RobotConfig
 
-    from trunk_system.monitor import GoalSequencer, LoopMonitor
+    from trunk_system.monitor import GoalSequencer, LoopMonitor, SIM_MISSED, SIM_TIMEOUTS
     from trunk_system.nodesets import add_estimator_and_controller
     from trunk_system.report import VIDEO_FPS, write_report
     from trunk_system.video import DEBUG_IMAGE_TOPIC
@@ -323,7 +323,10 @@ def main(argv: Optional[List[str]] = None) -> int:
              'method': args.method, 'wall_time_s': wall,
              'loop_time_s': t, 'loop_rate_hz': loop_rate(args, stages, monitor_counts, wall),
              'monitor': {**monitor_latency, **monitor_counts},
-             'frames_by_stage': stages,
+             # each mode's own stage: lockstep misses no period, real time waits for
+             # no answer (both rows read 0 in the other mode)
+             'frames_by_stage': {k: v for k, v in stages.items() if k != (
+                 SIM_MISSED if lockstep else SIM_TIMEOUTS)},
              'controller_overrides': overrides,
              'all_goals_converged': converged,
              'stop_reason': None if stop is None else stop.value,
@@ -337,7 +340,7 @@ def main(argv: Optional[List[str]] = None) -> int:
                            position_tol=args.position_tol, angle_tol=angle_tol,
                            goal_records=records, hold=args.hold,
                            model_check=(goals, obstacles, args.duration))
-    print_summary(summary, monitor_counts, monitor_latency, extra, out)
+    print_summary(summary, monitor_latency, extra, out)
     return 0 if converged else 1
 
 
@@ -406,8 +409,10 @@ def loop_rate(args, stages: dict, counts: dict, wall: float) -> float:
     published a frame set (its own counts); in lockstep, frame sets per second of wall
     time (what this process saw).
     """
-    published = stages.get('simulator frame sets published', math.nan)
-    missed = stages.get('simulator frames missed (behind the set rate)', math.nan)
+    from trunk_system.monitor import SIM_MISSED, SIM_PUBLISHED
+
+    published = stages.get(SIM_PUBLISHED, math.nan)
+    missed = stages.get(SIM_MISSED, math.nan)
     if args.mode == 'realtime' and published + missed > 0:
         return args.rate * published / (published + missed)
     return counts['images'] / max(wall, 1e-9)
@@ -436,9 +441,12 @@ def goal_sequence_account(sequencer, n_goals: int) -> str:
     return f'all {n_goals} goals converged' if done == n_goals else 'the run was cut short'
 
 
-def print_summary(summary: dict, counts: dict, latency: dict, extra: dict, out: str) -> None:
+def print_summary(summary: dict, latency: dict, extra: dict, out: str) -> None:
     """Print the run's summary: the whole run, then one line per goal."""
+    from trunk_system.report import TOPICS
+
     without = summary.get('model_only', {}).get('without_subtask', {})
+    recorded = summary.get('message_counts', {})
     rows = [
         ('converged (every goal)', extra['all_goals_converged']),
         ('why', extra['why']),
@@ -455,8 +463,10 @@ def print_summary(summary: dict, counts: dict, latency: dict, extra: dict, out: 
          None if 'min_clearance_m' not in without else without['min_clearance_m'] * 1e3),
         ('clearance margin (mm)', summary.get('clearance_margin_m', 0.0) * 1e3),
         ('frames without a valid estimate', summary.get('frames_without_estimate')),
-        ('frames / estimates / commands', f'{counts["images"]} / '
-         f'{counts["estimates"]} / {counts["commands"]}'),
+        # the bag's, as every figure above: this process's monitor can be behind it
+        # on a loaded host (81 of 2290 estimates short at the end, beside a sampler)
+        ('frames / estimates / commands', ' / '.join(
+            str(recorded.get(TOPICS[k], 0)) for k in ('truth', 'estimate', 'command'))),
         ('frame rate achieved (Hz)', extra['loop_rate_hz']),
         *((f'  {name}', value) for name, value in extra.get('frames_by_stage', {}).items()),
         ('latency image -> command (ms, median / p99)',

@@ -61,6 +61,11 @@ POLL_PERIOD = 0.005
 """Seconds between two batches of the watched topics (their arrival times are the
 middleware's, so this sets only how fresh the monitor's view is)."""
 
+SIM_PUBLISHED = 'simulator frame sets published'
+SIM_MISSED = 'simulator frames missed (behind the set rate)'
+SIM_TIMEOUTS = 'simulator lockstep time-outs (unanswered)'
+"""Rows of LoopMonitor.stage_counts that callers read by name."""
+
 
 class Poller:
     """
@@ -380,9 +385,9 @@ class LoopMonitor(Node):
         d = diagnostic_names
         commands, watchdog = num(ctl, d.CTL_COMMANDS), num(ctl, d.CTL_WATCHDOG_COMMANDS)
         counts = {
-            'simulator frame sets published': num(sim, d.SIM_FRAMES),
-            'simulator frames missed (behind the set rate)': num(sim, d.SIM_FRAMES_MISSED),
-            'simulator lockstep time-outs (unanswered)': num(sim, d.SIM_LOCKSTEP_TIMEOUTS),
+            SIM_PUBLISHED: num(sim, d.SIM_FRAMES),
+            SIM_MISSED: num(sim, d.SIM_FRAMES_MISSED),
+            SIM_TIMEOUTS: num(sim, d.SIM_LOCKSTEP_TIMEOUTS),
             'estimator images received': total(d.est_received),
             'estimator images dropped (replaced before use)': total(d.est_replaced),
             'estimator frame sets estimated': num(est, d.EST_FRAME_SETS),
