@@ -328,6 +328,12 @@ def test_a_lost_marker_rests_from_the_full_frame_search_between_fruitless_search
     pipeline.track(name, image, both, (k + 1) * dt)
     assert covered in pipeline.lost[name]
     assert len(run(k + 2, k + 3, both)) == 1
+    # stamps that go back (a replay started again) do not keep a marker resting
+    pipeline.search(name, image, 10.0)
+    assert pipeline.search_rest[name][covered][1] > 10.0
+    before = pipeline.searches[name]
+    pipeline.search(name, image, 1.0)
+    assert pipeline.searches[name] == before + 1
     # without stamps, every call searches
     before = pipeline.searches[name]
     for _ in range(3):

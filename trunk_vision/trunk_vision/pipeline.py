@@ -299,7 +299,10 @@ class VisionPipeline:
         rest = {m: r for m, r in self.search_rest.get(name, {}).items()
                 if m in lost or (t is not None and t <= r[1] + longest)}
         self.search_rest[name] = rest
-        due = lost if t is None else {m for m in lost if m not in rest or rest[m][1] <= t}
+        # a rest that ends more than the longest rest after t is of stamps that went
+        # back (a replay started again, or an image searched after a reset): void
+        due = lost if t is None else {m for m in lost if m not in rest
+                                      or not t < rest[m][1] <= t + longest}
         if not due:
             return 0
         self.searches[name] = self.searches.get(name, 0) + 1
