@@ -85,7 +85,7 @@ from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector,
                                             declare_robot_parameters,
                                             declare_table, diagnostic_array, DirectIntake,
-                                            DropCounter, holding, joint_state_vector,
+                                            DropCounter, holding, JointStateDecoder,
                                             JointStateEncoder, LATCHED_QOS,
                                             refuse_unknown_parameters,
                                             RELIABLE_QOS, spheres_from_markers, spin_node,
@@ -169,6 +169,7 @@ class ControllerNode(Node):
         warm_up()  # load the compiled kernels now, not in the first callbacks
         self.names = self.model.joint_names()
         self.command_encoder = JointStateEncoder(self.names, velocity=True)
+        self.estimate_decoder = JointStateDecoder(self.names, 'position')
         # q_r's default is the robot's reference pose, of the robot's size
         self.table = CONTROLLER_NODE_PARAMETERS.replace(
             'q_r', default=tuple(float(v) for v in self.config.q_ref),
@@ -223,8 +224,9 @@ class ControllerNode(Node):
         # (whose Python wait-set rebuild per callback cost as much as the answer)
         self.intake = DirectIntake(self)
         if subscribe_estimates:
+            # raw: the stamp and q are read from the bytes (JointStateDecoder)
             self.intake.subscribe(JointState, 'trunk/joint_states',
-                                  self._locked(self.on_estimate), RELIABLE_QOS)
+                                  self._locked(self.on_estimate), RELIABLE_QOS, raw=True)
         self.command_listeners: List[Callable[[TimeMsg, np.ndarray], None]] = []
         """Called with (stamp, qdot) after each command is published (same process)."""
         self.create_subscription(PoseStamped, 'trunk/goal_pose', self._locked(self.on_goal),
@@ -395,13 +397,19 @@ class ControllerNode(Node):
             near = near[:self.max_obstacles]
         self.obstacles = near
 
-    def on_estimate(self, msg: JointState) -> None:
-        """Answer one estimate at once, or keep it for the command timer ('timer' mode)."""
+    def on_estimate(self, raw: bytes) -> None:
+        """
+        Answer one estimate at once, or keep it for the command timer ('timer' mode).
+
+        ``raw``: a serialized JointState. Bytes that are not one are counted and not
+        answered (the watchdog stops the robot once no valid estimate comes).
+        """
         try:
-            q, problem = joint_state_vector(msg, self.names)
+            stamp, q, problem = self.estimate_decoder.decode(raw)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
-            q, problem = None, f'error {type(err).__name__}: {err}'
-        self._on_estimate(msg.header.stamp, q, problem)
+            self.estimate_drops.drop(f'not a JointState: {type(err).__name__}')
+            return
+        self._on_estimate(stamp, q, problem)
 
     def take_estimate(self, stamp: TimeMsg, q: np.ndarray) -> None:
         """
@@ -433,7 +441,7 @@ class ControllerNode(Node):
         """
         Publish one command for one estimate (zero when invalid, stale or no goal).
 
-        ``problem``: why q was refused (a JointStateProblem or a string), or None.
+        ``problem``: why q was refused (a JointStateProblem), or None.
         """
         now = self.get_clock().now()
         try:
@@ -458,7 +466,7 @@ class ControllerNode(Node):
             return invalid, now.to_msg()
         stamp = Time(seconds=sec, nanoseconds=nanosec, clock_type=now.clock_type)
         if problem is not None:
-            self.estimate_drops.drop(getattr(problem, 'value', problem))
+            self.estimate_drops.drop(problem.value)
             return invalid, stamp_msg
         age = (now - stamp).nanoseconds * 1e-9
         # a clock that has not started (sim time before the first /clock) cannot tell

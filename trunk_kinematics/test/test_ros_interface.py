@@ -104,6 +104,72 @@ def test_joint_state_encoder_gives_what_rclpy_serializes():
         JointStateEncoder(['a'])
 
 
+def _same_answer(got, msg, names, field):
+    values, problem = joint_state_vector(msg, names, field)
+    stamp, got_values, got_problem = got
+    assert stamp == msg.header.stamp and got_problem == problem
+    assert (got_values is None and values is None) or \
+        np.array_equal(got_values, values, equal_nan=True)
+
+
+def test_joint_state_decoder_answers_as_rclpy_and_joint_state_vector():
+    import pytest
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import JointState
+    from trunk_kinematics.ros_interface import JointStateDecoder, JointStateEncoder
+
+    rng = np.random.default_rng(5)
+    names = ['phi1', 'kappa1', 'phi2', 'kappa2', 'phi3', 'kappa3']
+    decoders = {f: JointStateDecoder(names, f) for f in ('position', 'velocity')}
+    read = 0
+    for _ in range(600):
+        msg = JointState()
+        msg.header.stamp = Time(sec=int(rng.integers(0, 2**31 - 1)),
+                                nanosec=int(rng.integers(0, 10**9)))
+        msg.header.frame_id = 'f' * int(rng.integers(0, 12))    # shifts what follows
+        kind = rng.random()
+        msg.name = (list(names) if kind < 0.6 else list(rng.permutation(names))
+                    if kind < 0.8 else names[:int(rng.integers(0, len(names)))])
+        for f in ('position', 'velocity', 'effort'):
+            n = len(names) if rng.random() < 0.7 else int(rng.integers(0, 9))
+            values = rng.normal(size=n)
+            if n and rng.random() < 0.1:
+                values[int(rng.integers(n))] = rng.choice([np.nan, np.inf, -np.inf])
+            setattr(msg, f, list(values))
+        raw = serialize_message(msg)
+        for f, decoder in decoders.items():
+            _same_answer(decoder.decode(raw), msg, names, f)
+            if msg.name == names and len(getattr(msg, f)) == len(names):
+                # the common message is read from the bytes, not through rclpy
+                assert decoder._parse(raw) is not None
+                read += 1
+    assert read > 300
+    # what the nodes publish (JointStateEncoder), with bits flipped, cut or extended:
+    # where rclpy reads a message, the decoder gives its answer
+    encoder = JointStateEncoder(names, velocity=True)
+    agreed = 0
+    for _ in range(3000):
+        data = bytearray(encoder.encode(Time(sec=3, nanosec=4), velocity=rng.normal(size=6)))
+        kind = rng.random()
+        if kind < 0.7:
+            for _ in range(int(rng.integers(1, 9))):
+                data[int(rng.integers(4, len(data)))] ^= 1 << int(rng.integers(8))
+        elif kind < 0.85:
+            data = data[:int(rng.integers(0, len(data) + 1))]
+        else:
+            data += bytes(rng.integers(0, 256, int(rng.integers(1, 64)), dtype=np.uint8))
+        raw = bytes(data)
+        try:
+            msg = deserialize_message(raw, JointState)
+        except Exception:  # noqa: B902 - rclpy raises several kinds
+            continue
+        _same_answer(decoders['velocity'].decode(raw), msg, names, 'velocity')
+        agreed += 1
+    assert agreed > 1000
+    with pytest.raises(ValueError):
+        JointStateDecoder(names, 'speed')
+
+
 def test_direct_intake_takes_in_the_waiting_thread_not_the_executor():
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
@@ -146,3 +212,28 @@ def test_direct_intake_takes_in_the_waiting_thread_not_the_executor():
         assert intake.wait(30.0) == 0
         assert time.monotonic() - t0 < 20.0
         waker.join()
+
+        # a subscription that does not wake: its message waits for the time to run out,
+        # or for one that wakes, and is taken then
+        quiet = []
+        intake.subscribe(JointState, 'intake_quiet', quiet.append, RELIABLE_QOS, raw=True,
+                         wakes=False)
+        quiet_pub = ros.node('intake_quiet_probe').create_publisher(
+            JointState, 'intake_quiet', RELIABLE_QOS)
+        assert ros.wait_for_subscribers(quiet_pub, 1, 10.0)
+        quiet_pub.publish(make_joint_state(['a'], Time(sec=2), position=[5.0]))
+        t0 = time.monotonic()
+        intake.wait(1.0)
+        assert time.monotonic() - t0 >= 0.9       # not ended by the quiet message
+        deadline = time.monotonic() + 20.0
+        while not quiet and time.monotonic() < deadline:
+            intake.wait(1.0)
+        assert len(quiet) == 1
+        # a message that wakes brings the quiet ones that came before it
+        quiet_pub.publish(make_joint_state(['a'], Time(sec=3), position=[6.0]))
+        pub.publish(make_joint_state(['a'], Time(sec=4), position=[7.0]))
+        deadline = time.monotonic() + 20.0
+        while (len(got) < 4 or len(quiet) < 2) and time.monotonic() < deadline:
+            intake.wait(1.0)
+        assert time.monotonic() < deadline
+        assert got[-1][0] == 7.0 and len(quiet) == 2

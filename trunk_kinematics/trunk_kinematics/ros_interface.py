@@ -399,6 +399,99 @@ class JointStateEncoder:
         return b''.join(parts)
 
 
+_U32_LE = struct.Struct('<I')
+_STAMP_LE = struct.Struct('<iI')
+_JOINT_STATE_FIELDS = ('position', 'velocity', 'effort')
+_JOINT_STATE_SLACK = 12
+
+
+class JointStateDecoder:
+    """
+    Read the stamp and one field of serialized JointStates, as ``joint_state_vector`` does.
+
+    The input side of ``JointStateEncoder``: rclpy's conversion of a JointState into
+    Python objects and ``joint_state_vector``'s checks cost a node 30-40 us per message
+    on this project's machines, and the simulator, the estimator and the controller
+    each take one per frame. ``decode`` reads the common message straight from its
+    bytes: little-endian CDR with these names in this order. The stamp is read from
+    the header, the frame_id is skipped, each name is compared with its bytes, and the
+    field is read as doubles. Anything else (other names, another order, no names,
+    big-endian, bytes that do not parse to their end) goes through rclpy's
+    deserialisation and ``joint_state_vector``, so that the answer is theirs.
+    """
+
+    def __init__(self, names: Sequence[str], field: str = 'position') -> None:
+        if field not in _JOINT_STATE_FIELDS:
+            raise ValueError(f'field must be one of {_JOINT_STATE_FIELDS}, got {field!r}')
+        self.names = list(names)
+        self.field = field
+        self._field_index = _JOINT_STATE_FIELDS.index(field)
+        self._name_bytes = [name.encode('utf-8') + b'\0' for name in self.names]
+
+    def decode(self, raw: bytes
+               ) -> Tuple[TimeMsg, Optional[np.ndarray], Optional[JointStateProblem]]:
+        """
+        Return (stamp, values ordered as names, None) or (stamp, None, the reason refused).
+
+        Raises what ``rclpy.serialization.deserialize_message`` raises for bytes that are
+        not a JointState.
+        """
+        parsed = self._parse(raw)
+        if parsed is None:
+            from rclpy.serialization import deserialize_message
+
+            msg = deserialize_message(raw, JointState)
+            values, problem = joint_state_vector(msg, self.names, self.field)
+            return msg.header.stamp, values, problem
+        sec, nanosec, values = parsed
+        values, problem = checked_vector(values, len(self.names))
+        return TimeMsg(sec=sec, nanosec=nanosec), values, problem
+
+    def _parse(self, raw: bytes) -> Optional[Tuple[int, int, np.ndarray]]:
+        """Return (sec, nanosec, the field's values) of the common message, else None."""
+        # CDR (XCDR1) little-endian: a 4-byte encapsulation header (0, 1, options),
+        # then the fields, each aligned to its size counted from the end of that header
+        if len(raw) < 16 or raw[0] != 0 or raw[1] != 1:
+            return None
+        try:
+            sec, nanosec = _STAMP_LE.unpack_from(raw, 4)
+            (size,) = _U32_LE.unpack_from(raw, 12)          # frame_id, with its NUL
+            at = 16 + size
+            at = (at + 3) & ~3
+            (count,) = _U32_LE.unpack_from(raw, at)
+            if count != len(self._name_bytes):
+                return None
+            at += 4
+            for name in self._name_bytes:
+                at = (at + 3) & ~3
+                (size,) = _U32_LE.unpack_from(raw, at)
+                end = at + 4 + size
+                if raw[at + 4:end] != name:
+                    return None
+                at = end
+            values = None
+            for k in range(len(_JOINT_STATE_FIELDS)):
+                at = (at + 3) & ~3
+                (count,) = _U32_LE.unpack_from(raw, at)
+                at += 4
+                if count:
+                    at = 4 + ((at - 4 + 7) & ~7)            # doubles: 8-aligned
+                end = at + 8 * count
+                if end > len(raw):
+                    return None
+                if k == self._field_index:
+                    values = np.frombuffer(raw, '<f8', count, at).astype(float)
+                at = end
+        except struct.error:
+            return None
+        # the whole message read: rclpy's serialization ends up to 12 bytes after the
+        # last field (its size counts an 8-alignment for each empty sequence of
+        # doubles), and a length that a bit flip moved mostly shows here
+        if not at <= len(raw) <= at + _JOINT_STATE_SLACK:
+            return None
+        return sec, nanosec, values
+
+
 def pose_from_matrix(T: np.ndarray) -> Pose:
     """Return the geometry_msgs/Pose of a (4, 4) transform."""
     pose = Pose()
@@ -513,20 +606,28 @@ class DirectIntake:
         self.node = node
         self.group = _NotSpun()
         self._entries: List[tuple] = []      # (subscription, handler, with_info)
-        self._wait_set = None                # (entries, WaitSet), rebuilt when they change
+        self._waking: List[Any] = []         # the subscriptions whose messages end a wait
+        self._wait_set = None                # (waking count, WaitSet), rebuilt when they change
         self._wake = node.create_guard_condition(_never_called, callback_group=self.group)
 
     def subscribe(self, msg_type, topic: str, handler: Callable[..., None],
-                  qos: QoSProfile, raw: bool = False, with_info: bool = False):
+                  qos: QoSProfile, raw: bool = False, with_info: bool = False,
+                  wakes: bool = True):
         """
         Subscribe as ``create_subscription``: the messages (or bytes) go to ``handler``.
 
         With ``with_info`` the handler also takes the message info (a dict with the
-        middleware's ``source_timestamp`` and ``received_timestamp``, ns).
+        middleware's ``source_timestamp`` and ``received_timestamp``, ns). With
+        ``wakes`` False a message does not end a ``wait``: it is taken with those that
+        do, or when the wait's time is up (input that is only read when something else
+        comes or is due, such as the commands a frame thread applies at its next
+        frame: no wake-up of the thread for each).
         """
         sub = self.node.create_subscription(msg_type, topic, _never_called, qos,
                                             callback_group=self.group, raw=raw)
         self._entries = self._entries + [(sub, handler, bool(with_info))]
+        if wakes:
+            self._waking = self._waking + [sub]
         return sub
 
     def wake(self) -> None:
@@ -551,22 +652,22 @@ class DirectIntake:
 
     def wait(self, timeout: float) -> int:
         """
-        Wait up to ``timeout`` s for a message (or ``wake``), then ``take``.
+        Wait up to ``timeout`` s for a message that wakes (or ``wake``), then ``take``.
 
-        Returns how many messages were handed over (0 when the time ran out). A
-        timeout of 0 only takes: no wait set is built (the estimator's worker does so
-        before every frame set).
+        Returns how many messages were handed over (0 when the time ran out and none
+        had come that does not wake). A timeout of 0 only takes: no wait set is built
+        (the estimator's worker does so before every frame set).
         """
         if timeout <= 0.0:
             return self.take()
-        entries = self._entries
-        if self._wait_set is None or self._wait_set[0] != len(entries):
-            self._wait_set = (len(entries), _rclpy.WaitSet(
-                len(entries), 1, 0, 0, 0, 0, self.node.context.handle))
+        waking = self._waking
+        if self._wait_set is None or self._wait_set[0] != len(waking):
+            self._wait_set = (len(waking), _rclpy.WaitSet(
+                len(waking), 1, 0, 0, 0, 0, self.node.context.handle))
         wait_set = self._wait_set[1]
         wait_set.clear_entities()
         with ExitStack() as handles:
-            for sub, _, _ in entries:
+            for sub in waking:
                 handles.enter_context(sub.handle)
                 wait_set.add_subscription(sub.handle)
             handles.enter_context(self._wake.handle)

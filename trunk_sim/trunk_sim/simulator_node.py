@@ -100,7 +100,7 @@ from trunk_kinematics.ros_camera import camera_info_msg, ImageEncoder
 from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
                                             declare_table, diagnostic_array,
                                             DirectIntake, DropCounter, holding,
-                                            joint_state_vector, JointStateEncoder,
+                                            JointStateDecoder, JointStateEncoder,
                                             LATCHED_QOS, refuse_unknown_parameters,
                                             RELIABLE_QOS, restamped, spheres_from_markers,
                                             spin_node, watch_table)
@@ -185,6 +185,7 @@ class TrunkSimulator(Node):
         self.model = self.config.model()
         warm_up()  # load the compiled kernels now, not in the first frames
         self.names = self.model.joint_names()
+        self.command_decoder = JointStateDecoder(self.names, 'velocity')
         self.truth_encoder = JointStateEncoder(self.names, BASE_FRAME, position=True,
                                                velocity=True)
         n = self.model.n_joints
@@ -257,8 +258,12 @@ class TrunkSimulator(Node):
                           if self.lockstep else None)
         # the frame thread (below) takes the commands itself, not the executor
         self.intake = DirectIntake(self)
+        # raw: the stamp and q dot are read from the bytes (JointStateDecoder); in real
+        # time a command waits for the next frame, which applies it, and does not wake
+        # the frame thread (in lockstep it answers the waiting frame)
         self.intake.subscribe(JointState, 'trunk/velocity_command',
-                              self._locked(self.on_command), RELIABLE_QOS)
+                              self._locked(self.on_command), RELIABLE_QOS, raw=True,
+                              wakes=self.lockstep)
         self.create_subscription(MarkerArray, 'trunk/obstacles',
                                  self._locked(self.on_obstacles), LATCHED_QOS)
         # camera_info serialized once and restamped, images encoded straight to bytes: at
@@ -355,16 +360,20 @@ class TrunkSimulator(Node):
     def _now_ns(self) -> int:
         return self.sim_ns if self.lockstep else self.get_clock().now().nanoseconds
 
-    def on_command(self, msg: JointState) -> None:
-        """Keep a well-formed velocity command; in lockstep, answer the waiting frame."""
+    def on_command(self, raw: bytes) -> None:
+        """
+        Keep a well-formed velocity command; in lockstep, answer the waiting frame.
+
+        ``raw``: a serialized JointState.
+        """
         try:
-            qdot, problem = joint_state_vector(msg, self.names, 'velocity')
+            stamp_msg, qdot, problem = self.command_decoder.decode(raw)
             if problem is not None:
                 self.drops.drop(problem.value)
                 return
             self.counts['commands received'] += 1
             self.command = qdot
-            stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+            stamp = (stamp_msg.sec, stamp_msg.nanosec)
             self.command_stamp = stamp
             self.command_received_ns = self._now_ns()
             if self.lockstep and self.waiting and not self.paused and \
@@ -461,8 +470,9 @@ class TrunkSimulator(Node):
                 deadline = time.monotonic()
                 continue
             wait = deadline - time.monotonic()
-            # returns when a command came (handed to on_command) or the time is up; a
-            # frame that is due (or late: no wait) first takes the commands that came
+            # returns when the time is up (or on a wake-up), with the commands that came
+            # handed to on_command; a frame that is due (or late: no wait) first takes
+            # the commands that came
             if not self.intake.serve(max(wait, 0.0), 'velocity commands'):
                 return
             if wait > 0.0:

@@ -98,7 +98,7 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector,
                                             declare_robot_parameters,
                                             declare_table, diagnostic_array, DirectIntake,
                                             DropCounter,
-                                            joint_state_vector, JointStateEncoder, pose_array,
+                                            JointStateDecoder, JointStateEncoder, pose_array,
                                             pose_from_matrix, pose_stamped,
                                             raw_without_stamp, refuse_unknown_parameters,
                                             RELIABLE_QOS, SENSOR_QOS, spin_node,
@@ -224,6 +224,7 @@ class ShapeEstimatorNode(Node):
         warm_up()  # load the compiled kernels now, not in the first image callbacks
         self.names = self.model.joint_names()
         self.joint_encoder = JointStateEncoder(self.names, position=True)
+        self.command_decoder = JointStateDecoder(self.names, 'velocity')
         self.parameter_table = ESTIMATOR_NODE_PARAMETERS   # the README's rows
         self.values = declare_table(self, ESTIMATOR_NODE_PARAMETERS)
         """The parameters' current values (coerced), updated after each accepted set."""
@@ -289,13 +290,16 @@ class ShapeEstimatorNode(Node):
             self.intake.subscribe(Image, f'{name}/image_raw',
                                   lambda raw, n=name: self.on_image(n, raw), NEWEST_ONLY,
                                   raw=True)
-            # raw: the same camera_info comes with every image, and is compared as bytes
+            # raw: the same camera_info comes with every image, and is compared as bytes;
+            # it does not wake the worker (the images do: it is taken with them)
             self.intake.subscribe(CameraInfo, f'{name}/camera_info',
                                   lambda raw, n=name: self.on_camera_info(n, raw),
-                                  SENSOR_QOS, raw=True)
+                                  SENSOR_QOS, raw=True, wakes=False)
         if subscribe_commands:
+            # raw: the stamp and q dot are read from the bytes (JointStateDecoder); the
+            # filter needs them at the next frame set, so they do not wake the worker
             self.intake.subscribe(JointState, 'trunk/velocity_command', self.on_command,
-                                  RELIABLE_QOS)
+                                  RELIABLE_QOS, raw=True, wakes=False)
         self.estimate_listeners: List[Callable[[TimeMsg, np.ndarray], None]] = []
         """Called with (stamp, q) in the worker after each trunk/joint_states (same process)."""
         self.create_service(Trigger, 'capture_reference', self.on_capture_reference)
@@ -412,14 +416,14 @@ class ShapeEstimatorNode(Node):
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             slot.info_drops.drop(f'error {type(err).__name__}: {err}')
 
-    def on_command(self, msg: JointState) -> None:
-        """Give the filter the commanded q dot at its stamp."""
+    def on_command(self, raw: bytes) -> None:
+        """Give the filter the commanded q dot at its stamp (a serialized JointState)."""
         try:
-            qdot, problem = joint_state_vector(msg, self.names, 'velocity')
+            stamp, qdot, problem = self.command_decoder.decode(raw)
             if problem is not None:
                 self.command_drops.drop(problem.value)
                 return
-            self._add_command(msg.header.stamp, qdot)
+            self._add_command(stamp, qdot)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             self.command_drops.drop(f'error {type(err).__name__}: {err}')
 

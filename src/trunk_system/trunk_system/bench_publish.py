@@ -19,7 +19,9 @@ A message every ``--period`` s (the camera's rate), after 200 unmeasured ones; t
 median, p90 and p99 of the time ``publish()`` took. The writer holds the interpreter
 for that time (rclpy's publish does not release it). This is the cost that running
 the estimator and the controller in one process saves on each of the two messages
-(README, "The closed loop in real time"). Figures only; no asserts.
+(README, "The closed loop in real time"). Then what reading one JointState costs
+its node: rclpy's conversion and checks against ``JointStateDecoder``. Figures only;
+no asserts.
 """
 
 import argparse
@@ -135,6 +137,42 @@ def measure(kind: str, readers: int, messages: int, period: float, domain: int,
             'p99': float(np.percentile(us, 99)), 'bytes': len(msg)}
 
 
+def reading_costs(messages: int) -> Dict[str, Dict[str, float]]:
+    """
+    Return what reading one JointState costs its node (us: median, p90, p99), by path.
+
+    The estimate as the controller takes it (its serialized bytes, no DDS): rclpy's
+    conversion into a JointState and ``joint_state_vector``'s checks, as the nodes
+    read it before 2026-12-18, against ``JointStateDecoder.decode``.
+    """
+    import numpy as np
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+    from trunk_kinematics.ros_interface import joint_state_vector, JointStateDecoder
+
+    raw = _message('joint_state')
+    names = deserialize_message(raw, JointState).name
+    decoder = JointStateDecoder(names, 'position')
+    paths = {
+        'deserialize_message + joint_state_vector':
+            lambda: joint_state_vector(deserialize_message(raw, JointState), names),
+        'JointStateDecoder.decode': lambda: decoder.decode(raw),
+    }
+    out = {}
+    for name, path in paths.items():
+        times = np.empty(messages)
+        for k in range(WARMUP + messages):
+            t0 = time.perf_counter()
+            path()
+            if k >= WARMUP:
+                times[k - WARMUP] = time.perf_counter() - t0
+        times *= 1e6
+        out[name] = {'median': float(np.median(times)),
+                     'p90': float(np.percentile(times, 90)),
+                     'p99': float(np.percentile(times, 99))}
+    return out
+
+
 def main(argv: Sequence[str] = None) -> int:
     """Print the table (or, with --reader, be one reader process)."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
@@ -164,6 +202,12 @@ def main(argv: Sequence[str] = None) -> int:
                         os.path.join(out, f'{kind}_{readers}'))
             print(f"| {kind} | {r['bytes']} | {readers} | {r['median']:.1f} "
                   f"| {r['p90']:.1f} | {r['p99']:.1f} |", flush=True)
+    print(f'\nReading one JointState (the estimate, {len(_message("joint_state"))} bytes) in '
+          f'its node, {args.messages} measured per path\n')
+    print('| path | median (us) | p90 (us) | p99 (us) |')
+    print('|---|---|---|---|')
+    for name, r in reading_costs(args.messages).items():
+        print(f"| {name} | {r['median']:.1f} | {r['p90']:.1f} | {r['p99']:.1f} |")
     return 0
 
 
