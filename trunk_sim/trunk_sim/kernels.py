@@ -1,12 +1,13 @@
 """
-Compiled kernels of the renderer (numba, ROS-free).
+Compiled kernels of the renderer and of the robot's step (numba, ROS-free).
 
 A frame's geometry (``tube_segments``, ``marker_points_in_camera``, ``view_codes``),
 the painting order of its items (``paint_order``) and the painting itself (``paint``):
 a few dozen items and a few plates, whose loops, and the numpy and OpenCV calls per
-item, cost more in Python than the arithmetic itself at the camera's rate.
-``warm_up()`` runs each kernel once (the machine code is cached, ``cache=True``, see
-trunk_kinematics.kernels).
+item, cost more in Python than the arithmetic itself at the camera's rate. The
+robot's step (``robot_step``) too: two dozen numpy calls on 2N values took 80 us of
+the simulator's frame at 955 Hz. ``warm_up()`` runs each kernel once (the machine code
+is cached, ``cache=True``, see trunk_kinematics.kernels).
 """
 
 from numba import njit
@@ -703,8 +704,50 @@ def view_codes(raw, front, cos_view, width, height, border, min_side, min_cos, c
     return out
 
 
+@njit(cache=True)
+def robot_step(command, velocity, q, max_velocity, lag, tau_dt, dv_noise, dt, kappa_max):
+    """
+    Integrate one step of ``trunk_sim.robot.TrunkRobot`` (its docstring has the model).
+
+    The command is clipped to +-max_velocity. The lag takes the velocity from
+    ``velocity`` towards the clipped command: ``lag`` is a = exp(-dt / tau) and
+    ``tau_dt`` is tau / dt (the mean over the step has (tau / dt)(1 - a)); both 0: no
+    lag. ``dv_noise`` is added to the mean velocity. q moves by the mean velocity
+    times dt, and each kappa is clipped to +-kappa_max, a clipped joint's velocity
+    set to zero.
+
+    Returns (q after the step, the velocity at its end, the mean velocity applied,
+    whether the command was clipped, whether a kappa was).
+    """
+    n = q.shape[0]
+    q_new = np.empty(n)
+    v_end = np.empty(n)
+    applied = np.empty(n)
+    clipped_velocity = False
+    clipped_kappa = False
+    for i in range(n):
+        c = min(max(command[i], -max_velocity[i]), max_velocity[i])
+        if c != command[i]:
+            clipped_velocity = True
+        v_end[i] = c + (velocity[i] - c) * lag
+        mean = c + (velocity[i] - c) * tau_dt * (1.0 - lag) + dv_noise[i]
+        free = q[i] + mean * dt
+        limited = free
+        if i % 2 == 1:
+            k = kappa_max[i // 2]
+            limited = min(max(free, -k), k)
+        if limited != free:
+            clipped_kappa = True
+            v_end[i] = 0.0
+        q_new[i] = limited
+        applied[i] = (limited - q[i]) / dt
+    return q_new, v_end, applied, clipped_velocity, clipped_kappa
+
+
 def warm_up() -> None:
     """Run every kernel of this module once (compiled, or loaded from the cache)."""
+    z = np.zeros(2)
+    robot_step(z, z, z, np.ones(2), 0.0, 0.0, z, 1e-3, np.ones(1))
     extents = np.zeros((3, 4, 3))
     extents[:, :, 2] = [[1.0], [2.0], [3.0]]
     paint_order(np.array([1.0, 2.0, 3.0]), extents, np.zeros(3), np.array([1], np.int64),

@@ -22,6 +22,8 @@ from typing import Optional
 import numpy as np
 from trunk_kinematics import TrunkModel
 
+from . import kernels as _kernels
+
 
 class Clip(enum.Flag):
     """What a step had to clip (NONE: nothing)."""
@@ -81,6 +83,9 @@ class TrunkRobot:
         self.velocity_noise = noise
         self.time_constant = float(time_constant)
         self._rng = np.random.default_rng(seed)
+        self._no_noise = np.zeros(n)
+        # the curvature limits of clip_to_limits (margin 0), for the step's kernel
+        self._kappa_max = np.maximum(model.max_bend, 0.0) / model.section_lengths
         self.q = np.zeros(n)
         self.velocity = np.zeros(n)
         """The actuators' (lagged) velocity, (2N,)."""
@@ -116,27 +121,24 @@ class TrunkRobot:
             raise ValueError('qdot_command must be finite')
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError('dt must be finite and > 0')
-        status = Clip.NONE
-        clipped = np.clip(cmd, -self.max_joint_velocity, self.max_joint_velocity)
-        if np.any(clipped != cmd):
-            status |= Clip.VELOCITY
         if self.time_constant > 0.0:
             # v(t) -> c exponentially: mean over the step and end value, exact
-            a = np.exp(-dt / self.time_constant)
-            v0 = self.velocity
-            v_end = clipped + (v0 - clipped) * a
-            v_mean = clipped + (v0 - clipped) * (self.time_constant / dt) * (1.0 - a)
+            lag = float(np.exp(-dt / self.time_constant))
+            tau_dt = self.time_constant / dt
         else:
-            v_end = v_mean = clipped
-        if np.any(self.velocity_noise > 0.0):
-            v_mean = v_mean + self.velocity_noise * self._rng.standard_normal(v_mean.size)
-        q_new = self.q + v_mean * dt
-        q_lim = self.model.clip_to_limits(q_new)
-        stopped = q_lim != q_new
-        if np.any(stopped):
+            lag = tau_dt = 0.0
+        if self.velocity_noise.any():
+            dv = self.velocity_noise * self._rng.standard_normal(cmd.size)
+        else:
+            dv = self._no_noise
+        q_new, v_end, applied, clipped_velocity, clipped_kappa = _kernels.robot_step(
+            cmd, self.velocity, self.q, self.max_joint_velocity, lag, tau_dt, dv,
+            float(dt), self._kappa_max)
+        status = Clip.NONE
+        if clipped_velocity:
+            status |= Clip.VELOCITY
+        if clipped_kappa:
             status |= Clip.CURVATURE
-            v_end = np.where(stopped, 0.0, v_end)
-        applied = (q_lim - self.q) / dt
-        self.q = q_lim
-        self.velocity = np.array(v_end, dtype=float)
+        self.q = q_new
+        self.velocity = v_end
         return StepResult(q=self.q.copy(), qdot=applied, status=status)
