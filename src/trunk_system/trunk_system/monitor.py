@@ -52,6 +52,16 @@ WATCH_QOS = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
 while (the interpreter lock, a loaded machine) catches up instead of dropping states
 (depth 10 lost ~100 of 600 true states under a CI load)."""
 
+LIGHT_WATCH_QOS = QoSProfile(depth=5000, reliability=ReliabilityPolicy.BEST_EFFORT,
+                             history=HistoryPolicy.KEEP_LAST)
+"""The light watcher's estimates, commands and true states: best effort, so that the
+watcher does not make the loop's writers dearer. A reliable reader costs a
+JointState's writer 30-40 us per message, a best-effort one about 5 (the 955 Hz
+loop: 41-45 us to one or two best-effort readers against 77 and 109 us to one or two
+reliable ones, ``bench_publish``'s JointState with its reader's QoS changed,
+2026-12-18, 18:20). The queue is as deep as the reliable one's, and on this host the
+middleware's shared memory does not lose what a reader keeps up with."""
+
 FRAME_WATCH_QOS = QoSProfile(depth=2000, reliability=ReliabilityPolicy.BEST_EFFORT,
                              history=HistoryPolicy.KEEP_LAST)
 """The frames' camera_info: best effort like its publisher, deep enough for 2 s at
@@ -141,8 +151,9 @@ class LoopMonitor(Node):
         Create the publishers (latched) and the watching subscriptions.
 
         ``light``: estimates, commands and true states arrive as raw bytes, of which only
-        the header's stamp is read, so that watching a 955 Hz loop costs little CPU
-        (the end-to-end benchmark); the true states are watched from the first
+        the header's stamp is read, through best-effort readers (``LIGHT_WATCH_QOS``),
+        so that watching a 955 Hz loop costs it and the loop's writers little CPU (the
+        end-to-end benchmark); the true states are watched from the first
         ``true_error()`` (or ``watch_truth()``) on, not at the frame rate all along.
         In both modes a frame's arrival is that of the first camera's camera_info.
         """
@@ -173,10 +184,10 @@ class LoopMonitor(Node):
         self._raw_truth: List[bytes] = []
         self._watching_truth = False
         if self.light:
-            watch(JointState, 'trunk/joint_states', WATCH_QOS, self._on_raw_estimate,
+            watch(JointState, 'trunk/joint_states', LIGHT_WATCH_QOS, self._on_raw_estimate,
                   raw=True)
-            watch(JointState, 'trunk/velocity_command', WATCH_QOS, self._on_raw_command,
-                  raw=True)
+            watch(JointState, 'trunk/velocity_command', LIGHT_WATCH_QOS,
+                  self._on_raw_command, raw=True)
         else:
             watch(JointState, 'trunk/joint_states', WATCH_QOS, self._on_estimate, raw=False)
             watch(JointState, 'trunk/velocity_command', WATCH_QOS, self._on_command,
@@ -254,7 +265,7 @@ class LoopMonitor(Node):
         """Light mode: subscribe to the true states now (they were not watched so far)."""
         if self.light and not self._watching_truth:
             self._watching_truth = True
-            self._poller.add(JointState, 'trunk/joint_states_true', WATCH_QOS,
+            self._poller.add(JointState, 'trunk/joint_states_true', LIGHT_WATCH_QOS,
                              self._on_raw_truth, raw=True)
 
     def _decode_truth(self) -> None:
