@@ -32,6 +32,12 @@ def wrap_scalar(a: float) -> float:
     return np.pi - (np.pi - a) % (2.0 * np.pi)
 
 
+@vectorize([float64(float64)], cache=True)
+def wrap_angles(a):
+    """wrap_scalar elementwise (one ufunc call: transforms.wrap_angle's)."""
+    return wrap_scalar(a)
+
+
 @njit(cache=True)
 def pixel_of_normalised(K, xn, yn):
     """
@@ -336,6 +342,7 @@ def warm_up() -> None:
     q = np.array([0.3, 1.0, -0.2, 0.0])
     lengths = np.array([0.2, 0.2])
     wrap_scalar(4.0)
+    wrap_angles(q)
     arc_f(q), arc_g(q), arc_df(q), arc_dg(q)
     section_transforms(q, lengths)             # called from Python too (the cold start)
     T = chain_frames(q, lengths)

@@ -1,8 +1,10 @@
-"""Rotation, quaternion and angle helpers shared by the packages (ROS-free, numpy only)."""
+"""Rotation, quaternion and angle helpers shared by the packages (ROS-free, numpy)."""
 
 from typing import Sequence, Tuple, Union
 
 import numpy as np
+
+from . import kernels as _kernels
 
 
 def wrap_angle(angle: Union[float, Sequence[float], np.ndarray]) -> np.ndarray:
@@ -12,9 +14,9 @@ def wrap_angle(angle: Union[float, Sequence[float], np.ndarray]) -> np.ndarray:
     The one wrap of the workspace: the controller's task error and twist targets and the
     state filter's twists use it.
     """
-    a = np.asarray(angle, dtype=float)
-    wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-    return np.where((a > -np.pi) & (a <= np.pi), a, wrapped)
+    # pi - mod(pi - a, 2 pi) outside the range, in one compiled ufunc: the six numpy
+    # calls it replaces cost 10-15 us on the filter's and the controller's few angles
+    return np.asarray(_kernels.wrap_angles(np.asarray(angle, dtype=float)))
 
 
 def quaternion_from_matrix(R: np.ndarray) -> np.ndarray:
