@@ -48,7 +48,7 @@ Before the first vision fit with a valid section nothing is valid (UNINITIALISED
 import bisect
 from dataclasses import dataclass
 import enum
-from typing import List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 # chdtri(m, 1 - p) is chi2.ppf(p, m); scipy.special loads in a fraction of the time
@@ -196,6 +196,8 @@ class StateFilter:
         # frame's unit axes (their derivatives give the tip's angular Jacobian)
         self._sections = np.concatenate([np.arange(1, n + 1), np.full(3, n)])
         self._local = np.vstack([np.zeros((n, 3)), np.eye(3)])
+        self._patterns: Dict[bytes, Tuple[Tuple[int, ...], np.ndarray, np.ndarray]] = {}
+        """_measured's index arrays per pattern of valid sections."""
         self._commands: List[Tuple[float, np.ndarray]] = []
         self._stamps: List[float] = []        # the commands' stamps, for bisect
         self.reset()
@@ -393,8 +395,7 @@ class StateFilter:
         valid = np.asarray(estimate.valid, dtype=bool).reshape(-1)
         if valid.size != n:
             raise ValueError(f'the fit has {valid.size} sections, the model {n}')
-        sections = tuple(int(s) + 1 for s in np.flatnonzero(valid))
-        idx = np.flatnonzero(np.repeat(valid, 2))            # the joints of valid sections
+        sections, idx, phi_rows = self._measured(valid)
         if self._anchor is not None and t < self._anchor[0]:
             return CorrectionResult(CorrectionStatus.TOO_OLD, dof=idx.size,
                                     measured_sections=sections)
@@ -403,13 +404,14 @@ class StateFilter:
                 self._advance(max(t, self._time))
             return CorrectionResult(CorrectionStatus.NOT_MEASURED)
         z = self.model.check_q(estimate.q)[idx]
-        R = None if estimate.covariance is None else \
-            np.asarray(estimate.covariance, dtype=float)[np.ix_(idx, idx)]
-        if R is None or not np.all(np.isfinite(R)) or not np.all(np.isfinite(z)):
+        R = None
+        if estimate.covariance is not None:
+            R = np.asarray(estimate.covariance, dtype=float)
+            R = R if idx.size == R.shape[0] else R[np.ix_(idx, idx)]
+        if R is None or not np.isfinite(R).all() or not np.isfinite(z).all():
             return CorrectionResult(CorrectionStatus.NO_COVARIANCE, dof=idx.size,
                                     measured_sections=sections)
         R = 0.5 * (R + R.T)
-        phi_rows = idx % 2 == 0
         z[phi_rows] = wrap_angle(z[phi_rows])
         if self._anchor is None:
             q0 = self.model.check_q(estimate.q).copy()
@@ -424,8 +426,7 @@ class StateFilter:
             q_p, P_p = self._propagate(self._anchor[1], self._anchor[2], self._anchor[0], t)
         # the gain through the Cholesky factor of the innovation covariance; Joseph
         # form keeps P symmetric positive semi-definite (one compiled kernel)
-        q_c, P_c, d2, ok = _kernels.kalman_update(q_p, P_p, idx.astype(np.int64), z, R,
-                                                  phi_rows)
+        q_c, P_c, d2, ok = _kernels.kalman_update(q_p, P_p, idx, z, R, phi_rows)
         if not ok:
             return CorrectionResult(CorrectionStatus.NO_COVARIANCE, dof=idx.size,
                                     measured_sections=sections)
@@ -443,6 +444,22 @@ class StateFilter:
         return CorrectionResult(CorrectionStatus.APPLIED, d2, idx.size, sections)
 
     # ------------------------------------------------------------ helpers
+    def _measured(self, valid: np.ndarray) -> Tuple[Tuple[int, ...], np.ndarray, np.ndarray]:
+        """
+        Return the valid sections (1-based), their joints (int64) and which are phi.
+
+        Kept per pattern of valid sections (at most 2^N; a frame set's fit has one of a
+        few): the index arrays cost a correction more than its update.
+        """
+        key = valid.tobytes()
+        found = self._patterns.get(key)
+        if found is None:
+            sections = tuple(int(s) + 1 for s in np.flatnonzero(valid))
+            idx = np.flatnonzero(np.repeat(valid, 2)).astype(np.int64)
+            found = (sections, idx, idx % 2 == 0)
+            self._patterns[key] = found
+        return found
+
     def _initialise(self, t, q, P, idx, z, R, sections, status, t_later) -> CorrectionResult:
         """Take the measured joints from the fit (value and covariance), keep the rest."""
         q = q.copy()
