@@ -84,8 +84,7 @@ class TrunkRobot:
         self.time_constant = float(time_constant)
         self._rng = np.random.default_rng(seed)
         self._no_noise = np.zeros(n)
-        # the curvature limits of clip_to_limits (margin 0), for the step's kernel
-        self._kappa_max = np.maximum(model.max_bend, 0.0) / model.section_lengths
+        self._kappa_max = model.kappa_limits      # clip_to_limits' bounds, for the kernel
         self.q = np.zeros(n)
         self.velocity = np.zeros(n)
         """The actuators' (lagged) velocity, (2N,)."""
