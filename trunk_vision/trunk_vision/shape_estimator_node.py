@@ -296,10 +296,12 @@ class ShapeEstimatorNode(Node):
                                   lambda raw, n=name: self.on_camera_info(n, raw),
                                   SENSOR_QOS, raw=True, wakes=False)
         if subscribe_commands:
-            # raw: the stamp and q dot are read from the bytes (JointStateDecoder); the
-            # filter needs them at the next frame set, so they do not wake the worker
+            # raw: the stamp and q dot are read from the bytes (JointStateDecoder). They
+            # wake the worker: the filter integrates every command, and a reader queue
+            # of 10 left untaken between slow frames would lose the older ones (a
+            # command timer at 955 Hz against a 30 Hz camera)
             self.intake.subscribe(JointState, 'trunk/velocity_command', self.on_command,
-                                  RELIABLE_QOS, raw=True, wakes=False)
+                                  RELIABLE_QOS, raw=True)
         self.estimate_listeners: List[Callable[[TimeMsg, np.ndarray], None]] = []
         """Called with (stamp, q) in the worker after each trunk/joint_states (same process)."""
         self.create_service(Trigger, 'capture_reference', self.on_capture_reference)
