@@ -40,7 +40,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, JointState
 from trunk_controller.controller import task_error
 from trunk_kinematics import diagnostic_names, RobotConfig, rot_x, rot_y
-from trunk_kinematics.ros_interface import (BASE_FRAME, DirectIntake, joint_state_vector,
+from trunk_kinematics.ros_interface import (BASE_FRAME, DirectIntake, JointStateDecoder,
                                             LATCHED_QOS, RELIABLE_QOS, sphere_markers,
                                             stamp_of_raw_header, stamp_to_seconds)
 from visualization_msgs.msg import MarkerArray
@@ -161,6 +161,8 @@ class LoopMonitor(Node):
         self.config = config
         self.model = config.model()
         self.names = self.model.joint_names()
+        self._positions = JointStateDecoder(self.names, 'position')
+        self._velocities = JointStateDecoder(self.names, 'velocity')
         self.p_d = np.asarray(p_d, dtype=float)
         self.obstacles = [(np.asarray(c, float), float(r)) for c, r in obstacles]
         self.lock = threading.Lock()
@@ -189,11 +191,14 @@ class LoopMonitor(Node):
             watch(JointState, 'trunk/velocity_command', LIGHT_WATCH_QOS,
                   self._on_raw_command, raw=True)
         else:
-            watch(JointState, 'trunk/joint_states', WATCH_QOS, self._on_estimate, raw=False)
+            # raw, read by JointStateDecoder: at 955 Hz rclpy's conversion of the three
+            # would cost the main job's process 7 % of a core more (25 us each, the
+            # README's publish block)
+            watch(JointState, 'trunk/joint_states', WATCH_QOS, self._on_estimate, raw=True)
             watch(JointState, 'trunk/velocity_command', WATCH_QOS, self._on_command,
-                  raw=False)
+                  raw=True)
             watch(JointState, 'trunk/joint_states_true', WATCH_QOS, self._on_truth,
-                  raw=False)
+                  raw=True)
         self.diagnostics: Dict[str, Dict[str, str]] = {}
         self.controller_status: List[Tuple[float, str]] = []
         """(stamp (s, the controller's clock), status name) of each controller report."""
@@ -270,32 +275,42 @@ class LoopMonitor(Node):
 
     def _decode_truth(self) -> None:
         """Decode the true states that came raw (light mode) into ``truth``."""
-        from rclpy.serialization import deserialize_message
         with self.lock:
             pending, self._raw_truth = self._raw_truth, []
         decoded = []
         for raw in pending:
-            msg = deserialize_message(raw, JointState)
-            q, problem = joint_state_vector(msg, self.names)
-            if problem is None:
-                decoded.append((stamp_to_seconds(msg.header.stamp), q))
+            got = self._decoded(raw, self._positions)
+            if got is not None and got[2] is None:
+                decoded.append((stamp_to_seconds(got[0]), got[1]))
         with self.lock:
             self.truth.extend(decoded)
 
-    def _on_estimate(self, msg: JointState, arrival: float) -> None:
-        key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
-        q, problem = joint_state_vector(msg, self.names)
+    @staticmethod
+    def _decoded(raw: bytes, decoder: JointStateDecoder):
+        """Return ``decoder.decode(raw)``, or None for bytes that are not a JointState."""
+        try:
+            return decoder.decode(raw)
+        except Exception:  # noqa: B902 - rclpy raises several kinds; not one of the loop's
+            return None
+
+    def _on_estimate(self, raw: bytes, arrival: float) -> None:
+        got = self._decoded(raw, self._positions)
+        if got is None:
+            return
+        stamp, q, problem = got
         with self.lock:
-            self.estimate_wall.setdefault(key, arrival)
+            self.estimate_wall.setdefault((stamp.sec, stamp.nanosec), arrival)
             if problem is None:
                 self.last_estimate = q
-                self.estimate_times.append(stamp_to_seconds(msg.header.stamp))
+                self.estimate_times.append(stamp_to_seconds(stamp))
 
-    def _on_command(self, msg: JointState, arrival: float) -> None:
-        key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
-        v, problem = joint_state_vector(msg, self.names, 'velocity')
+    def _on_command(self, raw: bytes, arrival: float) -> None:
+        got = self._decoded(raw, self._velocities)
+        if got is None:
+            return
+        stamp, v, problem = got
         with self.lock:
-            self.command_wall.setdefault(key, arrival)
+            self.command_wall.setdefault((stamp.sec, stamp.nanosec), arrival)
             if problem is None:
                 self.last_command = v
 
@@ -309,12 +324,11 @@ class LoopMonitor(Node):
                     self.controller_status.append(
                         (stamp_to_seconds(msg.header.stamp), values[status_key]))
 
-    def _on_truth(self, msg: JointState, arrival: float) -> None:
-        q, problem = joint_state_vector(msg, self.names)
-        if problem is None:
-            t = stamp_to_seconds(msg.header.stamp)
+    def _on_truth(self, raw: bytes, arrival: float) -> None:
+        got = self._decoded(raw, self._positions)
+        if got is not None and got[2] is None:
             with self.lock:
-                self.truth.append((t, q))
+                self.truth.append((stamp_to_seconds(got[0]), got[1]))
 
     # -- what the main job asks
     def true_error(self) -> Optional[Tuple[float, float, float]]:
