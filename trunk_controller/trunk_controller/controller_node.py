@@ -407,7 +407,7 @@ class ControllerNode(Node):
         try:
             stamp, q, problem = self.estimate_decoder.decode(raw)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
-            self.estimate_drops.drop(f'not a JointState: {type(err).__name__}')
+            self.estimate_drops.drop(f'error {type(err).__name__}: {err}')
             return
         self._on_estimate(stamp, q, problem)
 

@@ -142,8 +142,8 @@ def reading_costs(messages: int) -> Dict[str, Dict[str, float]]:
     Return what reading one JointState costs its node (us: median, p90, p99), by path.
 
     The estimate as the controller takes it (its serialized bytes, no DDS): rclpy's
-    conversion into a JointState and ``joint_state_vector``'s checks, as the nodes
-    read it before 2026-12-18, against ``JointStateDecoder.decode``.
+    conversion into a JointState and ``joint_state_vector``'s checks (the path of any
+    message the decoder does not read itself), against ``JointStateDecoder.decode``.
     """
     import numpy as np
     from rclpy.serialization import deserialize_message
