@@ -23,6 +23,9 @@ true tip reached the goal (1 mm, 0.5 deg) by the end, and the CPU of every proce
   memory, still published);
 - ``timer``: the same with the controller's command timer at the camera rate
   (``command_mode: timer``), which answers the newest estimate on each tick;
+- ``one-search``: the single camera, the estimator and the controller in one process,
+  at rates from --rate down until >= 99 % of the frames are estimated and commanded:
+  the highest such rate (how far the one camera is from its target, in Hz);
 - ``default``: the default four cameras, at rates from --rate down until >= 99 % of
   the frame sets are fused and commanded: the highest such rate;
 - ``default-one-process``: the same search with the estimator and the controller in
@@ -55,7 +58,7 @@ ONE_CAMERA_GOAL_Q = [-2.22, 1.624, 2.327, 2.034, 0.033, -1.586, 2.867, 1.859]
 # For the default set, the workspace goal of the link benchmark and the workspace loop
 # test: the tip 0.38 m from home's.
 DEFAULT_SET_GOAL_Q = bench_link.GOAL_Q
-SEARCH_RATES = (955.0, 700.0, 500.0, 400.0, 300.0, 200.0, 100.0, 50.0, 30.0)
+SEARCH_RATES = (955.0, 700.0, 600.0, 500.0, 400.0, 300.0, 200.0, 100.0, 50.0, 30.0)
 TARGET = 0.99
 
 
@@ -185,10 +188,10 @@ def main(argv=None) -> int:
     p.add_argument('--rate', type=float, default=955.0, help='camera frame rate (Hz)')
     p.add_argument('--duration', type=float, default=10.0, help='measured seconds')
     p.add_argument('--search-duration', type=float, default=8.0,
-                   help='measured seconds per rate of the default set search')
+                   help='measured seconds per rate of the searches')
     p.add_argument('--warmup', type=float, default=3.0, help='seconds before measuring')
     p.add_argument('--noise', type=float, default=1.0, help='pixel noise (grey levels)')
-    cases = ['one', 'one-process', 'timer', 'default', 'default-one-process']
+    cases = ['one', 'one-process', 'timer', 'one-search', 'default', 'default-one-process']
     p.add_argument('--cases', nargs='+', default=cases, choices=cases)
     p.add_argument('--out', default=None, help='folder for the logs')
     p.add_argument('--domain-id', type=int, default=None,
@@ -200,7 +203,7 @@ def main(argv=None) -> int:
     print(f'closed loop in real time, 256 x 256, noise {args.noise:g}; after {args.warmup:g} s '
           'of warm-up at home, a goal 0.22 m (one camera) or 0.38 m (the default set) '
           f'away, measured over the motion: {args.duration:g} s (one camera), '
-          f'{args.search_duration:g} s per rate (the default set); converged: 1 mm, '
+          f'{args.search_duration:g} s per rate (the searches); converged: 1 mm, '
           '0.5 deg by the end\n', flush=True)
     if 'one' in args.cases:
         rows.append(('one camera, a command per estimate',
@@ -216,14 +219,18 @@ def main(argv=None) -> int:
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
                               args.noise, 'timer', args.out, args.domain_id)))
     best = {}
-    for case, one_process, label in (('default', False, 'default set (4 cameras)'),
-                                     ('default-one-process', True,
-                                      'default set, one estimator-controller process')):
+    searches = (
+        ('one-search', one, ONE_CAMERA_GOAL_Q, True,
+         'one camera, one estimator-controller process'),
+        ('default', default, DEFAULT_SET_GOAL_Q, False, 'default set (4 cameras)'),
+        ('default-one-process', default, DEFAULT_SET_GOAL_Q, True,
+         'default set, one estimator-controller process'))
+    for case, params, goal_q, one_process, label in searches:
         if case not in args.cases:
             continue
         best[label] = None
         for rate in [r for r in SEARCH_RATES if r <= args.rate]:
-            r = run_case(default, DEFAULT_SET_GOAL_Q, rate, args.search_duration, args.warmup,
+            r = run_case(params, goal_q, rate, args.search_duration, args.warmup,
                          args.noise, 'estimate', args.out, args.domain_id,
                          one_process=one_process)
             rows.append((f'{label} at {rate:g} Hz', r))
