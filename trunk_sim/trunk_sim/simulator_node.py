@@ -56,8 +56,8 @@ marker id, value = the trunk_sim.PlateView name: SEEN, HIDDEN, OUTSIDE, FACING_A
 OBLIQUE, TOO_SMALL, BEHIND). A blanked camera's status says "blank" and a silent
 one's "silent", with no KeyValues (their images show no marker). For evaluation only.
 trunk/joint_states_true (sensor_msgs/JointState: position = true q, velocity = the
-mean q dot applied over the last step), reliable depth 10. Ground truth, for
-evaluation only.
+mean q dot applied over the last step), reliable depth 10, published only while it
+has a subscriber. Ground truth, for evaluation only.
 /clock (rosgraph_msgs/Clock), lockstep only, reliable depth 1.
 /diagnostics (diagnostic_msgs/DiagnosticArray): frame rate, render time per camera
 (median and max, ms, including its Image message), sim time, commands received,
@@ -568,8 +568,11 @@ class TrunkSimulator(Node):
             self.info_pubs[name].publish(restamped(self.camera_infos[name], stamp))
         if truth:
             self.seen_pub.publish(seen)
-        self.truth_pub.publish(self.truth_encoder.encode(stamp, position=q,
-                                                         velocity=self.last_qdot))
+        # ground truth only while it has a reader (one that comes has the next frame's):
+        # with none, its write still took a tenth of the node's CPU per frame at 955 Hz
+        if self.truth_pub.get_subscription_count() > 0:
+            self.truth_pub.publish(self.truth_encoder.encode(stamp, position=q,
+                                                             velocity=self.last_qdot))
 
     def publish_diagnostics(self) -> None:
         """Publish frame rate, render time, sim time and command counts."""
