@@ -5,6 +5,7 @@ import threading
 import time
 
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
@@ -182,6 +183,47 @@ def test_the_search_for_lost_markers_runs_at_most_every_search_period(ros):
     # once per camera per period at most, whatever the frame rate (it was woken by
     # every image before, and searched at the frame rate)
     assert len(done) <= len(THREE) * ((t_end - t_start) / period + 1)
+
+
+def test_diagnostics_say_which_marker_tracking_lost_and_why(ros):
+    cfg = _config()
+    node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides()))
+    feed = _Feed(ros, cfg)
+    said = []
+    feed.probe.create_subscription(DiagnosticArray, '/diagnostics', said.append, RELIABLE_QOS)
+    feed.wait_matched()
+    k = 0
+    while not feed.got and k < 200:               # until tracking has an estimate to go on
+        feed.frame(Q, 40, 1000 * k)
+        ros.spin_for(0.02)
+        k += 1
+    assert feed.got
+    first = feed.rig.render_all(Q)['cam0']
+    hidden = min(m for m, seen in first.unhidden.items() if seen)
+    c = first.corners[hidden]
+    x0, y0 = np.floor(c.min(axis=0)).astype(int) - 3
+    x1, y1 = np.ceil(c.max(axis=0)).astype(int) + 4
+    slot = node.slots['cam0']
+    for j in range(100):
+        if slot.lost_ids.get(hidden, 0) >= 3:
+            break
+        stamp = Time(sec=41, nanosec=1000 * j)
+        for name, frame in feed.rig.render_all(Q).items():
+            img = frame.image.copy()
+            if name == 'cam0':                    # the marker painted over with the background
+                img[max(y0, 0):y1, max(x0, 0):x1] = int(np.median(img))
+            feed.pubs[name].publish(image_msg(img, stamp, name + '_optical'))
+        ros.spin_for(0.02)
+    assert slot.lost_ids.get(hidden, 0) >= 3
+    node.publish_diagnostics()
+    assert ros.spin_until(lambda: said, 5.0)
+    values = {kv.key: kv.value for kv in said[-1].status[0].values}
+    by_id = dict(item.split(': ') for item in values['cam0 markers lost by id'].split(', '))
+    assert int(by_id[str(hidden)]) >= 3
+    assert sum(int(n) for n in by_id.values()) == int(values['cam0 markers lost'])
+    reasons = {k: int(v) for k, v in values.items() if k.startswith('cam0 markers lost (')}
+    # each lost frame set of the marker has its reason: a failed check, or a rest
+    assert sum(reasons.values()) >= int(by_id[str(hidden)])
 
 
 @pytest.mark.parametrize('nice', [0, 5])

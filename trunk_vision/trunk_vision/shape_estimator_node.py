@@ -51,8 +51,11 @@ vision/debug_image (sensor_msgs/Image, bgr8): every camera side by side, detecte
 corners (green) and the fitted model's corners (red), at most every debug_period of
 the node clock.
 /diagnostics (diagnostic_msgs/DiagnosticArray): per camera frames received, dropped,
-markers tracked and lost; time per frame set; cold starts; frames without a valid
-estimate and why.
+markers tracked and lost (``<camera> markers lost by id``: "id: frame sets, ...";
+``<camera> markers lost (<why>)``: why tracking did not confirm a marker, counted also
+where the window around its prediction then found it, and "not tried again yet" for
+frame sets a lost marker rested without a try); time per frame set; cold starts;
+frames without a valid estimate and why.
 
 Services
 --------
@@ -198,6 +201,8 @@ class _CameraSlot:
         self.replaced = 0
         self.tracked = 0
         self.lost = 0
+        self.lost_ids: Dict[int, int] = {}    # marker id -> frame sets it was lost in
+        self.lost_why: Dict[str, int] = {}    # why tracking did not confirm a marker
         self.search_image: Optional[Tuple[np.ndarray, float]] = None   # (image, stamp s)
         self.last_stamp_ns: Optional[int] = None   # of the newest image accepted
         self.drops: Optional[DropCounter] = None
@@ -516,6 +521,11 @@ class ShapeEstimatorNode(Node):
         if expected is not None:
             slot.tracked += len(det.corners)
             slot.lost += len(det.lost)
+            for m in det.lost:
+                slot.lost_ids[m] = slot.lost_ids.get(m, 0) + 1
+            for k, v in det.rejected.items():
+                if k.startswith('lost: '):
+                    slot.lost_why[k[6:]] = slot.lost_why.get(k[6:], 0) + v
             if det.lost:
                 slot.search_image = frame.image, frame.stamp_ns * 1e-9
         return det
@@ -714,6 +724,11 @@ class ShapeEstimatorNode(Node):
             values[diagnostic_names.est_replaced(name)] = slot.replaced
             values[f'{name} markers tracked'] = slot.tracked
             values[f'{name} markers lost'] = slot.lost
+            if slot.lost_ids:
+                values[f'{name} markers lost by id'] = ', '.join(
+                    f'{m}: {n}' for m, n in sorted(slot.lost_ids.items()))
+            for why, n in sorted(slot.lost_why.items()):
+                values[f'{name} markers lost ({why})'] = n
             values[f'{name} full-frame searches'] = self.pipeline.searches.get(name, 0)
         for k, v in sorted(self.no_estimate.items()):
             values[f'no estimate ({k})'] = v
