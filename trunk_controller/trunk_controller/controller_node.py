@@ -337,7 +337,7 @@ class ControllerNode(Node):
         try:
             self._take_goal(msg)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
-            self.goal_drops.drop(f'error {type(err).__name__}: {err}')
+            self.goal_drops.drop_error(err)
 
     def _take_goal(self, msg: PoseStamped) -> None:
         if msg.header.frame_id not in ('', BASE_FRAME):
@@ -375,7 +375,7 @@ class ControllerNode(Node):
         try:
             self._take_obstacles(msg)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
-            self.obstacle_drops.drop(f'error {type(err).__name__}: {err}')
+            self.obstacle_drops.drop_error(err)
 
     def _take_obstacles(self, msg: MarkerArray) -> None:
         frames = {m.header.frame_id for m in msg.markers} - {'', BASE_FRAME}
@@ -407,7 +407,7 @@ class ControllerNode(Node):
         try:
             stamp, q, problem = self.estimate_decoder.decode(raw)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
-            self.estimate_drops.drop(f'error {type(err).__name__}: {err}')
+            self.estimate_drops.drop_error(err)
             return
         self._on_estimate(stamp, q, problem)
 
@@ -447,7 +447,7 @@ class ControllerNode(Node):
         try:
             out, stamp = self._answer(stamp, q, problem, now)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
-            self.estimate_drops.drop(f'error {type(err).__name__}: {err}')
+            self.estimate_drops.drop_error(err)
             out = ControllerOutput(np.zeros(self.model.n_joints),
                                    ControllerStatus.HALTED_INVALID_INPUT)
             stamp = now.to_msg()

@@ -7,7 +7,7 @@ from builtin_interfaces.msg import Time
 import numpy as np
 from numpy.testing import assert_allclose
 from trunk_kinematics import matrix_from_quaternion, quaternion_from_matrix, rot_x, rot_z
-from trunk_kinematics.ros_interface import (joint_state_vector, JointStateProblem,
+from trunk_kinematics.ros_interface import (DropCounter, joint_state_vector, JointStateProblem,
                                             make_joint_state, pose_from_matrix,
                                             sphere_markers, spheres_from_markers)
 
@@ -237,3 +237,31 @@ def test_direct_intake_takes_in_the_waiting_thread_not_the_executor():
             intake.wait(1.0)
         assert time.monotonic() < deadline
         assert got[-1][0] == 7.0 and len(quiet) == 2
+
+
+def test_drop_counter_counts_per_reason_and_names_errors_alike():
+    warned = []
+
+    class _Logger:
+        def warning(self, text):
+            warned.append(text)
+
+    class _Node:
+        def get_logger(self):
+            return _Logger()
+
+    drops = DropCounter(_Node(), 'images', throttle_s=3600.0)
+    drops.drop('wrong size')
+    drops.drop('wrong size', 2)
+    try:
+        float('x')
+    except ValueError as err:
+        drops.drop_error(err)
+    assert drops.counts == {'wrong size': 3,
+                            "error ValueError: could not convert string to float: 'x'": 1}
+    assert drops.total == 4
+    values = {kv.key: kv.value for kv in drops.key_values()}
+    assert values['images dropped'] == '4'
+    assert values['images dropped (wrong size)'] == '3'
+    # warned once within the throttle, with the first reason and the count so far
+    assert warned == ['dropped images: wrong size (1 dropped so far)']

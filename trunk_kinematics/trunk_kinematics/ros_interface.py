@@ -729,6 +729,10 @@ class DropCounter:
             self.node.get_logger().warning(
                 f'dropped {self.what}: {reason} ({self.total} dropped so far)')
 
+    def drop_error(self, err: BaseException) -> None:
+        """Count one item whose handling raised ``err``, as ``error <type>: <what>``."""
+        self.drop(f'error {type(err).__name__}: {err}')
+
     def key_values(self) -> List[KeyValue]:
         """Return the counts as diagnostic key/values."""
         out = [KeyValue(key=f'{self.what} dropped', value=str(self.total))]

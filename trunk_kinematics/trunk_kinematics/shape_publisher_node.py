@@ -93,7 +93,7 @@ class ShapePublisher(Node):
         try:
             self._publish_shape(msg)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
-            self.drops.drop(f'error {type(err).__name__}: {err}')
+            self.drops.drop_error(err)
 
     def _publish_shape(self, msg: JointState) -> None:
         stamp = msg.header.stamp

@@ -380,14 +380,14 @@ class TrunkSimulator(Node):
                     stamp == self._stamp_tuple(self.sim_ns):
                 self._lockstep_advance()
         except Exception as err:  # noqa: B902 - a callback must not raise
-            self.drops.drop(f'unusable: {type(err).__name__}: {err}')
+            self.drops.drop_error(err)
 
     def on_obstacles(self, msg: MarkerArray) -> None:
         """Replace the obstacle spheres drawn in the images (never raises)."""
         try:
             self._take_obstacles(msg)
         except Exception as err:  # noqa: B902 - a callback must not raise
-            self.marker_drops.drop(f'unusable: {type(err).__name__}: {err}')
+            self.marker_drops.drop_error(err)
 
     def _take_obstacles(self, msg: MarkerArray) -> None:
         spheres, refused = spheres_from_markers(msg)

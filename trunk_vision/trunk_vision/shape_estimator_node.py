@@ -351,7 +351,7 @@ class ShapeEstimatorNode(Node):
         try:
             self._take_image(slot, raw)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
-            slot.drops.drop(f'error {type(err).__name__}: {err}')
+            slot.drops.drop_error(err)
 
     def _stamp_problem(self, stamp, last_ns: Optional[int]) -> Optional[str]:
         """
@@ -421,7 +421,7 @@ class ShapeEstimatorNode(Node):
                 slot.model = camera
             slot.info_key = key
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
-            slot.info_drops.drop(f'error {type(err).__name__}: {err}')
+            slot.info_drops.drop_error(err)
 
     def on_command(self, raw: bytes) -> None:
         """Give the filter the commanded q dot at its stamp (a serialized JointState)."""
@@ -432,7 +432,7 @@ class ShapeEstimatorNode(Node):
                 return
             self._add_command(stamp, qdot)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
-            self.command_drops.drop(f'error {type(err).__name__}: {err}')
+            self.command_drops.drop_error(err)
 
     def take_command(self, stamp: TimeMsg, qdot: np.ndarray) -> None:
         """
