@@ -222,8 +222,9 @@ def test_diagnostics_say_which_marker_tracking_lost_and_why(ros):
     assert int(by_id[str(hidden)]) >= 3
     assert sum(int(n) for n in by_id.values()) == int(values['cam0 markers lost'])
     reasons = {k: int(v) for k, v in values.items() if k.startswith('cam0 markers lost (')}
-    # each lost frame set of the marker has its reason: a failed check, or a rest
-    assert sum(reasons.values()) >= int(by_id[str(hidden)])
+    # every loss has its reason (a failed check, or a rest); a failure that the window
+    # around the prediction then mended has one too
+    assert sum(reasons.values()) >= int(values['cam0 markers lost']) >= 3
 
 
 @pytest.mark.parametrize('nice', [0, 5])
