@@ -198,10 +198,10 @@ class ControllerNode(Node):
         self._logged_goal: Optional[np.ndarray] = None
         self._goal_logged_at = -math.inf
         self.obstacles = []
-        self.last_stamp: Optional[Time] = None
-        """Stamp of the last accepted estimate (estimates must not go back before it)."""
-        self.last_receipt: Optional[Time] = None
-        """Node clock when the last accepted estimate was received (the watchdog's)."""
+        self.last_stamp_ns: Optional[int] = None
+        """Stamp (ns) of the last accepted estimate (estimates must not go back before it)."""
+        self.last_receipt_ns: Optional[int] = None
+        """Node clock (ns) when the last accepted estimate was received (the watchdog's)."""
         self.last: ControllerOutput = ControllerOutput(
             np.zeros(self.model.n_joints), ControllerStatus.NO_GOAL)
         self.received = 0
@@ -448,56 +448,64 @@ class ControllerNode(Node):
             out, stamp = self._answer(stamp, q, problem, now)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             self.estimate_drops.drop_error(err)
-            out = ControllerOutput(np.zeros(self.model.n_joints),
-                                   ControllerStatus.HALTED_INVALID_INPUT)
+            out = self._zero(ControllerStatus.HALTED_INVALID_INPUT)
             stamp = now.to_msg()
         self._publish(out, stamp)
 
     def _answer(self, stamp_msg: TimeMsg, q: Optional[np.ndarray], problem,
                 now: Time) -> Tuple[ControllerOutput, TimeMsg]:
-        """Return the command for one estimate and the stamp it carries."""
-        n = self.model.n_joints
-        invalid = ControllerOutput(np.zeros(n), ControllerStatus.HALTED_INVALID_INPUT)
-        stale = ControllerOutput(np.zeros(n), ControllerStatus.HALTED_STALE_INPUT)
+        """
+        Return the command for one estimate and the stamp it carries.
+
+        The stamp and the node clock are compared as integer nanoseconds of the node
+        clock (the stamp is taken to be of that clock, as rclpy's Time of it would
+        be): rclpy's Time and Duration objects cost this answer about 50 us at each
+        estimate.
+        """
         sec, nanosec = stamp_msg.sec, stamp_msg.nanosec
         if sec < 0 or nanosec >= 10 ** 9:
             # a malformed stamp is not passed on: the zero command carries the clock's
             self.estimate_drops.drop('malformed stamp')
-            return invalid, now.to_msg()
-        stamp = Time(seconds=sec, nanoseconds=nanosec, clock_type=now.clock_type)
+            return self._zero(ControllerStatus.HALTED_INVALID_INPUT), now.to_msg()
         if problem is not None:
             self.estimate_drops.drop(problem.value)
-            return invalid, stamp_msg
-        age = (now - stamp).nanoseconds * 1e-9
+            return self._zero(ControllerStatus.HALTED_INVALID_INPUT), stamp_msg
+        now_ns = now.nanoseconds
+        stamp_ns = sec * 10 ** 9 + nanosec
+        age = (now_ns - stamp_ns) * 1e-9
         # a clock that has not started (sim time before the first /clock) cannot tell
         # the future: such an estimate is judged by its receipt alone
-        if now.nanoseconds > 0 and -age > self.future_tolerance:
+        if now_ns > 0 and -age > self.future_tolerance:
             self.estimate_drops.drop('stamp in the future')
-            return invalid, stamp_msg
+            return self._zero(ControllerStatus.HALTED_INVALID_INPUT), stamp_msg
         if age > self.input_timeout:
             self.estimate_drops.drop('stale stamp')
             self._held = True
-            return stale, stamp_msg
-        if self.last_receipt is not None and now < self.last_receipt:
+            return self._zero(ControllerStatus.HALTED_STALE_INPUT), stamp_msg
+        if self.last_receipt_ns is not None and now_ns < self.last_receipt_ns:
             # the node clock itself went back (a restarted simulation, a bag played
             # again): the earlier stamps belong to the old run of the clock
-            self.last_stamp = None
+            self.last_stamp_ns = None
             self.controller.reset()
             self.clock_restarts += 1
-        if self.last_stamp is not None and stamp < self.last_stamp:
+        if self.last_stamp_ns is not None and stamp_ns < self.last_stamp_ns:
             self.estimate_drops.drop('stamp before the previous estimate')
-            return invalid, stamp_msg
-        self.last_stamp = stamp
-        self.last_receipt = now
+            return self._zero(ControllerStatus.HALTED_INVALID_INPUT), stamp_msg
+        self.last_stamp_ns = stamp_ns
+        self.last_receipt_ns = now_ns
         if self._held:
             # the robot was held (stale input): the time it stood still is not a
             # stall of the goal's progress
-            self.controller.restart_progress_window(stamp.nanoseconds * 1e-9)
+            self.controller.restart_progress_window(stamp_ns * 1e-9)
             self._held = False
         if self.goal is None:
-            return ControllerOutput(np.zeros(n), ControllerStatus.NO_GOAL), stamp_msg
-        out = self.controller.step(q, self.goal, self.obstacles, t=stamp.nanoseconds * 1e-9)
+            return self._zero(ControllerStatus.NO_GOAL), stamp_msg
+        out = self.controller.step(q, self.goal, self.obstacles, t=stamp_ns * 1e-9)
         return out, stamp_msg
+
+    def _zero(self, status: ControllerStatus) -> ControllerOutput:
+        """Return a zero command of this status."""
+        return ControllerOutput(np.zeros(self.model.n_joints), status)
 
     def watchdog(self) -> None:
         """
@@ -508,15 +516,13 @@ class ControllerNode(Node):
         (a restarted simulation) makes the last receipt stale too.
         """
         now = self.get_clock().now()
-        if self.last_receipt is not None:
-            age = (now - self.last_receipt).nanoseconds * 1e-9
+        if self.last_receipt_ns is not None:
+            age = (now.nanoseconds - self.last_receipt_ns) * 1e-9
             if 0.0 <= age <= self.input_timeout:
                 return
         self.watchdog_commands += 1
         self._held = True
-        out = ControllerOutput(np.zeros(self.model.n_joints),
-                               ControllerStatus.HALTED_STALE_INPUT)
-        self._publish(out, now.to_msg())
+        self._publish(self._zero(ControllerStatus.HALTED_STALE_INPUT), now.to_msg())
 
     # ------------------------------------------------------------- outputs
     def _publish(self, out: ControllerOutput, stamp) -> None:
