@@ -459,8 +459,8 @@ class ControllerNode(Node):
 
         The stamp and the node clock are compared as integer nanoseconds of the node
         clock (the stamp is taken to be of that clock, as rclpy's Time of it would
-        be): rclpy's Time and Duration objects cost this answer about 50 us at each
-        estimate.
+        be): rclpy's Time and Duration objects had cost this answer about 30 us at
+        each estimate.
         """
         sec, nanosec = stamp_msg.sec, stamp_msg.nanosec
         if sec < 0 or nanosec >= 10 ** 9:

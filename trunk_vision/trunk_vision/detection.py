@@ -77,6 +77,10 @@ class RefineStatus(enum.Enum):
     DEGENERATE = 'adjacent sides parallel'
 
 
+LOST_PREFIX = 'lost: '
+"""Prefix of the ``Detection.rejected`` keys that say why tracking lost a marker."""
+
+
 @dataclass
 class Detection:
     """Markers of one image, by ArUco id."""
@@ -91,7 +95,8 @@ class Detection:
     lost: Tuple[int, ...] = ()
     """(track) Ids predicted but not confirmed."""
     rejected: Dict[str, int] = field(default_factory=dict)
-    """Reason -> count of refused candidates (and, in track, of lost markers)."""
+    """Reason -> count of refused candidates (and, in track, of lost markers: the keys
+    that start with LOST_PREFIX)."""
     full_frame: bool = True
     """A full-frame search (detect) rather than tracking."""
     status: DetectionStatus = DetectionStatus.OK
@@ -478,7 +483,8 @@ class MarkerDetector:
             if i not in self.ids:
                 rejected['unknown id'] = rejected.get('unknown id', 0) + 1
             elif c.size != 8:
-                rejected['lost: malformed quad'] = rejected.get('lost: malformed quad', 0) + 1
+                why = LOST_PREFIX + 'malformed quad'
+                rejected[why] = rejected.get(why, 0) + 1
                 lost.append(i)
             else:
                 ids.append(i)
@@ -514,7 +520,7 @@ class MarkerDetector:
                     refined[i] = True
                     continue
                 why = _TRACK_OUTCOMES[code]
-                rejected[f'lost: {why}'] = rejected.get(f'lost: {why}', 0) + 1
+                rejected[LOST_PREFIX + why] = rejected.get(LOST_PREFIX + why, 0) + 1
                 lost.append(i)
         if not corners:
             status = DetectionStatus.NO_MARKERS

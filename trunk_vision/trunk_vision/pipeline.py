@@ -30,7 +30,8 @@ from typing import Dict, Mapping, Optional, Sequence, Set, Tuple
 import numpy as np
 from trunk_kinematics import CameraModel, MarkerSet, TrunkModel
 
-from .detection import corner_sigmas, Detection, DetectionStatus, MarkerDetector
+from .detection import (corner_sigmas, Detection, DetectionStatus, LOST_PREFIX,
+                        MarkerDetector)
 from .estimator import (EstimateStatus, Method, MultiCameraEstimator, RESTART_PX,
                         ShapeEstimate)
 from .state_filter import FilteredState, StateFilter
@@ -250,7 +251,7 @@ class VisionPipeline:
                                if m in det.corners and not det.refined.get(m, False)}
         if resting:
             det.lost = det.lost + resting
-            det.rejected['lost: not tried again yet'] = len(resting)
+            det.rejected[LOST_PREFIX + 'not tried again yet'] = len(resting)
             if det.corners:
                 det.status = DetectionStatus.SOME_LOST
         # markers lost again on a try rest until RETRY_LOST_S has passed; found ones,

@@ -107,6 +107,7 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector,
                                             RELIABLE_QOS, SENSOR_QOS, spin_node,
                                             watch_table)
 
+from .detection import LOST_PREFIX
 from .estimator import Method, RESTART_PX
 from .kernels import warm_up
 from .pipeline import VisionPipeline
@@ -524,8 +525,9 @@ class ShapeEstimatorNode(Node):
             for m in det.lost:
                 slot.lost_ids[m] = slot.lost_ids.get(m, 0) + 1
             for k, v in det.rejected.items():
-                if k.startswith('lost: '):
-                    slot.lost_why[k[6:]] = slot.lost_why.get(k[6:], 0) + v
+                if k.startswith(LOST_PREFIX):
+                    why = k[len(LOST_PREFIX):]
+                    slot.lost_why[why] = slot.lost_why.get(why, 0) + v
             if det.lost:
                 slot.search_image = frame.image, frame.stamp_ns * 1e-9
         return det
