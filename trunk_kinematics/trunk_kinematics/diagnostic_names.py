@@ -33,6 +33,11 @@ EST_COLD_STARTS = 'cold starts'
 EST_SETS_INCOMPLETE = 'sets incomplete'
 EST_TIME_MEDIAN = 'time per frame set median (ms)'
 EST_TIME_P99 = 'time per frame set p99 (ms)'
+EST_CPU_BY_STAGE = 'worker CPU per frame set by stage (us)'
+"""With ``cpu_by_stage``: the worker thread's CPU time per frame set in each stage,
+'stage: us, ...' (``trunk_kinematics.cpu_by_stage.format_means``)."""
+EST_CPU_FRAME_SETS = 'worker CPU by stage: frame sets'
+"""The frame sets those means are over (since cpu_by_stage was turned on)."""
 STATUS = 'status'
 """The estimator's last estimate status, and the controller's status."""
 

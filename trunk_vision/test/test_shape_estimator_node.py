@@ -12,12 +12,13 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
 from trunk_kinematics import load_parameters, RobotConfig
+from trunk_kinematics.cpu_by_stage import parse_means
 from trunk_kinematics.ros_camera import camera_info_msg, image_msg
 from trunk_kinematics.ros_interface import joint_state_vector, RELIABLE_QOS, SENSOR_QOS
 from trunk_kinematics.testing import RosHarness
 from trunk_sim.camera import CameraRig
 from trunk_vision.reference import load_reference
-from trunk_vision.shape_estimator_node import ShapeEstimatorNode
+from trunk_vision.shape_estimator_node import ShapeEstimatorNode, WORKER_STAGES
 
 THREE = ['cam0', 'cam1', 'cam2']
 Q = np.array([0.4, 1.2, -0.8, -1.5, 1.9, 1.8, -0.3, 1.2])   # bent, well seen by cam0-cam2
@@ -225,6 +226,52 @@ def test_diagnostics_say_which_marker_tracking_lost_and_why(ros):
     # every loss has its reason (a failed check, or a rest); a failure that the window
     # around the prediction then mended has one too
     assert sum(reasons.values()) >= int(values['cam0 markers lost']) >= 3
+
+
+def test_cpu_by_stage_charges_every_stage_of_the_frame_sets_in_diagnostics(ros):
+    cfg = _config()
+    node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides()))
+    assert not node.cpu.enabled                 # off by default: no clock reads
+    feed = _Feed(ros, cfg)
+    said = []
+    feed.probe.create_subscription(DiagnosticArray, '/diagnostics', said.append, RELIABLE_QOS)
+    feed.wait_matched()
+    k = 0
+    while not feed.got and k < 200:             # until frame sets are tracked and fitted
+        feed.frame(Q, 50, 1000 * k)
+        ros.spin_for(0.02)
+        k += 1
+    assert feed.got
+
+    def idle():
+        # no frame waiting, and no frame set begun for 0.1 s: none in flight
+        before = node.counts['frame sets']
+        ros.spin_for(0.1)
+        return (node.counts['frame sets'] == before
+                and all(s.latest is None for s in node.slots.values()))
+    assert ros.spin_until(idle, 10.0)
+    result = node.set_parameters([Parameter('cpu_by_stage', value=True)])[0]
+    assert result.successful and node.cpu.enabled
+    estimated = node.counts['frame sets']
+    published = len(feed.got)
+    for j in range(10):
+        feed.frame(Q, 51, 1000 * j)
+        ros.spin_until(lambda: len(feed.got) > published + j, 5.0)
+    assert ros.spin_until(idle, 10.0)
+    assert node.counts['frame sets'] > estimated
+    node.publish_diagnostics()
+    assert ros.spin_until(lambda: said, 5.0)
+    values = {kv.key: kv.value for kv in said[-1].status[0].values}
+    units = int(values['worker CPU by stage: frame sets'])
+    # every frame set since it was turned on, and none from before
+    assert units == node.counts['frame sets'] - estimated
+    means = parse_means(values['worker CPU per frame set by stage (us)'])
+    assert list(means) == list(WORKER_STAGES)
+    for stage in ('intake', 'track', 'fit', 'filter', 'publish'):
+        assert means[stage] > 0.0, stage
+    # three cameras tracked and fitted: far more than a microsecond's clock read, and
+    # less than the whole of the ~20 ms a frame set had here
+    assert 10.0 < means['track'] + means['fit'] < 20_000.0
 
 
 @pytest.mark.parametrize('nice', [0, 5])

@@ -55,7 +55,10 @@ markers tracked and lost (``<camera> markers lost by id``: "id: frame sets, ..."
 ``<camera> markers lost (<why>)``: why tracking did not confirm a marker, counted also
 where the window around its prediction then found it, and "not tried again yet" for
 frame sets a lost marker rested without a try); time per frame set; cold starts;
-frames without a valid estimate and why.
+frames without a valid estimate and why; with ``cpu_by_stage``, the worker thread's
+CPU per frame set in each stage (``worker CPU per frame set by stage (us)``: "stage:
+us, ...", over ``worker CPU by stage: frame sets``; thread CPU time, so a stage is not
+charged the time the thread stood preempted in it).
 
 Services
 --------
@@ -66,9 +69,9 @@ Parameters
 ----------
 The shared robot, markers and cameras description (read only), and the table
 ESTIMATOR_NODE_PARAMETERS (names, defaults, ranges and descriptions; the README lists
-them): method, reference_file, debug_period, diagnostics_period, publish_partial,
-use_filter, sync_window, set_timeout, silent_after, search_period, search_nice,
-corner_sigma, restart_px, process_std, max_position_std, command_timeout,
+them): method, reference_file, debug_period, diagnostics_period, cpu_by_stage,
+publish_partial, use_filter, sync_window, set_timeout, silent_after, search_period,
+search_nice, corner_sigma, restart_px, process_std, max_position_std, command_timeout,
 future_tolerance. Start values are checked at start (a bad or unknown name stops the
 node with one line naming it), changes are validated on set and applied after set (the
 filter, the estimator's warm start and the reference stay).
@@ -95,6 +98,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
 from trunk_kinematics import diagnostic_names
+from trunk_kinematics.cpu_by_stage import CpuByStage, format_means
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_from_info, mono_from_raw
 from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector,
@@ -120,6 +124,10 @@ NEWEST_ONLY = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
 
 METHODS = tuple(m.value for m in Method)
 
+WORKER_STAGES = ('intake', 'predict', 'track', 'undistort', 'fit', 'filter', 'publish',
+                 'listeners (same process)', 'other (poses and debug)')
+"""The worker's stages (``cpu_by_stage``), in the order of a frame set's work."""
+
 ESTIMATOR_NODE_PARAMETERS = ParamTable([
     ParamSpec('method', ParamType.STR, 'refined',
               "Estimator: 'refined' (joint least squares over every camera) or 'homography' "
@@ -133,6 +141,11 @@ ESTIMATOR_NODE_PARAMETERS = ParamTable([
               range=(0.0, 3600.0)),
     ParamSpec('diagnostics_period', ParamType.FLOAT, 1.0, 'Period of /diagnostics (s).',
               read_only=True, range=(0.01, 3600.0)),
+    ParamSpec('cpu_by_stage', ParamType.BOOL, False,
+              "Charge the worker thread's CPU time to the stages of each frame set ("
+              + ', '.join(WORKER_STAGES) + ') and give the means per frame set in '
+              '/diagnostics; each stage costs about a microsecond more. Turning it on '
+              'starts afresh.'),
     ParamSpec('publish_partial', ParamType.BOOL, False,
               'Without the filter: also publish fits in which some section was not '
               'observed (it keeps its previous value; a JointState cannot say so).'),
@@ -234,7 +247,7 @@ class ShapeEstimatorNode(Node):
         self.parameter_table = ESTIMATOR_NODE_PARAMETERS   # the README's rows
         self.values = declare_table(self, ESTIMATOR_NODE_PARAMETERS)
         """The parameters' current values (coerced), updated after each accepted set."""
-        watch_table(self, ESTIMATOR_NODE_PARAMETERS, self.values.update)
+        watch_table(self, ESTIMATOR_NODE_PARAMETERS, self._apply_values)
         refuse_unknown_parameters(self, allowed_names=foreign_parameters)
         p = self.values.get
 
@@ -272,6 +285,8 @@ class ShapeEstimatorNode(Node):
                        'cold starts overtaken': 0, diagnostic_names.EST_SETS_INCOMPLETE: 0}
         self.no_estimate: Dict[str, int] = {}
         self.frame_times: List[float] = []
+        self.cpu = CpuByStage(p('cpu_by_stage'), WORKER_STAGES)
+        """The worker's CPU per frame set by stage (``cpu_by_stage``)."""
         self.last_rms = math.nan
         self.last_valid = ''
         self.last_debug_ns = None
@@ -458,6 +473,12 @@ class ShapeEstimatorNode(Node):
         with self._lock:
             self.pipeline.add_command(stamp.sec + 1e-9 * stamp.nanosec, qdot)
 
+    def _apply_values(self, changes) -> None:
+        """Take the accepted parameter changes (after set)."""
+        self.values.update(changes)
+        if 'cpu_by_stage' in changes:
+            self.cpu.set_enabled(changes['cpu_by_stage'])
+
     def on_capture_reference(self, request, response):
         """Make the next frame set the reference images (at q_ref)."""
         self.capture_pending = True
@@ -503,12 +524,16 @@ class ShapeEstimatorNode(Node):
     # ------------------------------------------------------------ the worker
     def _run(self) -> None:
         """Estimate each frame set: track, fit, filter, publish (never raises)."""
+        cpu = self.cpu
         while True:
             frames = self._take_set()
+            cpu.mark('intake')
             if frames is None:
                 return
             try:
                 self._estimate_set(frames)
+                cpu.mark('other (poses and debug)')
+                cpu.unit_done()
             except Exception as err:  # noqa: B902 - the worker must survive anything
                 if not self.context.ok():
                     return                      # the publishers' end at shutdown
@@ -538,15 +563,19 @@ class ShapeEstimatorNode(Node):
         stamp = next(f.stamp for f in frames.values() if f.stamp_ns == stamp_ns)
         t = stamp_ns * 1e-9
         self.counts[diagnostic_names.EST_FRAME_SETS] += 1
+        cpu = self.cpu
         with self._lock:
             prior = self.pipeline.prior(t)
         expected = None if prior is None else self.pipeline.expected(prior)
+        cpu.mark('predict')
         # one camera after another: the tracking kernels hold the GIL, so threads would
         # add switches and no speed
         dets = {n: self._track(n, f, None if expected is None else expected.get(n, {}))
                 for n, f in frames.items()}
+        cpu.mark('track')
         raw = {n: d.corners for n, d in dets.items()}
         observations, sigmas = self.pipeline.observations(dets)
+        cpu.mark('undistort')
         if self.capture_pending:
             self._capture(observations)
         method = Method(self.values['method'])
@@ -560,8 +589,10 @@ class ShapeEstimatorNode(Node):
         self.last_valid = ''.join('1' if v else '0' for v in fit.valid)
         if self.pipeline.needs_cold_start(fit):
             self._start_cold(t, observations, sigmas)
+        cpu.mark('fit')
         with self._lock:
             out = self.pipeline.publishable(t, fit)
+        cpu.mark('filter')
         self.last_status = out.status
         if out.q is None:
             self._no_estimate(out.status)
@@ -574,8 +605,10 @@ class ShapeEstimatorNode(Node):
         self.joint_pub.publish(self.joint_encoder.encode(stamp, position=q))
         self.counts['published'] += 1
         self.frame_times.append(time.perf_counter() - t_start)
+        self.cpu.mark('publish')
         for listener in self.estimate_listeners:
             listener(stamp, q)
+        self.cpu.mark('listeners (same process)')
         # the poses are built only for topics someone listens to (at the camera's rate
         # they cost a tenth of a frame set)
         tip, cov, sections = (p.get_subscription_count() > 0 for p in
@@ -734,6 +767,10 @@ class ShapeEstimatorNode(Node):
             values[f'{name} full-frame searches'] = self.pipeline.searches.get(name, 0)
         for k, v in sorted(self.no_estimate.items()):
             values[f'no estimate ({k})'] = v
+        if self.cpu.enabled:
+            units, means = self.cpu.means()
+            values[diagnostic_names.EST_CPU_FRAME_SETS] = units
+            values[diagnostic_names.EST_CPU_BY_STAGE] = format_means(means)
         extra = self.command_drops.key_values()
         for slot in self.slots.values():
             extra += slot.drops.key_values() + slot.info_drops.key_values()

@@ -20,7 +20,9 @@ true tip reached the goal (1 mm, 0.5 deg) by the end, and the CPU of every proce
   paper's camera), the controller answering each estimate at once;
 - ``one-process``: the same with the estimator and the controller in one process
   (trunk_system's estimator_controller: the estimate and the command handed over in
-  memory, still published);
+  memory, still published), with the estimator's ``cpu_by_stage`` on: where its
+  worker thread's CPU goes per frame set over the measured window (the controller's
+  answer is its "listeners" stage), a table of its own;
 - ``timer``: the same with the controller's command timer at the camera rate
   (``command_mode: timer``), which answers the newest estimate on each tick;
 - ``one-search``: the single camera, the estimator and the controller in one process,
@@ -40,9 +42,10 @@ import random
 import sys
 import threading
 import time
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 from trunk_kinematics import diagnostic_names
+from trunk_kinematics.cpu_by_stage import parse_means, window_means
 from trunk_system import bench_link
 from trunk_system.nodesets import add_estimator_and_controller
 from trunk_system.workspace import workspace_root
@@ -72,8 +75,15 @@ def cpu_seconds(pid: int) -> float:
 
 def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, noise: float,
              command_mode: str = 'estimate', out: Optional[str] = None,
-             domain: Optional[int] = None, one_process: bool = False) -> Dict[str, object]:
-    """Run the loop in real time at ``rate`` and return its figures (see the module doc)."""
+             domain: Optional[int] = None, one_process: bool = False,
+             cpu_by_stage: bool = False) -> Dict[str, object]:
+    """
+    Run the loop in real time at ``rate`` and return its figures (see the module doc).
+
+    With ``cpu_by_stage``, the estimator charges its worker's CPU to its stages, and
+    ``result['cpu_by_stage']`` is (frame sets, stage -> us per frame set) between the
+    estimator's last /diagnostics before the window and its last one in it.
+    """
     import math
 
     import numpy as np
@@ -94,7 +104,8 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params,
                    parameters={'frame_rate': rate, 'clock_mode': 'realtime',
                                'pixel_noise': noise})
-    add_estimator_and_controller(nodes, params, {'debug_period': 0.0},
+    add_estimator_and_controller(nodes, params,
+                                 {'debug_period': 0.0, 'cpu_by_stage': bool(cpu_by_stage)},
                                  {'command_mode': command_mode, 'command_rate': rate},
                                  one_process=one_process)
     context = rclpy.Context()
@@ -129,6 +140,7 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
         time.sleep(warmup)
         with monitor.lock:
             skip = len(monitor.image_wall)
+            stages0 = _stage_reading(monitor.diagnostics.get(diagnostic_names.ESTIMATOR, {}))
         pids = {name: c.pid for name, c in nodes.children.items()}
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
         cpu0['watcher'] = cpu_seconds(os.getpid())
@@ -156,6 +168,9 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
             'estimator': diagnostics.get(diagnostic_names.ESTIMATOR, {}),
             'simulator': diagnostics.get(diagnostic_names.SIMULATOR, {}),
         })
+        if cpu_by_stage:
+            result['cpu_by_stage'] = window_means(stages0, _stage_reading(
+                diagnostics.get(diagnostic_names.ESTIMATOR, {})))
         n = max(1, stats.get('images', 0))
         result['estimated_share'] = stats.get('estimated', 0) / n
         result['commanded_share'] = stats.get('commanded', 0) / n
@@ -166,6 +181,15 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
         spin.join(timeout=2.0)
         monitor.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def _stage_reading(said: Dict[str, str]) -> Tuple[int, Dict[str, float]]:
+    """Return (frame sets, stage -> us) of the estimator's /diagnostics (0, {} if none)."""
+    try:
+        return (int(said.get(diagnostic_names.EST_CPU_FRAME_SETS, 0)),
+                parse_means(said.get(diagnostic_names.EST_CPU_BY_STAGE, '')))
+    except ValueError:
+        return 0, {}
 
 
 def _row(label: str, r: Dict[str, object]) -> str:
@@ -213,7 +237,7 @@ def main(argv=None) -> int:
         rows.append(('one camera, estimator and controller in one process',
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
                               args.noise, 'estimate', args.out, args.domain_id,
-                              one_process=True)))
+                              one_process=True, cpu_by_stage=True)))
     if 'timer' in args.cases:
         rows.append(('one camera, command timer at the camera rate',
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
@@ -259,6 +283,19 @@ def main(argv=None) -> int:
                              k.startswith('no estimate') or k.startswith('cold starts')
                              or k.endswith('received'))))
         print(f'| {label} | {said} |')
+    for label, r in rows:
+        units, means = r.get('cpu_by_stage', (0, {}))
+        if not units:
+            continue
+        total = sum(means.values())
+        print(f"\n{label}: the estimator's worker thread, CPU per frame set by stage "
+              f'(cpu_by_stage, over {units} frame sets of the measured window; thread CPU '
+              'time, not the time it stood preempted)\n')
+        print('| stage | CPU per frame set (us) | share |')
+        print('|---|---|---|')
+        for stage, us in means.items():
+            print(f'| {stage} | {us:.0f} | {100 * us / total:.0f} % |')
+        print(f'| all | {total:.0f} | 100 % |')
     return 0
 
 
