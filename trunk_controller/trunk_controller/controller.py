@@ -671,7 +671,7 @@ class SetpointController:
         if not finite:
             return halted
         limited = np.flatnonzero(limited_mask).tolist()
-        e_norm = float(np.linalg.norm(e))
+        e_norm = math.sqrt(float(e @ e))     # np.linalg.norm's checks cost more than this
         near_singular = bool(sigma[-1] < self.singular_threshold)
 
         progress = math.nan
@@ -706,7 +706,7 @@ class SetpointController:
         """
         goal = np.asarray(p_d, dtype=float).reshape(-1)
         new_goal = self._goal is None or goal.shape != self._goal.shape or \
-            not np.array_equal(goal, self._goal)
+            not (goal == self._goal).all()
         given_up = self._given_up and not new_goal
         out = self.compute(q, p_d, obstacles, escape=not given_up, least_squares=given_up)
         if new_goal:

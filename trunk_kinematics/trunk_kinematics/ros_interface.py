@@ -299,7 +299,9 @@ def checked_vector(values, n: int
     vec = np.asarray(values, dtype=float)
     if vec.shape != (n,):
         return None, JointStateProblem.WRONG_LENGTH
-    if not np.all(np.isfinite(vec)):
+    # the array's own all(): np.all() adds two Python calls (a few us each at the
+    # camera's rate, where this runs twice a frame set)
+    if not np.isfinite(vec).all():
         return None, JointStateProblem.NOT_FINITE
     return vec, None
 

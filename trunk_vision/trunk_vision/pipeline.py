@@ -330,7 +330,7 @@ class VisionPipeline:
             obs[name] = {}
             for m, c in det.corners.items():
                 u = cam.undistort_pixels(c)
-                if np.all(np.isfinite(u)):
+                if np.isfinite(u).all():
                     obs[name][m] = u
             sigmas[name] = corner_sigmas(det, self.corner_sigma)
         return obs, sigmas

@@ -699,9 +699,12 @@ class ShapeEstimatorNode(Node):
 
     def _debug(self, stamp, frames, raw, q) -> None:
         period = self.values['debug_period']
+        # the clock is read only when an image may be due: at every frame set it cost
+        # more than the two checks before it
+        if period <= 0 or self.debug_pub.get_subscription_count() == 0:
+            return
         now = self.get_clock().now().nanoseconds
-        if period <= 0 or self.debug_pub.get_subscription_count() == 0 or (
-                self.last_debug_ns is not None and now - self.last_debug_ns < period * 1e9):
+        if self.last_debug_ns is not None and now - self.last_debug_ns < period * 1e9:
             return
         self.last_debug_ns = now
         predicted = self.estimator.predict_all(q, undistorted=False)

@@ -48,6 +48,7 @@ Before the first vision fit with a valid section nothing is valid (UNINITIALISED
 import bisect
 from dataclasses import dataclass
 import enum
+import math
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -261,7 +262,7 @@ class StateFilter:
 
         """
         qdot = self.model.check_q(qdot).copy()
-        if not np.all(np.isfinite(qdot)) or not np.isfinite(stamp):
+        if not np.isfinite(qdot).all() or not math.isfinite(stamp):
             raise ValueError('a command needs a finite stamp and velocity')
         self._predicted = None
         stamp = float(stamp)
@@ -490,6 +491,6 @@ class StateFilter:
         # is omega = 1/2 sum_i r_i x (d r_i / dq), exact for any infinitesimal rotation
         T_tip, pos_std, tip_cov = _kernels.filter_output(q, self.model.section_lengths,
                                                          self._sections, self._local, P, n)
-        valid = bool(np.all(pos_std <= self.max_position_std))
+        valid = bool((pos_std <= self.max_position_std).all())
         status = FilterStatus.OK if valid else FilterStatus.UNCERTAIN
         return FilteredState(t, status, valid, q.copy(), P.copy(), pos_std, T_tip, tip_cov)
