@@ -13,8 +13,10 @@ the measured window holds the whole motion and the settling, per case: the image
 published (the first camera's), the
 share estimated and commanded, the latency from an image's arrival to the arrival of
 the command answering it (median, p99; one watching process, one clock), whether the
-true tip reached the goal (1 mm, 0.5 deg) by the end, and the CPU of every process
-(user + system from /proc, % of one core). Cases:
+true tip reached the goal (1 mm, 0.5 deg) by the end, the CPU of every process
+(user + system from /proc, % of one core), and of each process's busiest thread its
+CPU and how often the scheduler took its core from it (involuntary context switches,
+per frame published). Cases:
 
 - ``one``: the first design's single camera (one_camera.yaml) at --rate (955 Hz, the
   paper's camera), the controller answering each estimate at once;
@@ -37,8 +39,10 @@ Figures only; no asserts.
 """
 
 import argparse
+import math
 import os
 import random
+import re
 import sys
 import threading
 import time
@@ -73,6 +77,54 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / ticks
 
 
+def thread_counts(pid: int) -> Dict[int, Tuple[str, float, int]]:
+    """
+    Return tid -> (name, CPU seconds, involuntary context switches) of a process's threads.
+
+    An involuntary switch is the scheduler taking the core from a thread that could
+    run on (Linux's nonvoluntary_ctxt_switches); threads that end while read are left out.
+    """
+    ticks = os.sysconf(os.sysconf_names['SC_CLK_TCK'])
+    out = {}
+    try:
+        tids = os.listdir(f'/proc/{pid}/task')
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f'/proc/{pid}/task/{tid}/stat', 'r') as f:
+                stat = f.read()
+            with open(f'/proc/{pid}/task/{tid}/status', 'r') as f:
+                status = f.read()
+        except OSError:
+            continue
+        name = stat[stat.index('(') + 1:stat.rindex(')')]
+        fields = stat.rsplit(')', 1)[1].split()
+        found = re.search(r'^nonvoluntary_ctxt_switches:\s*(\d+)', status, re.M)
+        out[int(tid)] = (name, (int(fields[11]) + int(fields[12])) / ticks,
+                         int(found.group(1)) if found else 0)
+    return out
+
+
+def busiest_threads(before: Dict[str, Dict[int, Tuple[str, float, int]]],
+                    after: Dict[str, Dict[int, Tuple[str, float, int]]], span: float
+                    ) -> Dict[str, Tuple[str, float, float]]:
+    """
+    Return process -> (thread name, CPU % of a core, involuntary switches/s).
+
+    Of each process, the thread that used the most CPU between two ``thread_counts``.
+    """
+    out = {}
+    for proc, threads in after.items():
+        deltas = [(cpu - before.get(proc, {}).get(tid, (name, 0.0, 0))[1], name,
+                   invol - before.get(proc, {}).get(tid, (name, 0.0, 0))[2])
+                  for tid, (name, cpu, invol) in threads.items()]
+        if deltas and span > 0:
+            cpu, name, invol = max(deltas)
+            out[proc] = (name, 100.0 * cpu / span, invol / span)
+    return out
+
+
 def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, noise: float,
              command_mode: str = 'estimate', out: Optional[str] = None,
              domain: Optional[int] = None, one_process: bool = False,
@@ -84,8 +136,6 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
     ``result['cpu_by_stage']`` is (frame sets, stage -> us per frame set) between the
     estimator's last /diagnostics before the window and its last one in it.
     """
-    import math
-
     import numpy as np
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -144,12 +194,14 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
         pids = {name: c.pid for name, c in nodes.children.items()}
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
         cpu0['watcher'] = cpu_seconds(os.getpid())
+        threads0 = {name: thread_counts(pid) for name, pid in pids.items()}
         monitor.set_goal(p_d)
         t0 = time.monotonic()
         time.sleep(duration)
         span = time.monotonic() - t0
         cpu1 = {name: cpu_seconds(pid) for name, pid in pids.items()}
         cpu1['watcher'] = cpu_seconds(os.getpid())
+        threads1 = {name: thread_counts(pid) for name, pid in pids.items()}
         time.sleep(0.2)          # the last images' estimates and commands in flight
         stats = monitor.latency_stats(skip_first=skip)
         with monitor.lock:
@@ -163,6 +215,7 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
         result.update({
             'span': span, 'images_measured': measured,
             'cpu': {n: 100.0 * (cpu1[n] - cpu0[n]) / span for n in cpu1},
+            'busiest_threads': busiest_threads(threads0, threads1, span),
             'tip_error_mm': math.nan if err is None else err[1] * 1e3,
             'direction_error_deg': math.nan if err is None else math.degrees(err[2]),
             'estimator': diagnostics.get(diagnostic_names.ESTIMATOR, {}),
@@ -282,6 +335,15 @@ def main(argv=None) -> int:
                          if k in keys or ('error' in r and (
                              k.startswith('no estimate') or k.startswith('cold starts')
                              or k.endswith('received'))))
+        print(f'| {label} | {said} |')
+    print('\n| case | busiest thread of each process: CPU (% of one core), times the '
+          'scheduler took its core from it (per frame published) |')
+    print('|---|---|')
+    for label, r in rows:
+        frames = r.get('image_rate_hz', 0.0)
+        said = '; '.join(
+            f'{proc}: {cpu:.0f} %, {invol / frames if frames else math.nan:.1f}'
+            for proc, (_, cpu, invol) in r.get('busiest_threads', {}).items())
         print(f'| {label} | {said} |')
     for label, r in rows:
         units, means = r.get('cpu_by_stage', (0, {}))
