@@ -290,7 +290,7 @@ def test_unreachable_goal_settles_at_the_nearest_pose_and_says_so():
     assert np.abs(run.qdot[-1]).max() < 1e-3
 
 
-@pytest.mark.parametrize('bad', ['q', 'goal', 'obstacle'])
+@pytest.mark.parametrize('bad', ['q', 'goal', 'obstacle', 'radius'])
 @pytest.mark.parametrize('value', [math.nan, math.inf, -math.inf])
 def test_non_finite_input_gives_zero_output(bad, value):
     controller = _controller()
@@ -301,12 +301,26 @@ def test_non_finite_input_gives_zero_output(bad, value):
         q[3] = value
     elif bad == 'goal':
         p_d[4] = value
-    else:
+    elif bad == 'obstacle':
         obstacles = [(np.array([0.1, value, 0.3]), 0.05)]
+    else:
+        obstacles = [(np.array([0.1, 0.1, 0.3]), 0.05), (np.array([0.2, 0.1, 0.3]), value)]
     out = controller.step(q, p_d, obstacles)
     assert out.status is ControllerStatus.HALTED_INVALID_INPUT
     assert_array_equal(out.qdot, np.zeros(MODEL.n_joints))
     assert_array_equal(controller.velocity(q, p_d, obstacles), np.zeros(MODEL.n_joints))
+
+
+def test_a_negative_radius_gives_zero_output():
+    controller = _controller()
+    q = MODEL.sample_q(np.random.default_rng(17), bend=BEND)
+    p_d = MODEL.task_pose(np.zeros(MODEL.n_joints)) - [0.1, 0.0, 0.1, 0.0, 0.2]
+    good = (np.array([0.1, 0.1, 0.3]), 0.05)
+    assert controller.compute(q, p_d, [good, (np.array([0.2, 0.1, 0.3]), 0.0)]).status \
+        is not ControllerStatus.HALTED_INVALID_INPUT           # a point is a sphere
+    out = controller.compute(q, p_d, [good, (np.array([0.2, 0.1, 0.3]), -0.01)])
+    assert out.status is ControllerStatus.HALTED_INVALID_INPUT
+    assert_array_equal(out.qdot, np.zeros(MODEL.n_joints))
 
 
 def test_wrong_sizes_give_zero_output():

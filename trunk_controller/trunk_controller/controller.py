@@ -188,6 +188,11 @@ def _as_matrix(J: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(J, dtype=float)
 
 
+def _halted(n_joints: int) -> ControllerOutput:
+    """Return the zero command of input the law refuses (HALTED_INVALID_INPUT)."""
+    return ControllerOutput(np.zeros(n_joints), ControllerStatus.HALTED_INVALID_INPUT)
+
+
 def obstacle_array(obstacles: Obstacles) -> Tuple[np.ndarray, np.ndarray]:
     """Return obstacle centres (K, 3) and radii (K,) of (centre, radius) pairs."""
     obstacles = list(obstacles)
@@ -632,7 +637,6 @@ class SetpointController:
 
         """
         n = self.model.n_joints
-        halted = ControllerOutput(np.zeros(n), ControllerStatus.HALTED_INVALID_INPUT)
         try:
             # contiguous float arrays: the kernels' types (another layout would compile
             # a new machine code in the loop)
@@ -640,12 +644,9 @@ class SetpointController:
             p_d = np.ascontiguousarray(p_d, dtype=float).reshape(-1)
             centres, radii = obstacle_array(obstacles)
         except (TypeError, ValueError):
-            return halted
-        if q.size != n or p_d.size != 5 or not (
-                np.isfinite(q).all() and np.isfinite(p_d).all()
-                and np.isfinite(centres).all() and np.isfinite(radii).all()
-                and (radii >= 0.0).all()):
-            return halted
+            return _halted(n)
+        if q.size != n or p_d.size != 5 or not _kernels.inputs_ok(q, p_d, centres, radii):
+            return _halted(n)
 
         p, J = self.model.task_pose_and_jacobian(q)
         g = np.zeros(n)
@@ -669,7 +670,7 @@ class SetpointController:
             bool(least_squares), bool(escape), self.escape_gain, self.escape_bend,
             self.limit_gain, _PINV_RCOND)
         if not finite:
-            return halted
+            return _halted(n)
         limited = np.flatnonzero(limited_mask).tolist()
         e_norm = math.sqrt(float(e @ e))     # np.linalg.norm's checks cost more than this
         near_singular = bool(sigma[-1] < self.singular_threshold)

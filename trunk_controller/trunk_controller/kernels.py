@@ -18,6 +18,29 @@ from trunk_kinematics import kernels as _kin
 
 
 @njit(cache=True)
+def inputs_ok(q, p_d, centres, radii):
+    """
+    Tell whether q, p_d and the spheres (centres (K, 3), radii (K,)) are finite, radii >= 0.
+
+    One call for the checks of the law's input (numpy's own took five, ~9 us).
+    """
+    for v in q:
+        if not math.isfinite(v):
+            return False
+    for v in p_d:
+        if not math.isfinite(v):
+            return False
+    for k in range(centres.shape[0]):
+        for j in range(centres.shape[1]):
+            if not math.isfinite(centres[k, j]):
+                return False
+    for r in radii:
+        if not (math.isfinite(r) and r >= 0.0):
+            return False
+    return True
+
+
+@njit(cache=True)
 def pseudoinverses(J, threshold, damping, least_squares, rcond):
     """
     Return the law's inverse of J, J's exact pseudoinverse and sigma, from one SVD.
@@ -326,6 +349,8 @@ def control_law(q, p, p_d, J, beta, g, lengths, kappa_max, velocity_limits, thre
 def warm_up() -> None:
     """Run every kernel of this module (and trunk_kinematics') once."""
     _kin.warm_up()
+    inputs_ok(np.zeros(4), np.zeros(5), np.zeros((0, 3)), np.zeros(0))
+    inputs_ok(np.zeros(4), np.zeros(5), np.ones((2, 3)), np.ones(2))
     J = np.array([[1.0, 0.0, 0.5], [0.0, 1.0e-3, 0.0]])
     pseudoinverses(J, 0.02, 0.02, False, 1e-10)
     q = np.array([0.3, 1.0, -0.2, 0.0])
