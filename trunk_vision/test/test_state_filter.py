@@ -83,6 +83,27 @@ def test_stale_command_counts_as_zero(model):
     assert_allclose(f.predict(3.0).q, Q_BENT + 0.13 * c, atol=1e-12)
 
 
+def test_prediction_holds_curvatures_at_their_limits(model):
+    f = StateFilter(model, process_std=0.0, command_timeout=1.0)
+    q0 = np.zeros(8)
+    f.correct(0.0, fit(q0, 1e-6 * np.eye(8)))
+    limit = model.kappa_limits[0]
+    c = np.zeros(8)
+    c[1] = 2.0 * limit                       # kappa1 reaches its limit at 0.5 s
+    f.add_command(0.0, c)
+    f.add_command(0.8, -c)                   # then back, from the limit, not from 1.6 x
+    q = f.predict(0.8).q
+    assert q[1] == limit
+    assert_allclose(q[[0, 2, 3, 4, 5, 6, 7]], 0.0, atol=0.0)
+    q = f.predict(1.05).q                    # 0.25 s back: half the way to straight
+    assert_allclose(q[1], 0.5 * limit, rtol=1e-12)
+    c = np.zeros(8)
+    c[3] = -4.0 * model.kappa_limits[1]      # and the lower limit, over two intervals
+    f.add_command(1.1, c)
+    f.add_command(1.2, c)
+    assert f.predict(1.6).q[3] == -model.kappa_limits[1]
+
+
 def test_process_noise_with_slip(model):
     f = StateFilter(model, process_std=(0.01, 0.03), slip=0.2, command_timeout=0.5)
     P0 = 1e-6 * np.eye(8)

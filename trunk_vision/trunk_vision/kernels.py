@@ -750,6 +750,41 @@ def quad_problem(c, width, height, min_side):
 
 
 @njit(cache=True)
+def propagate(q, P, commands, dts, kappa_max, process_var, slip2):
+    """
+    Return (q, P) predicted over intervals of constant commanded q dot (new arrays).
+
+    Interval m lasts ``dts[m]`` s under ``commands[m]`` (M, 2N); one of dt <= 0 is
+    skipped. Each moves q by c dt and clips the curvatures to +-kappa_max (N,); the
+    variances (process_var + slip2 c^2) dt (2N,) are summed and added to P's diagonal,
+    and the twists wrapped, at the end (StateFilter._propagate's steps, in one call).
+    """
+    n = q.size
+    q = q.copy()
+    var = np.zeros(n)
+    for m in range(dts.size):
+        dt = dts[m]
+        if dt <= 0.0:
+            continue
+        for j in range(n):
+            c = commands[m, j]
+            q[j] += c * dt
+            var[j] += (process_var[j] + slip2[j] * c * c) * dt
+        for s in range(n // 2):
+            k = 2 * s + 1
+            if q[k] > kappa_max[s]:
+                q[k] = kappa_max[s]
+            elif q[k] < -kappa_max[s]:
+                q[k] = -kappa_max[s]
+    for s in range(n // 2):
+        q[2 * s] = _kin.wrap_scalar(q[2 * s])
+    P = P.copy()
+    for j in range(n):
+        P[j, j] += var[j]
+    return q, P
+
+
+@njit(cache=True)
 def kalman_update(q_p, P_p, idx, z, R, phi_rows):
     """
     Return the Kalman correction of (q_p, P_p) by z, a measurement of q_p[idx].
@@ -954,6 +989,8 @@ def warm_up() -> None:
     section_stds(q, lengths, np.eye(4), 2)
     kalman_update(q, np.eye(4), np.array([0, 1], np.int64), q[:2].copy(), np.eye(2),
                   np.array([True, False]))
+    propagate(q, np.eye(4), np.zeros((1, 4)), np.array([0.01]), np.array([5.0, 5.0]),
+              np.full(4, 1e-4), np.zeros(4))
     filter_output(q, lengths, np.array([1, 2, 2, 2, 2]),
                   np.vstack([np.zeros((2, 3)), np.eye(3)]), np.eye(4), 2)
     # the estimator passes its MarkerSet's corners, which are read-only

@@ -296,8 +296,6 @@ class StateFilter:
         """Predict (q, P) from t0 to t1 >= t0 over the intervals of constant command."""
         if t1 <= t0:
             return q.copy(), P.copy()
-        q = q.copy()
-        var = np.zeros(q.size)
         cuts = {t0, t1}
         # the commands that can change the velocity inside (t0, t1): stamped in
         # (t0, t1), or timing out in it (stamped in (t0 - command_timeout, t1 -
@@ -310,20 +308,13 @@ class StateFilter:
         cuts.update(starting)
         cuts.update(b for b in (s + timeout for s in ending) if t0 < b < t1)
         cuts = sorted(cuts)
-        kappa = q[1::2]                             # a view: clipped in place
-        for a, b in zip(cuts[:-1], cuts[1:]):
-            dt = b - a
-            if dt <= 0.0:
-                continue
-            c = self.command_at(0.5 * (a + b))      # constant over (a, b)
-            q += c * dt
-            np.minimum(kappa, self._kappa_max, out=kappa)
-            np.maximum(kappa, -self._kappa_max, out=kappa)
-            var += (self.process_var + self.slip2 * c * c) * dt
-        q[0::2] = wrap_angle(q[0::2])
-        P = P.copy()
-        P.flat[::q.size + 1] += var
-        return q, P
+        # the command in force over each interval (constant over it), then the steps of
+        # every interval in one compiled call (they had cost ~30 us of numpy calls)
+        commands = np.array([self.command_at(0.5 * (a + b))
+                             for a, b in zip(cuts[:-1], cuts[1:])])
+        dts = np.diff(cuts)
+        return _kernels.propagate(q, P, commands, dts, self._kappa_max, self.process_var,
+                                  self.slip2)
 
     # ------------------------------------------------------------ public API
     def predict(self, t: float) -> FilteredState:
