@@ -1,16 +1,9 @@
 import threading
-import time
 
 import pytest
 from trunk_kinematics.cpu_by_stage import (CpuByStage, format_means, parse_means,
                                            window_means)
-
-
-def _burn(seconds: float) -> None:
-    """Use the thread's CPU for about ``seconds`` of its own CPU time."""
-    end = time.thread_time() + seconds
-    while time.thread_time() < end:
-        pass
+from trunk_kinematics.testing import burn_thread_cpu as _burn
 
 
 def test_a_stage_is_charged_the_threads_cpu_not_the_time_it_waited():

@@ -15,6 +15,7 @@ holds or the time-out passes, and returns whether the condition held.
 ``compiled_signatures`` and ``new_signatures`` tell the tests whether a call compiled a
 new kind of a numba kernel (after ``warm_up()``, nothing in a node's loop may);
 ``in_fresh_interpreter`` runs such a check where no earlier test has compiled anything.
+``burn_thread_cpu`` gives a thread a known amount of CPU time (the CPU accounting's tests).
 """
 
 import os
@@ -25,6 +26,13 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+
+
+def burn_thread_cpu(seconds: float) -> None:
+    """Use the calling thread's CPU for ``seconds`` of its own CPU time (not wall time)."""
+    end = time.thread_time() + seconds
+    while time.thread_time() < end:
+        pass
 
 
 def compiled_signatures(*modules) -> Dict[str, Set[str]]:

@@ -4,15 +4,10 @@ import threading
 import time
 
 import pytest
+from trunk_kinematics.testing import burn_thread_cpu as _burn
 from trunk_system.bench_loop import busiest_threads, thread_counts
 
 pytestmark = pytest.mark.skipif(not os.path.isdir('/proc/self/task'), reason='Linux /proc')
-
-
-def _burn(seconds: float) -> None:
-    end = time.thread_time() + seconds
-    while time.thread_time() < end:
-        pass
 
 
 def test_the_thread_that_used_the_cpu_is_the_busiest_with_its_share():
