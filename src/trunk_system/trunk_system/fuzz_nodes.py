@@ -22,9 +22,13 @@ messages cannot be told from the nodes'): every number must be finite, and the
 velocity commands within the controller's velocity limits. Afterwards:
 
 - every process must still run (a crash is counted and the node restarted);
-- every node must still answer valid input: the estimator publishes estimates of the
-  simulator's images, the controller answers them with commands stamped alike, the
-  shape publisher answers them with markers, the simulator keeps publishing frames;
+- every node must still answer valid input: the simulator keeps publishing frames;
+  then, with the simulator restarted (the robot back at its start: the campaign's
+  valid velocity commands and goals move it anywhere, also where no camera sees a
+  section end, and there the estimator rightly withholds and the controller cannot
+  bring it back), the estimator publishes estimates of the simulator's images, the
+  controller answers them with commands stamped alike, the shape publisher answers
+  them with markers;
 - the watchdog must still fire: the estimator is killed, and a zero command must come
   within input_timeout plus one watchdog period (plus ``WATCHDOG_ALLOWANCE`` for the
   scheduling of a loaded machine) of the last estimate;
@@ -825,7 +829,7 @@ def run_campaign(output_dir: str, domain: int, per_topic: int = 2000, rate: floa
         for sub in result.subscriptions:
             result.refused[(sub.node, sub.topic)] = watch.refused(sub.node, sub.what)
         check_alive()
-        _answers(watch, result, t_end)
+        _answers(nodes, watch, result, t_end, log)
         _watchdog_and_restarts(nodes, watch, result, input_timeout, watchdog_period, log)
         check_alive()
         left = watch.wait_checked(CHECK_TIMEOUT)
@@ -852,14 +856,23 @@ def run_campaign(output_dir: str, domain: int, per_topic: int = 2000, rate: floa
         nodes.stop()
 
 
-def _answers(watch: Watch, result: CampaignResult, t_end: float) -> None:
+def _answers(nodes, watch: Watch, result: CampaignResult, t_end: float,
+             log: Callable[[str], None]) -> None:
     """Check that each node answers valid input after the campaign (bounded waits)."""
-    def estimates():
-        return watch.since('trunk/joint_states', t_end)
-
     result.answers['simulator frames'] = wait_until(
         lambda: len(watch.since('trunk/joint_states_true', t_end)) >= 10, 20.0)
-    result.answers['estimator estimates'] = wait_until(lambda: len(estimates()) >= 5, 30.0)
+    # the world back at its start: the campaign's valid commands and goals can leave the
+    # robot where no camera sees a section end (seen once: the tip's four markers hidden
+    # from all four cameras), and then no estimate can come and no command move it
+    log(f'[fuzz] the simulator restarted (the robot back at its start) from the true q '
+        f'{_true_q(watch)}')
+    nodes.restart('simulator', signal.SIGTERM)
+    t_world = time.monotonic()
+
+    def estimates():
+        return watch.since('trunk/joint_states', t_world)
+
+    result.answers['estimator estimates'] = wait_until(lambda: len(estimates()) >= 5, 60.0)
 
     def answered(topic: str) -> bool:
         stamps = {s for _, (s, _) in estimates()}
@@ -872,18 +885,23 @@ def _answers(watch: Watch, result: CampaignResult, t_end: float) -> None:
         result.problems.append('the estimator answered no image: ' + _why_no_estimate(watch))
 
 
+def _true_q(watch: Watch) -> str:
+    """Return the last true joints the watch received, as text."""
+    with watch.lock:
+        truth = watch.events['trunk/joint_states_true'][-1:]
+    return np.array2string(truth[0][1][1], precision=3) if truth else 'none received'
+
+
 def _why_no_estimate(watch: Watch) -> str:
     """Tell what the estimator and the simulator last reported, and the true joints."""
     d = diagnostic_names
     with watch.lock:
         est = dict(watch.diagnostics.get(d.ESTIMATOR, {}))
         sim = dict(watch.diagnostics.get(d.SIMULATOR, {}))
-        truth = watch.events['trunk/joint_states_true'][-1:]
     said = {k: v for k, v in est.items()
             if k.startswith('no estimate') or k.startswith('cold starts') or k == d.STATUS}
-    q = np.array2string(truth[0][1][1], precision=3) if truth else 'none received'
     return (f'its last diagnostics {said or "none"}; the simulator draws '
-            f'{sim.get("obstacles", "?")} obstacles; the true q {q}')
+            f'{sim.get("obstacles", "?")} obstacles; the true q {_true_q(watch)}')
 
 
 def _watchdog_and_restarts(nodes, watch: Watch, result: CampaignResult, input_timeout: float,
