@@ -188,9 +188,9 @@ def _as_matrix(J: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(J, dtype=float)
 
 
-def _halted(n_joints: int) -> ControllerOutput:
-    """Return the zero command of input the law refuses (HALTED_INVALID_INPUT)."""
-    return ControllerOutput(np.zeros(n_joints), ControllerStatus.HALTED_INVALID_INPUT)
+def zero_output(n_joints: int, status: ControllerStatus) -> ControllerOutput:
+    """Return a zero command of ``status`` (input refused, stale, no goal)."""
+    return ControllerOutput(np.zeros(n_joints), status)
 
 
 def obstacle_array(obstacles: Obstacles) -> Tuple[np.ndarray, np.ndarray]:
@@ -644,9 +644,9 @@ class SetpointController:
             p_d = np.ascontiguousarray(p_d, dtype=float).reshape(-1)
             centres, radii = obstacle_array(obstacles)
         except (TypeError, ValueError):
-            return _halted(n)
+            return zero_output(n, ControllerStatus.HALTED_INVALID_INPUT)
         if q.size != n or p_d.size != 5 or not _kernels.inputs_ok(q, p_d, centres, radii):
-            return _halted(n)
+            return zero_output(n, ControllerStatus.HALTED_INVALID_INPUT)
 
         p, J = self.model.task_pose_and_jacobian(q)
         g = np.zeros(n)
@@ -670,7 +670,7 @@ class SetpointController:
             bool(least_squares), bool(escape), self.escape_gain, self.escape_bend,
             self.limit_gain, _PINV_RCOND)
         if not finite:
-            return _halted(n)
+            return zero_output(n, ControllerStatus.HALTED_INVALID_INPUT)
         limited = np.flatnonzero(limited_mask).tolist()
         e_norm = math.sqrt(float(e @ e))     # np.linalg.norm's checks cost more than this
         near_singular = bool(sigma[-1] < self.singular_threshold)

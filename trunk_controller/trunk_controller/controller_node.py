@@ -94,7 +94,7 @@ from visualization_msgs.msg import MarkerArray
 
 from .controller import (CONTROLLER_PARAMETERS, ControllerConfig, ControllerOutput,
                          ControllerStatus, goal_from_pose, GoalStatus, NODE_NAME,
-                         SetpointController)
+                         SetpointController, zero_output)
 from .kernels import warm_up
 
 _LEVEL = {
@@ -202,8 +202,8 @@ class ControllerNode(Node):
         """Stamp (ns) of the last accepted estimate (estimates must not go back before it)."""
         self.last_receipt_ns: Optional[int] = None
         """Node clock (ns) when the last accepted estimate was received (the watchdog's)."""
-        self.last: ControllerOutput = ControllerOutput(
-            np.zeros(self.model.n_joints), ControllerStatus.NO_GOAL)
+        self.last: ControllerOutput = zero_output(self.model.n_joints,
+                                                  ControllerStatus.NO_GOAL)
         self.received = 0
         self.commands = 0
         self.watchdog_commands = 0
@@ -505,7 +505,7 @@ class ControllerNode(Node):
 
     def _zero(self, status: ControllerStatus) -> ControllerOutput:
         """Return a zero command of this status."""
-        return ControllerOutput(np.zeros(self.model.n_joints), status)
+        return zero_output(self.model.n_joints, status)
 
     def watchdog(self) -> None:
         """

@@ -309,7 +309,8 @@ class StateFilter:
         cuts.update(b for b in (s + timeout for s in ending) if t0 < b < t1)
         cuts = sorted(cuts)
         # the command in force over each interval (constant over it), then the steps of
-        # every interval in one compiled call (they had cost ~30 us of numpy calls)
+        # every interval in one compiled call (numpy's calls per interval cost more:
+        # 15 us against 11 for one interval, alone)
         commands = np.array([self.command_at(0.5 * (a + b))
                              for a, b in zip(cuts[:-1], cuts[1:])])
         dts = np.diff(cuts)

@@ -42,7 +42,6 @@ import argparse
 import math
 import os
 import random
-import re
 import sys
 import threading
 import time
@@ -52,6 +51,7 @@ from trunk_kinematics import diagnostic_names
 from trunk_kinematics.cpu_by_stage import parse_means, window_means
 from trunk_system import bench_link
 from trunk_system.nodesets import add_estimator_and_controller
+from trunk_system.proc_stats import busiest_threads, cpu_seconds, thread_counts
 from trunk_system.workspace import workspace_root
 from trunk_tools.dds import apply_dds_environment
 from trunk_tools.launch import NodeSet, wait_until
@@ -67,62 +67,6 @@ ONE_CAMERA_GOAL_Q = [-2.22, 1.624, 2.327, 2.034, 0.033, -1.586, 2.867, 1.859]
 DEFAULT_SET_GOAL_Q = bench_link.GOAL_Q
 SEARCH_RATES = (955.0, 700.0, 600.0, 500.0, 400.0, 300.0, 200.0, 100.0, 50.0, 30.0)
 TARGET = 0.99
-
-
-def cpu_seconds(pid: int) -> float:
-    """Return user + system CPU seconds of a process and its threads so far."""
-    with open(f'/proc/{pid}/stat', 'r') as f:
-        fields = f.read().rsplit(')', 1)[1].split()
-    ticks = os.sysconf(os.sysconf_names['SC_CLK_TCK'])
-    return (int(fields[11]) + int(fields[12])) / ticks
-
-
-def thread_counts(pid: int) -> Dict[int, Tuple[str, float, int]]:
-    """
-    Return tid -> (name, CPU seconds, involuntary context switches) of a process's threads.
-
-    An involuntary switch is the scheduler taking the core from a thread that could
-    run on (Linux's nonvoluntary_ctxt_switches); threads that end while read are left out.
-    """
-    ticks = os.sysconf(os.sysconf_names['SC_CLK_TCK'])
-    out = {}
-    try:
-        tids = os.listdir(f'/proc/{pid}/task')
-    except OSError:
-        return out
-    for tid in tids:
-        try:
-            with open(f'/proc/{pid}/task/{tid}/stat', 'r') as f:
-                stat = f.read()
-            with open(f'/proc/{pid}/task/{tid}/status', 'r') as f:
-                status = f.read()
-        except OSError:
-            continue
-        name = stat[stat.index('(') + 1:stat.rindex(')')]
-        fields = stat.rsplit(')', 1)[1].split()
-        found = re.search(r'^nonvoluntary_ctxt_switches:\s*(\d+)', status, re.M)
-        out[int(tid)] = (name, (int(fields[11]) + int(fields[12])) / ticks,
-                         int(found.group(1)) if found else 0)
-    return out
-
-
-def busiest_threads(before: Dict[str, Dict[int, Tuple[str, float, int]]],
-                    after: Dict[str, Dict[int, Tuple[str, float, int]]], span: float
-                    ) -> Dict[str, Tuple[str, float, float]]:
-    """
-    Return process -> (thread name, CPU % of a core, involuntary switches/s).
-
-    Of each process, the thread that used the most CPU between two ``thread_counts``.
-    """
-    out = {}
-    for proc, threads in after.items():
-        deltas = [(cpu - before.get(proc, {}).get(tid, (name, 0.0, 0))[1], name,
-                   invol - before.get(proc, {}).get(tid, (name, 0.0, 0))[2])
-                  for tid, (name, cpu, invol) in threads.items()]
-        if deltas and span > 0:
-            cpu, name, invol = max(deltas)
-            out[proc] = (name, 100.0 * cpu / span, invol / span)
-    return out
 
 
 def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, noise: float,

@@ -31,15 +31,10 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from rosbags.rosbag2 import Reader
 from sensor_msgs.msg import Image
+from trunk_system.proc_stats import cpu_seconds
 from trunk_tools.dds import apply_dds_environment
 
 TOPIC = '/camera/image_raw'
-
-
-def _cpu_seconds(pid: int) -> float:
-    with open(f'/proc/{pid}/stat') as f:
-        fields = f.read().rsplit(')', 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
 def run_once(seconds: float, rate: float, qos_name: str, workdir: str) -> dict:
@@ -67,7 +62,7 @@ def run_once(seconds: float, rate: float, qos_name: str, workdir: str) -> dict:
         msg.header.frame_id = 'trunk_camera_optical'
         period = 1.0 / rate
         n = int(round(seconds * rate))
-        cpu0 = _cpu_seconds(rec.pid)
+        cpu0 = cpu_seconds(rec.pid)
         t0 = time.monotonic()
         for i in range(n):
             due = t0 + i * period
@@ -81,7 +76,7 @@ def run_once(seconds: float, rate: float, qos_name: str, workdir: str) -> dict:
             pub.publish(msg)
         t1 = time.monotonic()
         time.sleep(0.5)  # the last messages in flight
-        cpu1 = _cpu_seconds(rec.pid)
+        cpu1 = cpu_seconds(rec.pid)
         rec.send_signal(signal.SIGINT)
         out, _ = rec.communicate(timeout=60)
     finally:

@@ -1,11 +1,11 @@
-"""bench_loop's per-thread figures from /proc: the busiest thread and its preemptions."""
+"""The benchmarks' per-thread figures from /proc: the busiest thread and its preemptions."""
 import os
 import threading
 import time
 
 import pytest
 from trunk_kinematics.testing import burn_thread_cpu as _burn
-from trunk_system.bench_loop import busiest_threads, thread_counts
+from trunk_system.proc_stats import busiest_threads, thread_counts
 
 pytestmark = pytest.mark.skipif(not os.path.isdir('/proc/self/task'), reason='Linux /proc')
 
