@@ -287,21 +287,27 @@ def test_killing_the_estimator_stops_the_robot_and_restart_resumes(tmp_path, mea
     # on a loaded machine): the controller's answer to it is then one
     # non-zero command stamped one frame after the last estimate the watch saw (lockstep
     # has one estimate in flight). That estimate is the last one.
-    late = (t_cmd > t_last) & np.any(v_cmd != 0.0, axis=1)
+    moving_cmd = np.any(v_cmd != 0.0, axis=1)
+    near = np.abs(t_cmd - t_last) < 4.5 * dt
+    frames = [(round((t - t_last) / dt, 3), bool(m))
+              for t, m in zip(t_cmd[near], moving_cmd[near])]
+    around = (f'last estimate seen {t_last:.6f}; the commands within 4 frames of it '
+              f'(frames after it, moving): {frames}')
+    late = (t_cmd > t_last) & moving_cmd
     if late.any():
-        assert late.sum() == 1, (t_last, t_cmd[late])
-        assert abs(float(t_cmd[late][0]) - (t_last + dt)) < 1e-6, (t_last, t_cmd[late])
+        assert late.sum() == 1, around
+        assert abs(float(t_cmd[late][0]) - (t_last + dt)) < 1e-6, around
         t_last = float(t_cmd[late][0])
 
     # after the last estimate: zero commands only, the first input_timeout after it
     after = t_cmd > t_last
-    assert after.sum() >= 3, (t_last, t_cmd[-5:])
-    np.testing.assert_array_equal(v_cmd[after], 0.0)
+    assert after.sum() >= 3, around
+    np.testing.assert_array_equal(v_cmd[after], 0.0, err_msg=around)
     first_zero = float(t_cmd[after].min()) - t_last
     measure('first_zero_command_after_last_estimate_s', first_zero)
-    assert input_timeout < first_zero <= input_timeout + watchdog + 2 * dt + 1e-9
+    assert input_timeout < first_zero <= input_timeout + watchdog + 2 * dt + 1e-9, around
     answer = np.isclose(t_cmd, t_last, rtol=0.0, atol=1e-9)
-    assert answer.any() and np.abs(v_cmd[answer]).max() > 0.0  # it was moving
+    assert answer.any() and np.abs(v_cmd[answer]).max() > 0.0, around  # it was moving
 
     # the robot: moving up to the last estimate, still once command_timeout also passed
     dq = np.abs(np.diff(q_true, axis=0)).max(axis=1)     # per frame, dq[k]: k -> k + 1
