@@ -50,6 +50,22 @@ def test_undistort_inverts_the_lens(skew):
     assert np.isnan(bad[:2]).all() and np.isfinite(bad[2]).all()
 
 
+def test_undistort_gives_nan_beyond_the_fold_of_the_lens():
+    # strong barrel, r_d = r (1 - 0.5 r^2): r_d rises to 0.544 at r = 0.816 and then
+    # falls, so a raw point beyond 0.544 has no inverse, and one inside has two (the
+    # one below the fold is the lens' own)
+    cam = _camera(d=np.array([-0.5, 0.0, 0.0, 0.0, 0.0]))
+    r = np.linspace(0.02, 0.8, 40)
+    ang = np.linspace(0.0, 6.0, 40)
+    xn = np.column_stack([r * np.cos(ang), r * np.sin(ang)])
+    raw = cam.pixels_of_normalised(cam.distort_normalised(xn))
+    assert_allclose(cam.undistort_pixels(raw), cam.pixels_of_normalised(xn), rtol=0,
+                    atol=1e-9)
+    r_d = np.array([0.56, 0.7, 1.5])
+    beyond = cam.pixels_of_normalised(np.column_stack([r_d * 0.6, r_d * 0.8]))
+    assert np.isnan(cam.undistort_pixels(beyond)).all()
+
+
 @pytest.mark.parametrize('kwargs, words', [
     ({'name': 'cam-0'}, 'camera name'),
     ({'name': 'a__b'}, 'camera name'),

@@ -17,6 +17,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from . import kernels as _kernels
 from .transforms import look_at
 
 # A camera name is one ROS 2 name token (it is a topic namespace and a parameter
@@ -280,20 +281,6 @@ class CameraModel:
         p = np.asarray(points, dtype=float)
         return p @ self.R0[2] + self.x0[2]
 
-    def _distortion_jacobian(self, xn: np.ndarray) -> np.ndarray:
-        """Return d(distorted)/d(normalised), (..., 2, 2), of plumb_bob at xn (..., 2)."""
-        k1, k2, p1, p2, k3 = self.distortion
-        x, y = xn[..., 0], xn[..., 1]
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)      # d radial / d r2
-        J = np.empty(xn.shape[:-1] + (2, 2))
-        J[..., 0, 0] = radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
-        J[..., 0, 1] = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
-        J[..., 1, 0] = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
-        J[..., 1, 1] = radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
-        return J
-
     def undistort_pixels(self, px, iterations: int = 20) -> np.ndarray:
         """
         Return the ideal pinhole pixels (..., 2) of raw (distorted) pixels (..., 2).
@@ -307,24 +294,11 @@ class CameraModel:
         if not self.has_distortion:
             return p.copy()
         shape = p.shape
-        xd = self.normalised_of_pixels(p.reshape(-1, 2))
-        good = np.all(np.isfinite(xd), axis=1)
-        good &= np.all(np.abs(np.where(good[:, None], xd, 0.0)) < _MAX_NORMALISED, axis=1)
-        xd = np.where(good[:, None], xd, 0.0)
-        x = xd.copy()
-        for _ in range(int(iterations)):
-            r = self.distort_normalised(x) - xd
-            J = self._distortion_jacobian(x)
-            det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
-            det = np.where(np.abs(det) > 1e-12, det, np.nan)
-            dx = (J[:, 1, 1] * r[:, 0] - J[:, 0, 1] * r[:, 1]) / det
-            dy = (J[:, 0, 0] * r[:, 1] - J[:, 1, 0] * r[:, 0]) / det
-            x = x - np.stack([dx, dy], axis=1)
-            if np.all(np.abs(r[good]) < 1e-15) if np.any(good) else True:
-                break
-        residual = np.abs(self.distort_normalised(x) - xd).max(axis=1)
-        good &= np.all(np.isfinite(x), axis=1) & (residual < 1e-9) & \
-            np.all(np.abs(x) < _MAX_NORMALISED, axis=1)
+        # per point in one compiled call (numpy's Newton steps over the array had cost
+        # ~0.36 ms for one marker's four corners, most of them running all iterations)
+        x, good = _kernels.undistort_normalised(
+            np.ascontiguousarray(self.normalised_of_pixels(p.reshape(-1, 2))),
+            self.distortion, int(iterations), _MAX_NORMALISED)
         out = self.pixels_of_normalised(x)
         out[~good] = np.nan
         return out.reshape(shape)

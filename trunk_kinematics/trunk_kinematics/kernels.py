@@ -49,6 +49,65 @@ def pixel_of_normalised(K, xn, yn):
     return K[0, 0] * xn + K[0, 1] * yn + K[0, 2], K[1, 1] * yn + K[1, 2]
 
 
+@njit(cache=True, inline='always')
+def distort_scalar(dist, x, y):
+    """
+    Apply plumb_bob ``dist`` (k1, k2, p1, p2, k3) to one normalised point (x, y).
+
+    CameraModel.distort_normalised's formula, for compiled callers (the estimator's
+    predicted corners, the undistortion below).
+    """
+    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    return (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+            y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y)
+
+
+@njit(cache=True)
+def undistort_normalised(xd, dist, iterations, max_normalised):
+    """
+    Invert plumb_bob at normalised points ``xd (P, 2)``: Newton's method, per point.
+
+    CameraModel.undistort_pixels' method, compiled: from x = xd, Newton steps with
+    the distortion's analytic Jacobian (a step where its determinant is below 1e-12
+    gives NaN) until a step starts from a residual below 1e-15 in both coordinates,
+    at most ``iterations``. Returns x (P, 2) and good (P,): finite input within
+    ``max_normalised`` whose result is finite, within it and reproduces xd to 1e-9.
+    """
+    P = xd.shape[0]
+    out = np.empty((P, 2))
+    good = np.zeros(P, np.bool_)
+    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    for i in range(P):
+        ux, uy = xd[i, 0], xd[i, 1]
+        if not (abs(ux) < max_normalised and abs(uy) < max_normalised):
+            out[i, 0] = out[i, 1] = np.nan        # also NaN input
+            continue
+        x, y = ux, uy
+        for _ in range(iterations):
+            dx_, dy_ = distort_scalar(dist, x, y)
+            rx, ry = dx_ - ux, dy_ - uy
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)      # d radial / d r2
+            j00 = radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
+            j01 = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
+            j11 = radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
+            det = j00 * j11 - j01 * j01
+            if not abs(det) > 1e-12:
+                x = y = np.nan
+                break
+            x, y = x - (j11 * rx - j01 * ry) / det, y - (j00 * ry - j01 * rx) / det
+            if abs(rx) < 1e-15 and abs(ry) < 1e-15:
+                break
+        dx_, dy_ = distort_scalar(dist, x, y)
+        good[i] = (abs(x) < max_normalised and abs(y) < max_normalised
+                   and max(abs(dx_ - ux), abs(dy_ - uy)) < 1e-9)
+        out[i, 0], out[i, 1] = x, y
+    return out, good
+
+
 @njit(cache=True)
 def f_scalar(theta: float) -> float:
     """(cos(theta) - 1) / theta, exact at 0: -sin(theta/2)^2 / (theta/2)."""
@@ -343,6 +402,8 @@ def warm_up() -> None:
     lengths = np.array([0.2, 0.2])
     wrap_scalar(4.0)
     wrap_angles(q)
+    undistort_normalised(np.array([[0.1, -0.2], [np.nan, 0.0]]),
+                         np.array([-0.2, 0.05, 1e-3, -1e-3, 0.0]), 20, 10.0)
     arc_f(q), arc_g(q), arc_df(q), arc_dg(q)
     section_transforms(q, lengths)             # called from Python too (the cold start)
     T = chain_frames(q, lengths)

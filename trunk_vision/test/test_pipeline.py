@@ -1,6 +1,9 @@
 """VisionPipeline: tracking, cold start, filtered estimates on rendered frame sets."""
 
+import dataclasses
+
 import numpy as np
+from numpy.testing import assert_allclose
 import pytest
 from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import CameraRig
@@ -33,6 +36,38 @@ def test_tracked_corners_of_a_rendered_frame_match_the_truth(config):
         seen = {m for m, v in frame.seen().items() if v and m in expected[name]}
         assert seen <= set(det.corners), (name, seen - set(det.corners))
     assert tracked >= 8
+
+
+def test_observations_undistort_every_marker_and_leave_out_those_off_the_lens(config):
+    # all of a camera's markers go through the lens model in one call: each must come
+    # back as its own undistortion, and a marker with a corner beyond the lens' fold
+    # (strong barrel: no inverse there) must be left out, not passed on with a NaN
+    barrel = [dataclasses.replace(c, distortion=[-0.5, 0.0, 0.0, 0.0, 0.0])
+              for c in config.cameras]
+    pipeline = VisionPipeline(config.model(), barrel, config.markers, config.q_ref)
+    cam = barrel[0]
+    K = cam.K
+    rng = np.random.default_rng(11)
+    corners = {}
+    for m in range(1, 6):                  # inside: normalised radius 0.1-0.4
+        xn = rng.uniform(-0.28, 0.28, (4, 2))
+        corners[m] = cam.project_camera(np.column_stack([xn, np.ones(4)]))
+    # distorted radius 0.6: above the fold's 0.544 (r (1 - 0.5 r^2) peaks at r = 0.816)
+    off = corners[5].copy()
+    off[2] = [K[0, 2] + 0.6 * K[0, 0], K[1, 2]]
+    corners[6] = off
+    det = Detection(corners, dict(corners), dict.fromkeys(corners, True), (), {}, False,
+                    DetectionStatus.OK)
+    obs, sigmas = pipeline.observations({cam.name: det})
+    assert sorted(obs[cam.name]) == [1, 2, 3, 4, 5]
+    for m in range(1, 6):
+        assert_allclose(obs[cam.name][m], cam.undistort_pixels(corners[m]), rtol=0,
+                        atol=1e-12)
+        # and it is the ideal pixel: through the lens again, the raw corner
+        ideal = cam.normalised_of_pixels(obs[cam.name][m])
+        assert_allclose(cam.project_camera(np.column_stack([ideal, np.ones(4)])),
+                        corners[m], rtol=0, atol=1e-9)
+    assert set(sigmas[cam.name]) == set(corners)
 
 
 def test_first_frame_set_cold_starts_then_estimates_follow(config):

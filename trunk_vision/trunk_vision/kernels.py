@@ -900,8 +900,7 @@ def expected_corners(q, lengths, sections, local, normals, R0, x0, K, distortion
             cos = (nrm[0] * v0 + nrm[1] * v1 + nrm[2] * v2) / dist
             if not cos > min_cos:
                 continue
-            k1, k2, p1, p2, k3 = distortion[c, 0], distortion[c, 1], distortion[c, 2], \
-                distortion[c, 3], distortion[c, 4]
+            dist = distortion[c]
             w_max = size[c, 0] - 1.0 - margin
             h_max = size[c, 1] - 1.0 - margin
             inside = True
@@ -917,10 +916,7 @@ def expected_corners(q, lengths, sections, local, normals, R0, x0, K, distortion
                     break
                 x = m0 / m2
                 y = m1 / m2
-                r2 = x * x + y * y
-                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-                xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-                yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+                xd, yd = _kin.distort_scalar(dist, x, y)
                 u, v = _kin.pixel_of_normalised(K[c], xd, yd)
                 px[c, m, p, 0] = u
                 px[c, m, p, 1] = v

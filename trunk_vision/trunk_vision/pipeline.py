@@ -326,12 +326,16 @@ class VisionPipeline:
         """Return per camera the undistorted corners and each marker's corner noise (px)."""
         obs, sigmas = {}, {}
         for name, det in detections.items():
-            cam = self.cameras[name]
             obs[name] = {}
-            for m, c in det.corners.items():
-                u = cam.undistort_pixels(c)
-                if np.isfinite(u).all():
-                    obs[name][m] = u
+            ids = list(det.corners)
+            if ids:
+                # every marker of the camera in one call; a marker with a corner that
+                # has no inverse through the lens is left out
+                u = self.cameras[name].undistort_pixels(np.stack([det.corners[m]
+                                                                  for m in ids]))
+                ok = np.isfinite(u).all(axis=(1, 2)).tolist()
+                rows = list(u)
+                obs[name] = {m: rows[k] for k, m in enumerate(ids) if ok[k]}
             sigmas[name] = corner_sigmas(det, self.corner_sigma)
         return obs, sigmas
 

@@ -8,14 +8,15 @@ VisionPipeline`` on each frame set as the shape estimator node does (after a col
 start on the first): the markers tracked from the filter's prediction in every
 camera, undistorted, the warm-started joint fit, the filter's correction. Times
 (medians and p99 over --frames frame sets) for the first design's single camera
-(one_camera.yaml), and for one, two, three and four cameras of the default set, so
-the cost of each extra camera shows. For reference: a full-frame detection of one
-image and a cold start.
+(one_camera.yaml), the same through a real lens's distortion, and for one, two, three
+and four cameras of the default set, so the cost of each extra camera shows. For
+reference: a full-frame detection of one image and a cold start.
 
 Usage: python src/bench_vision.py [--frames 1000]
 """
 
 import argparse
+import dataclasses
 import sys
 import time
 
@@ -24,6 +25,12 @@ from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import CameraRig
 from trunk_vision.detection import MarkerDetector
 from trunk_vision.pipeline import VisionPipeline
+
+REAL_LENS = (0.12136925618707872, -1.0854664722560681, 1.1786843796668460e-04,
+             -4.6240686046485508e-04, 2.9542589406810080)
+"""A real camera's plumb_bob k1, k2, p1, p2, k3: OpenCV's tutorial camera
+(trunk_vision/test/data/real_photos/tutorial_camera_charuco.yml), whose photographs the
+detection tests use. The simulated cameras have none, and a real one always has some."""
 
 
 def _trajectory(model, frames: int, rate: float, seed: int) -> np.ndarray:
@@ -85,6 +92,12 @@ def main(argv=None) -> int:
     qs_one = (0.5 - 0.5 * np.cos(np.pi * u)) * np.array(ONE_CAMERA_GOAL_Q)[None, :]
     t, n = _time_pipeline(one, ['camera'], qs_one, args.rate, args.seed)
     print(f'| the single camera of one_camera.yaml (flags; home to a goal 0.22 m away) '
+          f'| {np.median(t):.3f} | {np.percentile(t, 99):.3f} | - '
+          f'| {n} / {len(t)} |', flush=True)
+    lens = dataclasses.replace(one, cameras=tuple(c.replace(distortion=REAL_LENS)
+                                                  for c in one.cameras))
+    t, n = _time_pipeline(lens, ['camera'], qs_one, args.rate, args.seed)
+    print(f"| the same through a real lens's distortion (REAL_LENS) "
           f'| {np.median(t):.3f} | {np.percentile(t, 99):.3f} | - '
           f'| {n} / {len(t)} |', flush=True)
     qs = _trajectory(model, args.frames, args.rate, args.seed)
