@@ -402,8 +402,10 @@ def warm_up() -> None:
     lengths = np.array([0.2, 0.2])
     wrap_scalar(4.0)
     wrap_angles(q)
-    undistort_normalised(np.array([[0.1, -0.2], [np.nan, 0.0]]),
-                         np.array([-0.2, 0.05, 1e-3, -1e-3, 0.0]), 20, 10.0)
+    # a CameraModel's distortion is read-only, which numba compiles apart
+    lens = np.array([-0.2, 0.05, 1e-3, -1e-3, 0.0])
+    lens.setflags(write=False)
+    undistort_normalised(np.array([[0.1, -0.2], [np.nan, 0.0]]), lens, 20, 10.0)
     arc_f(q), arc_g(q), arc_df(q), arc_dg(q)
     section_transforms(q, lengths)             # called from Python too (the cold start)
     T = chain_frames(q, lengths)

@@ -1,5 +1,7 @@
 """The compiled detection kernels against direct computations."""
 
+import dataclasses
+
 from builtin_interfaces.msg import Time
 import cv2
 import numpy as np
@@ -87,20 +89,25 @@ def test_after_warm_up_the_node_s_frames_compile_nothing():
 def _new_signatures_of_the_node_s_frames():
     warm_up()
     before = compiled_signatures(kernels, kin)
-    config = RobotConfig.from_yaml()
-    model = config.model()
-    rig = CameraRig.from_config(config, noise_sigma=1.0, seed=3)
-    pipeline = VisionPipeline.from_config(config)
-    q = model.sample_q(np.random.default_rng(3), bend=0.3)
-    for k in range(4):
-        images = {}
-        for name, frame in rig.render_all(q, labels=False).items():
-            # as the node reads them: from the serialized message
-            raw = serialize_message(image_msg(frame.image, Time(), name))
-            images[name], _, problem = mono_from_raw(raw)
-            assert problem is None and not images[name].flags.writeable
-        pipeline.add_command(0.01 * k, np.zeros(model.n_joints))
-        pipeline.step(0.01 * k, images)
-        for name, image in images.items():
-            pipeline.search(name, image, 0.01 * k)
+    plain = RobotConfig.from_yaml()
+    # and through a lens (the simulated cameras have none; a real one always has)
+    lens = dataclasses.replace(plain, cameras=tuple(
+        c.replace(distortion=[-0.12, 0.03, 0.002, -0.001, 0.01]) for c in plain.cameras))
+    for config in (plain, lens):
+        model = config.model()
+        rig = CameraRig.from_config(config, noise_sigma=1.0, seed=3)
+        pipeline = VisionPipeline.from_config(config)
+        q = model.sample_q(np.random.default_rng(3), bend=0.3)
+        for k in range(4):
+            images = {}
+            for name, frame in rig.render_all(q, labels=False).items():
+                # as the node reads them: from the serialized message
+                raw = serialize_message(image_msg(frame.image, Time(), name))
+                images[name], _, problem = mono_from_raw(raw)
+                assert problem is None and not images[name].flags.writeable
+            pipeline.add_command(0.01 * k, np.zeros(model.n_joints))
+            out = pipeline.step(0.01 * k, images)
+            assert k == 0 or out.q is not None, out.status
+            for name, image in images.items():
+                pipeline.search(name, image, 0.01 * k)
     return new_signatures(before, compiled_signatures(kernels, kin))
