@@ -30,6 +30,8 @@ EST_FRAME_SETS = 'frame sets'
 EST_PUBLISHED = 'published'
 """Estimates published."""
 EST_COLD_STARTS = 'cold starts'
+EST_REACQUISITIONS = 're-acquisitions (no estimate for reacquire_after)'
+"""Times the estimator started again from a full-frame detection, lost."""
 EST_SETS_INCOMPLETE = 'sets incomplete'
 EST_TIME_MEDIAN = 'time per frame set median (ms)'
 EST_TIME_P99 = 'time per frame set p99 (ms)'

@@ -70,6 +70,43 @@ def test_observations_undistort_every_marker_and_leave_out_those_off_the_lens(co
     assert set(sigmas[cam.name]) == set(corners)
 
 
+@pytest.mark.parametrize('forward', [True, False])
+def test_a_robot_that_jumped_is_found_again_after_reacquire_after(config, forward):
+    # The fuzz campaign restarted its simulator with the robot bent here: the robot
+    # jumped home in one frame. Tracking and the search look only for the markers the
+    # prior predicts, so the estimator withheld every estimate from then on. Without
+    # an estimate for reacquire_after it starts again (full-frame detection, cold
+    # start) and finds the robot; either way round.
+    model = config.model()
+    bent = np.array([-2.083, -0.672, -1.929, -0.743, 1.378, 1.215, 0.288, -1.376])
+    home = np.zeros(model.n_joints)
+    before, after = (bent, home) if forward else (home, bent)
+    rig = CameraRig.from_config(config, noise_sigma=1.0, seed=2)
+    images = [{n: r.image for n, r in rig.render_all(q, labels=False).items()}
+              for q in (before, after)]
+    dt = 0.01
+    for reacquire_after in (0.0, 0.3):
+        pipeline = VisionPipeline.from_config(config, reacquire_after=reacquire_after)
+        found = None
+        for k in range(100):
+            t = k * dt
+            pipeline.add_command(t, np.zeros(model.n_joints))
+            out = pipeline.step(t, images[k >= 20])
+            if k == 19:
+                assert out.q is not None and np.abs(out.q - before).max() < 0.01
+            if k >= 20 and out.q is not None and np.abs(out.q - after).max() < 0.01:
+                found = t if found is None else found
+        if reacquire_after == 0.0:
+            # never started again: the prior stays where the robot was
+            assert found is None and pipeline.reacquisitions == 0
+        else:
+            assert pipeline.reacquisitions >= 1
+            # after the jump the prediction coasts until its uncertainty reaches the
+            # bound (0.2 s here), then reacquire_after passes, then the cold start's
+            # frame set (found at 0.71-0.73 s, the jump at 0.2 s)
+            assert found is not None and found - 0.2 <= 0.3 + 0.3 + 2 * dt, found
+
+
 def test_first_frame_set_cold_starts_then_estimates_follow(config):
     model = config.model()
     rng = np.random.default_rng(6)

@@ -6,6 +6,8 @@ in threads of their own, off the tracking path) and for the in-process lockstep
 evaluation (which runs them one after another, on the same frame set). Per frame set
 at time t:
 
+0. ``reacquire_if_lost(t)``: when no estimate has been published for
+   ``reacquire_after`` s, start again as at the start (step 1 then gives None).
 1. ``prior(t)``: q predicted at t by the state filter from the commanded q dot (or
    the last fit without the filter); None before the first successful cold start.
 2. ``expected(prior)``: per camera, the raw corners of the markers it should see.
@@ -59,6 +61,15 @@ bench_vision's motion through the default set (1500 frame sets at 200 Hz), 2-4 %
 the searches found a marker that tracking could take on, and the rests cut the
 searches from 585 to 206 (553 to 298 on another seed) with the same estimates.
 Tracking's own tries (RETRY_LOST_S) go on while a marker rests."""
+REACQUIRE_AFTER_S = 0.5
+"""Default of ``reacquire_after`` (s of the frames' stamps): no estimate published for
+this long, and the pipeline starts again from a full-frame detection and a cold start.
+Tracking and the search look only for the markers the prior predicts, so a prior far
+from the robot (it was moved while no camera saw it, or jumped) stays wrong: after the
+fuzz campaign's simulator restart the estimator withheld every estimate for good, and
+the pipeline fed the frames of one shape and then another never estimated again. The
+controller halts after its input_timeout (0.1 s) without estimates, so a robot that is
+lost for this long is standing still."""
 
 
 @dataclass
@@ -97,6 +108,9 @@ class VisionPipeline:
         The StateFilter's.
     corner_sigma, restart_px
         The MultiCameraEstimator's.
+    reacquire_after : float
+        Start again after this long without a published estimate (s of the stamps; 0:
+        never), ``reacquire_if_lost``.
 
     """
 
@@ -104,7 +118,8 @@ class VisionPipeline:
                  q_ref=None, references=None, method: str = 'refined', use_filter: bool = True,
                  publish_partial: bool = False, process_std=(0.02, 0.05),
                  max_position_std: float = 0.005, command_timeout: float = 0.1,
-                 corner_sigma: float = 0.1, restart_px: float = RESTART_PX) -> None:
+                 corner_sigma: float = 0.1, restart_px: float = RESTART_PX,
+                 reacquire_after: float = REACQUIRE_AFTER_S) -> None:
         self.model = model
         self.markers = markers
         self.cameras: Dict[str, CameraModel] = {c.name: c for c in cameras}
@@ -135,6 +150,11 @@ class VisionPipeline:
         self.searches: Dict[str, int] = dict.fromkeys(self.cameras, 0)
         """Camera -> full-frame searches run."""
         self._last_search: Dict[str, float] = {}
+        self.reacquire_after = float(reacquire_after)
+        self.reacquisitions = 0
+        """Times the pipeline started again, lost (``reacquire_if_lost``)."""
+        self._good_at: Optional[float] = None
+        """Stamp of the last estimate published, or of the last (re)start."""
 
     @classmethod
     def from_config(cls, config, **options) -> 'VisionPipeline':
@@ -162,10 +182,16 @@ class VisionPipeline:
         self.estimator = self.make_estimator()
         self.estimator.q_prev = q_prev
 
-    def reset(self) -> None:
-        """Forget everything: the next frame set is searched and cold-started."""
+    def reset(self, keep_commands: bool = False) -> None:
+        """
+        Forget everything: the next frame set is searched and cold-started.
+
+        With ``keep_commands`` the filter keeps the commanded q dot (a re-acquisition:
+        the cold start's fit is predicted to the newest frame set with them).
+        """
         self.estimator.reset()
-        self.filter.reset()
+        self.filter.reset(keep_commands=keep_commands)
+        self._good_at = None
         self.reacquired = {n: {} for n in self.cameras}
         self.lost = {n: () for n in self.cameras}
         self.weak = {n: set() for n in self.cameras}
@@ -177,6 +203,27 @@ class VisionPipeline:
     def add_command(self, t: float, qdot: np.ndarray) -> None:
         """Give the filter the q dot commanded at t (trunk/velocity_command)."""
         self.filter.add_command(t, qdot)
+
+    def reacquire_if_lost(self, t: float) -> bool:
+        """
+        Start again when no estimate has been published for ``reacquire_after`` (True).
+
+        Measured in the frame sets' stamps from the last estimate published, or from
+        the last start: a robot that cannot be estimated yet is tried again every
+        ``reacquire_after``. Starting again forgets the filter's state and the
+        tracking's (not the commands), so that ``prior`` gives None, the next frame
+        set is detected full-frame and a cold start fits it, as at the very start.
+        """
+        if self.reacquire_after <= 0.0 or self._good_at is None:
+            return False
+        if t < self._good_at:
+            self._good_at = t            # stamps that went back: measured from here
+            return False
+        if t - self._good_at <= self.reacquire_after:
+            return False
+        self.reset(keep_commands=True)
+        self.reacquisitions += 1
+        return True
 
     def prior(self, t: float) -> Optional[np.ndarray]:
         """Return q predicted at t for tracking: the filter's, or the last fit's."""
@@ -367,12 +414,20 @@ class VisionPipeline:
             # the correction leaves the filter at the later of t and its time
             out = self.filter.predict(t) if self.filter.time is None or \
                 t > self.filter.time else self.filter.current()
+            if out.valid:
+                self._published(t)
             return FrameEstimate(out.q.copy() if out.valid else None, out.status.value, out)
         if fit is None:
             return FrameEstimate(None, 'no fit')
         ok = fit.status is EstimateStatus.OK or (
             fit.status is EstimateStatus.PARTIAL and self.publish_partial)
+        if ok:
+            self._published(t)
         return FrameEstimate(fit.q.copy() if ok else None, fit.status.value)
+
+    def _published(self, t: float) -> None:
+        """Note an estimate published at t (the re-acquisition's clock)."""
+        self._good_at = t if self._good_at is None else max(self._good_at, t)
 
     def cold_fit(self, observations, sigmas) -> Optional[ShapeEstimate]:
         """
@@ -404,6 +459,7 @@ class VisionPipeline:
         self.filter.reset(keep_commands=True)
         self.filter.correct(t, fit)
         self.estimator.q_prev = fit.q.copy()
+        self._published(t)                # a start: lost from here if nothing follows
         return True
 
     def cold(self, t: float, observations, sigmas) -> bool:
@@ -427,6 +483,7 @@ class VisionPipeline:
         while its cold thread runs).
         """
         last = self._last_search
+        self.reacquire_if_lost(t)
         prior = self.prior(t)
         dets = {}
         if corners is not None:

@@ -20,7 +20,9 @@ uncertainty grows, and the estimate is published while every section end's posit
 std stays within ``max_position_std``. Cold starts (no prior yet, or a warm fit that
 does not reach the data) and the full-frame search for lost markers run in threads
 of their own, never in the intake and never in the tracking path; until a cold start
-succeeds the estimate is withheld.
+succeeds the estimate is withheld. With no estimate published for
+``reacquire_after`` (the robot moved where the prior no longer finds it), the node
+starts again as at its start: a full-frame detection and a cold start.
 
 Subscriptions
 -------------
@@ -55,10 +57,10 @@ markers tracked and lost (``<camera> markers lost by id``: "id: frame sets, ..."
 ``<camera> markers lost (<why>)``: why tracking did not confirm a marker, counted also
 where the window around its prediction then found it, and "not tried again yet" for
 frame sets a lost marker rested without a try); time per frame set; cold starts;
-frames without a valid estimate and why; with ``cpu_by_stage``, the worker thread's
-CPU per frame set in each stage (``worker CPU per frame set by stage (us)``: "stage:
-us, ...", over ``worker CPU by stage: frame sets``; thread CPU time, so a stage is not
-charged the time the thread stood preempted in it).
+re-acquisitions; frames without a valid estimate and why; with ``cpu_by_stage``, the
+worker thread's CPU per frame set in each stage (``worker CPU per frame set by stage
+(us)``: "stage: us, ...", over ``worker CPU by stage: frame sets``; thread CPU time, so
+a stage is not charged the time the thread stood preempted in it).
 
 Services
 --------
@@ -114,7 +116,7 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector,
 from .detection import LOST_PREFIX
 from .estimator import Method, RESTART_PX
 from .kernels import warm_up
-from .pipeline import VisionPipeline
+from .pipeline import REACQUIRE_AFTER_S, VisionPipeline
 from .reference import load_reference, save_reference
 
 NEWEST_ONLY = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -170,6 +172,11 @@ ESTIMATOR_NODE_PARAMETERS = ParamTable([
               'search for lost markers yields the CPU to tracking and to the other '
               'processes of the host, and takes what is left.', read_only=True,
               range=(0, 19)),
+    ParamSpec('reacquire_after', ParamType.FLOAT, REACQUIRE_AFTER_S,
+              'With no estimate published for this long (s of the stamps), start again '
+              'from a full-frame detection and a cold start, and again every this long '
+              'while none comes: the prediction no longer finds a robot that moved '
+              'unseen. 0: never.', range=(0.0, 3600.0)),
     ParamSpec('corner_sigma', ParamType.FLOAT, 0.1,
               'Corner noise (px) assumed for the fit covariance.', read_only=True,
               range=(1e-4, 100.0)),
@@ -266,7 +273,8 @@ class ShapeEstimatorNode(Node):
             references=references, method=p('method'), use_filter=self.use_filter,
             publish_partial=p('publish_partial'), process_std=tuple(p('process_std')),
             max_position_std=p('max_position_std'), command_timeout=p('command_timeout'),
-            corner_sigma=p('corner_sigma'), restart_px=p('restart_px'))
+            corner_sigma=p('corner_sigma'), restart_px=p('restart_px'),
+            reacquire_after=p('reacquire_after'))
         self.slots: Dict[str, _CameraSlot] = {}
         for cam in self.config.cameras:
             slot = _CameraSlot(cam)
@@ -478,6 +486,9 @@ class ShapeEstimatorNode(Node):
         self.values.update(changes)
         if 'cpu_by_stage' in changes:
             self.cpu.set_enabled(changes['cpu_by_stage'])
+        if 'reacquire_after' in changes:
+            with self._lock:
+                self.pipeline.reacquire_after = float(changes['reacquire_after'])
 
     def on_capture_reference(self, request, response):
         """Make the next frame set the reference images (at q_ref)."""
@@ -565,6 +576,7 @@ class ShapeEstimatorNode(Node):
         self.counts[diagnostic_names.EST_FRAME_SETS] += 1
         cpu = self.cpu
         with self._lock:
+            self.pipeline.reacquire_if_lost(t)
             prior = self.pipeline.prior(t)
         expected = None if prior is None else self.pipeline.expected(prior)
         cpu.mark('predict')
@@ -749,6 +761,7 @@ class ShapeEstimatorNode(Node):
         elif drops:
             message = 'malformed input dropped'
         values = dict(self.counts)
+        values[diagnostic_names.EST_REACQUISITIONS] = self.pipeline.reacquisitions
         values.update({
             diagnostic_names.EST_TIME_MEDIAN: float(np.median(times)) if times.size else 0.0,
             diagnostic_names.EST_TIME_P99: float(np.percentile(times, 99))

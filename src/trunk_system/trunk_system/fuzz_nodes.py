@@ -899,7 +899,8 @@ def _why_no_estimate(watch: Watch) -> str:
         est = dict(watch.diagnostics.get(d.ESTIMATOR, {}))
         sim = dict(watch.diagnostics.get(d.SIMULATOR, {}))
     said = {k: v for k, v in est.items()
-            if k.startswith('no estimate') or k.startswith('cold starts') or k == d.STATUS}
+            if k.startswith('no estimate') or k.startswith('cold starts')
+            or k in (d.STATUS, d.EST_REACQUISITIONS)}
     return (f'its last diagnostics {said or "none"}; the simulator draws '
             f'{sim.get("obstacles", "?")} obstacles; the true q {_true_q(watch)}')
 
