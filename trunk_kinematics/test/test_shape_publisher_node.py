@@ -6,6 +6,7 @@ import numpy as np
 from numpy.testing import assert_allclose
 import pytest
 from rclpy.parameter import Parameter
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from trunk_kinematics import load_parameters, matrix_from_quaternion, TrunkModel
 from trunk_kinematics.ros_interface import make_joint_state, RELIABLE_QOS
@@ -90,6 +91,41 @@ def test_malformed_joint_states_are_dropped(ros):
     pub.publish(make_joint_state(names, Time(sec=1), position=np.zeros(8)))
     assert ros.spin_until(lambda: len(tips) == 1, timeout=5.0)
     assert tips[0].pose.position.z == pytest.approx(node.model.total_length)
+
+
+def test_at_most_max_rate_shapes_per_second_of_stamps(ros):
+    # the estimator's 955 Hz is more than the node can draw (about 2 ms a shape): it
+    # publishes at most max_rate per second of the stamps, and a stamp before the
+    # last one published (a replay started again) is published at once
+    node = ros.add(ShapePublisher(context=ros.context, parameter_overrides=_overrides()
+                                  + [Parameter('max_rate', value=60.0)]))
+    probe = ros.node('probe')
+    tips = []
+    probe.create_subscription(PoseStamped, 'trunk/tip_pose', tips.append, RELIABLE_QOS)
+    assert ros.spin_until(lambda: node.tip_pub.get_subscription_count() >= 1)
+    names = node.model.joint_names()
+
+    def feed(ms):
+        for t in ms:
+            stamp = Time(sec=5 + t // 1000, nanosec=(t % 1000) * 1_000_000)
+            node.on_joint_state(serialize_message(make_joint_state(names, stamp,
+                                                                   position=np.zeros(8))))
+
+    feed(range(0, 101))                       # 1 kHz for 0.1 s
+    # 0, then the first stamp at least 1/60 s after the last one published
+    want = [0, 17, 34, 51, 68, 85]
+    feed([40])                                # back before the last one: published
+    want.append(40)
+    assert ros.spin_until(lambda: len(tips) == len(want), timeout=5.0)
+    ros.spin_for(0.1)
+    got = [(m.header.stamp.sec - 5) * 1000 + m.header.stamp.nanosec // 1_000_000 for m in tips]
+    assert got == want
+    assert (node.received, node.published, node.skipped) == (102, 7, 95)
+    # 0: every one
+    assert node.set_parameters([Parameter('max_rate', value=0.0)])[0].successful
+    feed([41, 42, 43])
+    assert ros.spin_until(lambda: len(tips) == len(want) + 3, timeout=5.0)
+    assert node.skipped == 95
 
 
 def test_bad_robot_description_refuses_to_start(ros):

@@ -4,15 +4,19 @@ shape_publisher: the shape of the trunk for a joint vector q.
 Subscriptions
 -------------
 trunk/joint_states (sensor_msgs/JointState, position = q, names phi1, kappa1, ...),
-reliable depth 10.
+reliable depth 10, taken as bytes and read by ``JointStateDecoder`` (rclpy's
+deserialisation for any other layout).
 
 Publications
 ------------
 trunk/tip_pose (geometry_msgs/PoseStamped): tip frame T_0^N in trunk_base.
 trunk/section_poses (geometry_msgs/PoseArray): section end frames T_0^1..T_0^N.
 trunk/markers (visualization_msgs/MarkerArray): backbone LINE_STRIP and plates.
-/diagnostics (diagnostic_msgs/DiagnosticArray): messages in, dropped and why.
-Every output carries the JointState's stamp.
+/diagnostics (diagnostic_msgs/DiagnosticArray): messages in, published, skipped for
+max_rate, dropped and why.
+Every output carries the JointState's stamp. At most ``max_rate`` shapes per second of
+the stamps are published: a JointState stamped less than 1 / max_rate after the last
+one published is skipped (one stamped before it, a replay started again, is not).
 
 Parameters
 ----------
@@ -20,6 +24,7 @@ The shared robot description (section_lengths, max_bend, marker_size, ...; read
 only, from the /** section of the params file), and the table
 SHAPE_PUBLISHER_PARAMETERS:
 points_per_section (int, 1..200): backbone samples per section in the markers.
+max_rate (Hz, 0: every JointState): the most shapes published per second of stamps.
 diagnostics_period (s, read only): how often /diagnostics is published.
 Bad or unknown start values stop the node with one line naming the parameter.
 
@@ -40,13 +45,19 @@ from . import diagnostic_names
 from .kernels import warm_up
 from .params import ParamSpec, ParamTable, ParamType
 from .ros_interface import (declare_robot_parameters, declare_table, diagnostic_array,
-                            DropCounter, joint_state_vector, pose_array, pose_stamped,
+                            DropCounter, JointStateDecoder, pose_array, pose_stamped,
                             refuse_unknown_parameters, RELIABLE_QOS, shape_markers, spin_node,
                             watch_table)
 
 SHAPE_PUBLISHER_PARAMETERS = ParamTable([
     ParamSpec('points_per_section', ParamType.INT, 10,
               'Backbone samples per section in trunk/markers.', range=(1, 200)),
+    ParamSpec('max_rate', ParamType.FLOAT, 60.0,
+              'Publish the shape of at most this many JointStates per second of their '
+              'stamps (Hz; 0: every one). A display draws at its own rate, and one shape '
+              "costs about 2 ms of CPU: at the camera's 955 Hz more than a core. The "
+              "estimator publishes trunk/tip_pose and trunk/section_poses at the camera's "
+              'rate itself.', range=(0.0, 1e5)),
     ParamSpec('diagnostics_period', ParamType.FLOAT, 1.0, 'Period of /diagnostics (s).',
               read_only=True, range=(0.01, 3600.0)),
 ])
@@ -66,10 +77,14 @@ class ShapePublisher(Node):
         self.parameter_table = SHAPE_PUBLISHER_PARAMETERS   # the README's rows
         values = declare_table(self, SHAPE_PUBLISHER_PARAMETERS)
         self.points_per_section = values['points_per_section']
+        self.max_rate = values['max_rate']
         watch_table(self, SHAPE_PUBLISHER_PARAMETERS, self._apply)
         refuse_unknown_parameters(self)
         self.received = 0
         self.published = 0
+        self.skipped = 0
+        self._last_ns = None            # stamp of the last shape published (ns)
+        self.decoder = JointStateDecoder(self.names, 'position')
         self.drops = DropCounter(self, 'joint_states')
         self.tip_pub = self.create_publisher(PoseStamped, 'trunk/tip_pose', RELIABLE_QOS)
         self.sections_pub = self.create_publisher(PoseArray, 'trunk/section_poses',
@@ -77,32 +92,37 @@ class ShapePublisher(Node):
         self.markers_pub = self.create_publisher(MarkerArray, 'trunk/markers', RELIABLE_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
         self.create_subscription(JointState, 'trunk/joint_states', self.on_joint_state,
-                                 RELIABLE_QOS)
+                                 RELIABLE_QOS, raw=True)
         self.create_timer(values['diagnostics_period'], self.publish_diagnostics)
         self.get_logger().info(
             f'shape_publisher: {self.model.n_sections} sections, '
             f'{self.model.total_length:.3f} m')
 
     def _apply(self, changes: dict) -> None:
-        """After set: take the new sampling."""
+        """After set: take the new sampling and rate."""
         self.points_per_section = changes.get('points_per_section', self.points_per_section)
+        self.max_rate = changes.get('max_rate', self.max_rate)
 
-    def on_joint_state(self, msg: JointState) -> None:
-        """Publish the shape of one q; drop malformed messages (nothing raises)."""
+    def on_joint_state(self, raw: bytes) -> None:
+        """Publish the shape of one q (a serialized JointState); drop malformed ones."""
         self.received += 1
         try:
-            self._publish_shape(msg)
+            self._publish_shape(raw)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             self.drops.drop_error(err)
 
-    def _publish_shape(self, msg: JointState) -> None:
-        stamp = msg.header.stamp
+    def _publish_shape(self, raw: bytes) -> None:
+        stamp, q, problem = self.decoder.decode(raw)
         if stamp.sec < 0 or stamp.nanosec >= 10 ** 9:
             self.drops.drop('malformed stamp')
             return
-        q, problem = joint_state_vector(msg, self.names)
         if problem is not None:
             self.drops.drop(problem.value)
+            return
+        stamp_ns = stamp.sec * 10 ** 9 + stamp.nanosec
+        if self.max_rate > 0.0 and self._last_ns is not None and \
+                0 <= stamp_ns - self._last_ns < 1e9 / self.max_rate:
+            self.skipped += 1
             return
         frames = self.model.frames(q)
         backbone = self.model.backbone(q, self.points_per_section)
@@ -114,6 +134,7 @@ class ShapePublisher(Node):
         self.markers_pub.publish(shape_markers(
             frames, backbone, stamp, self.config.markers, self.config.body_radius))
         self.published += 1
+        self._last_ns = stamp_ns
 
     def publish_diagnostics(self) -> None:
         """Publish counts of messages in, published and dropped."""
@@ -121,7 +142,8 @@ class ShapePublisher(Node):
         self.diag_pub.publish(diagnostic_array(
             self, diagnostic_names.SHAPE_PUBLISHER, level,
             'ok' if self.drops.total == 0 else 'malformed joint states dropped',
-            {'received': self.received, 'published': self.published},
+            {'received': self.received, 'published': self.published,
+             'skipped (max_rate)': self.skipped},
             extra=self.drops.key_values()))
 
 
