@@ -5,12 +5,15 @@ import subprocess
 import sys
 
 import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from trunk_kinematics import load_parameters, testing
 from trunk_kinematics.params import ParamError, ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_interface import (declare_table, refuse_unknown_parameters,
-                                            RemoteParameters, watch_table)
+                                            RemoteParameters, spin_node, watch_table)
 from trunk_kinematics.testing import RosHarness
 
 TABLE = ParamTable([
@@ -151,3 +154,34 @@ def test_a_missing_or_unparsable_params_file_is_one_line_and_status_2(tmp_path, 
     assert done.returncode == 2, done.stderr
     lines = [ln for ln in (done.stdout + done.stderr).splitlines() if ln.strip()]
     assert len(lines) == 1 and 'refusing to start: --params-file' in lines[0], lines
+
+
+class _RacingExecutor(SingleThreadedExecutor):
+    """Raises what rclpy raises when a signal shuts the context down as it builds a wait set."""
+
+    def __init__(self, shut_down: bool) -> None:
+        super().__init__()
+        self.shut_down = shut_down
+
+    def spin(self) -> None:
+        if self.shut_down:
+            rclpy.shutdown()
+        raise _rclpy.RCLError('failed to initialize wait set: the given context is not valid')
+
+
+def test_a_shutdown_that_races_the_wait_set_ends_the_node_cleanly(monkeypatch):
+    # seen on SIGTERM after the fuzz campaign: a traceback and status 1 instead of 0
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(testing.test_domain_id('spin race')))
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    made = []
+
+    def factory():
+        made.append(Node('racing'))
+        return made[-1]
+
+    assert spin_node(factory, [], lambda: _RacingExecutor(True)) == 0
+    assert made and not rclpy.ok()
+    # the same error while the context is still up is a real fault: it is raised
+    with pytest.raises(_rclpy.RCLError):
+        spin_node(factory, [], lambda: _RacingExecutor(False))
+    assert not rclpy.ok()            # and the context is shut down on the way out

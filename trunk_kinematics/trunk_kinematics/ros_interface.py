@@ -829,7 +829,8 @@ def spin_node(node_factory: Callable[[], Any], args=None, executor_factory=None)
     reported in one line and the process exits with status 2: a node whose
     construction raises anything (a ParamError naming the parameter, a ValueError of
     a core, rclpy's parameter exceptions), or an rclpy.init that fails (a missing or
-    unparsable --params-file).
+    unparsable --params-file). A shutdown (SIGINT, SIGTERM) ends it with status 0,
+    also when it races the executor's wait set.
     """
     logger = rclpy.logging.get_logger('trunk')
     problem = _params_file_problem(sys.argv if args is None else args)
@@ -857,6 +858,13 @@ def spin_node(node_factory: Callable[[], Any], args=None, executor_factory=None)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except _rclpy.RCLError:
+        # the signal handler shuts the context down from another thread: an executor
+        # building its wait set just then raises RCLError ('the given context is not
+        # valid'), a known race of rclpy (ros2/rclpy#398, ros2/ros2cli#854), not a
+        # fault of the node. Seen on SIGTERM after the fuzz campaign.
+        if rclpy.ok():
+            raise
     finally:
         for node in nodes:
             node.destroy_node()
