@@ -873,6 +873,15 @@ def _answers(nodes, watch: Watch, result: CampaignResult, t_end: float,
         return watch.since('trunk/joint_states', t_world)
 
     result.answers['estimator estimates'] = wait_until(lambda: len(estimates()) >= 5, 60.0)
+    if result.answers['estimator estimates']:
+        # a robot moved home in one frame leaves the estimator's prior behind: it is
+        # found again by a re-acquisition (the count is of the whole campaign)
+        t = time.monotonic() - t_world
+        with watch.lock:
+            said = watch.diagnostics.get(diagnostic_names.ESTIMATOR, {})
+            again = said.get(diagnostic_names.EST_REACQUISITIONS, '?')
+        log(f'[fuzz] the estimator answered {t:.1f} s after the restart '
+            f'(re-acquisitions so far: {again})')
 
     def answered(topic: str) -> bool:
         stamps = {s for _, (s, _) in estimates()}
