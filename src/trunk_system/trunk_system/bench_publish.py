@@ -20,8 +20,10 @@ median, p90 and p99 of the time ``publish()`` took. The writer holds the interpr
 for that time (rclpy's publish does not release it). This is the cost that running
 the estimator and the controller in one process saves on each of the two messages
 (README, "The closed loop in real time"). Then what reading one JointState costs
-its node: rclpy's conversion and checks against ``JointStateDecoder``. Figures only;
-no asserts.
+its node: rclpy's conversion and checks against ``JointStateDecoder``; and what the
+shape publisher spends on each estimate at the camera's rate (in-process calls of its
+callback, no reader of its outputs), with ``max_rate`` 0 (every shape) and its
+default. Figures only; no asserts.
 """
 
 import argparse
@@ -173,6 +175,52 @@ def reading_costs(messages: int) -> Dict[str, Dict[str, float]]:
     return out
 
 
+def shape_publisher_costs(messages: int, rate: float = 955.0) -> Dict[float, Dict[str, float]]:
+    """
+    Return the shape publisher's CPU per JointState (us) and shapes published, by max_rate.
+
+    JointStates of a bent q stamped at ``rate`` (serialized, as the node takes them)
+    go to its callback in this thread; its thread CPU time per message, over
+    ``messages`` after WARMUP. ROS_DOMAIN_ID must be set (apply_dds_environment).
+    """
+    import numpy as np
+    import rclpy
+    from builtin_interfaces.msg import Time as TimeMsg
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+    from rclpy.serialization import serialize_message
+    from trunk_kinematics.ros_interface import make_joint_state
+    from trunk_kinematics.shape_publisher_node import (SHAPE_PUBLISHER_PARAMETERS,
+                                                       ShapePublisher)
+
+    out = {}
+    for max_rate in (0.0, SHAPE_PUBLISHER_PARAMETERS['max_rate'].default):
+        context = Context()
+        rclpy.init(context=context)
+        try:
+            node = ShapePublisher(context=context, parameter_overrides=[
+                Parameter('max_rate', value=float(max_rate))])
+            q = np.tile([0.4, 1.5], node.model.n_sections)
+            raws = []
+            for k in range(WARMUP + messages):
+                ns = 10 ** 9 + int(k * 1e9 / rate)
+                raws.append(serialize_message(make_joint_state(
+                    node.names, TimeMsg(sec=ns // 10 ** 9, nanosec=ns % 10 ** 9),
+                    position=q)))
+            for raw in raws[:WARMUP]:
+                node.on_joint_state(raw)
+            published = node.published
+            t0 = time.thread_time()
+            for raw in raws[WARMUP:]:
+                node.on_joint_state(raw)
+            out[max_rate] = {'cpu': (time.thread_time() - t0) / messages * 1e6,
+                             'published': node.published - published}
+            node.destroy_node()
+        finally:
+            rclpy.try_shutdown(context=context)
+    return out
+
+
 def main(argv: Sequence[str] = None) -> int:
     """Print the table (or, with --reader, be one reader process)."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
@@ -208,6 +256,13 @@ def main(argv: Sequence[str] = None) -> int:
     print('|---|---|---|---|')
     for name, r in reading_costs(args.messages).items():
         print(f"| {name} | {r['median']:.1f} | {r['p90']:.1f} | {r['p99']:.1f} |")
+    print(f'\nThe shape publisher at 955 Hz of estimates ({args.messages} JointStates to its '
+          'callback, no reader of its outputs)\n')
+    print('| max_rate (Hz) | CPU per JointState (us) | shapes published |')
+    print('|---|---|---|')
+    for max_rate, r in shape_publisher_costs(args.messages).items():
+        print(f"| {max_rate:g}{' (default)' if max_rate else ''} | {r['cpu']:.1f} "
+              f"| {r['published']} |")
     return 0
 
 
