@@ -186,6 +186,43 @@ def test_the_search_for_lost_markers_runs_at_most_every_search_period(ros):
     assert len(done) <= len(THREE) * ((t_end - t_start) / period + 1)
 
 
+def test_a_robot_that_jumped_is_estimated_again_after_reacquire_after(ros):
+    # the robot moves from the fuzz campaign's bent pose to Q between two frame sets:
+    # the prediction no longer finds it (VisionPipeline's test: it would never be
+    # estimated again), and starting again does (reacquire_after, set while running)
+    cfg = _config()
+    model = cfg.model()
+    node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides()))
+    assert node.set_parameters([Parameter('reacquire_after', value=0.2)])[0].successful
+    assert node.pipeline.reacquire_after == 0.2
+    feed = _Feed(ros, cfg)
+    feed.wait_matched()
+    bent = np.array([-2.083, -0.672, -1.929, -0.743, 1.378, 1.215, 0.288, -1.376])
+    step = 20_000_000                              # 20 ms of stamps a frame set
+
+    def frame(q, k):
+        feed.frame(q, 50 + step * k // 10 ** 9, step * k % 10 ** 9)
+        ros.spin_for(0.03)
+
+    def seen(q, since):
+        tip = model.tip_frame(q)[:3, 3]
+        return any(np.linalg.norm(model.tip_frame(_q_of(node, m))[:3, 3] - tip) < 1e-3
+                   for m in feed.got[since:])
+
+    k = 0
+    while not seen(bent, 0) and k < 100:
+        frame(bent, k)
+        k += 1
+    assert seen(bent, 0), 'no estimate of the bent pose'
+    n_before = len(feed.got)
+    for j in range(50):                            # 1 s of stamps
+        frame(Q, k + j)
+        if seen(Q, n_before):
+            break
+    assert seen(Q, n_before), (node.pipeline.reacquisitions, node.last_status)
+    assert node.pipeline.reacquisitions >= 1
+
+
 def test_diagnostics_say_which_marker_tracking_lost_and_why(ros):
     cfg = _config()
     node = ros.add(ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides()))
