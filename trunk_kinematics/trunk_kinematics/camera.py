@@ -217,15 +217,12 @@ class CameraModel:
 
     def distort_normalised(self, xn: np.ndarray) -> np.ndarray:
         """Apply plumb_bob to normalised image coordinates (..., 2)."""
+        xn = np.asarray(xn, dtype=float)
         if not self.has_distortion:
-            return np.asarray(xn, dtype=float)
-        k1, k2, p1, p2, k3 = self.distortion
-        x, y = xn[..., 0], xn[..., 1]
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        return np.stack([xd, yd], axis=-1)
+            return xn
+        out = _kernels.distort_points(np.ascontiguousarray(xn.reshape(-1, 2)),
+                                      self.distortion)
+        return out.reshape(xn.shape)
 
     def pixels_of_normalised(self, xn: np.ndarray) -> np.ndarray:
         """Return pixels (..., 2) of normalised coordinates (..., 2) through K (skew too)."""

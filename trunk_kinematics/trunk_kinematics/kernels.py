@@ -54,14 +54,23 @@ def distort_scalar(dist, x, y):
     """
     Apply plumb_bob ``dist`` (k1, k2, p1, p2, k3) to one normalised point (x, y).
 
-    CameraModel.distort_normalised's formula, for compiled callers (the estimator's
-    predicted corners, the undistortion below).
+    The one plumb_bob of the workspace: CameraModel.distort_normalised (through
+    distort_points), the estimator's predicted corners and the undistortion below.
     """
     k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
     r2 = x * x + y * y
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
     return (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
             y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y)
+
+
+@njit(cache=True)
+def distort_points(xn, dist):
+    """Apply plumb_bob ``dist`` to normalised points ``xn (P, 2)``; returns (P, 2)."""
+    out = np.empty_like(xn)
+    for i in range(xn.shape[0]):
+        out[i, 0], out[i, 1] = distort_scalar(dist, xn[i, 0], xn[i, 1])
+    return out
 
 
 @njit(cache=True)
@@ -406,6 +415,7 @@ def warm_up() -> None:
     lens = np.array([-0.2, 0.05, 1e-3, -1e-3, 0.0])
     lens.setflags(write=False)
     undistort_normalised(np.array([[0.1, -0.2], [np.nan, 0.0]]), lens, 20, 10.0)
+    distort_points(np.array([[0.1, -0.2]]), lens)
     arc_f(q), arc_g(q), arc_df(q), arc_dg(q)
     section_transforms(q, lengths)             # called from Python too (the cold start)
     T = chain_frames(q, lengths)
