@@ -65,9 +65,8 @@ REACQUIRE_AFTER_S = 0.5
 """Default of ``reacquire_after`` (s of the frames' stamps): no estimate published for
 this long, and the pipeline starts again from a full-frame detection and a cold start.
 Tracking and the search look only for the markers the prior predicts, so a prior far
-from the robot (it was moved while no camera saw it, or jumped) stays wrong: after the
-fuzz campaign's simulator restart the estimator withheld every estimate for good, and
-the pipeline fed the frames of one shape and then another never estimated again. The
+from the robot (it was moved while no camera saw it, or a simulation restarted with it
+elsewhere) stays wrong, and without a new start no estimate would ever come again. The
 controller halts after its input_timeout (0.1 s) without estimates, so a robot that is
 lost for this long is standing still."""
 
