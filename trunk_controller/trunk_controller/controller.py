@@ -648,7 +648,6 @@ class SetpointController:
         if q.size != n or p_d.size != 5 or not _kernels.inputs_ok(q, p_d, centres, radii):
             return zero_output(n, ControllerStatus.HALTED_INVALID_INPUT)
 
-        p, J = self.model.task_pose_and_jacobian(q)
         g = np.zeros(n)
         if self.subtask in ('posture', 'both') and self.q_r is not None and self.gamma > 0:
             g += self.gamma * self._posture_error(q)
@@ -661,23 +660,22 @@ class SetpointController:
         elif centres.shape[0]:
             points = self.model.backbone(q, self.points_per_section)
             min_clearance = float(clearances(points, centres, radii, self.body_radius).min())
-        # the law itself, compiled: the inverses, the subtasks' and the escape's
-        # projections, the curvature and the velocity limits (kernels.control_law)
-        e, qdot, sigma, limited_mask, scale, finite = _kernels.control_law(
-            q, p, p_d, J, self.beta, g, self.model.section_lengths, self.kappa_max,
-            _NO_LIMITS if self.velocity_limits is None else self.velocity_limits,
-            self.singular_threshold, self.damping, self.unreachable_damping,
-            bool(least_squares), bool(escape), self.escape_gain, self.escape_bend,
-            self.limit_gain, _PINV_RCOND)
+        # the law itself, compiled with the task pose and Jacobian it starts from: the
+        # inverses, the subtasks' and the escape's projections, the curvature and the
+        # velocity limits, then ||e|| and the decay rate (kernels.regulate)
+        e, qdot, sigma, limited_mask, scale, finite, e_norm, progress, n_limited = \
+            _kernels.regulate(
+                q, p_d, self.model.section_lengths, self.beta, g, self.kappa_max,
+                _NO_LIMITS if self.velocity_limits is None else self.velocity_limits,
+                self.singular_threshold, self.damping, self.unreachable_damping,
+                bool(least_squares), bool(escape), self.escape_gain, self.escape_bend,
+                self.limit_gain, _PINV_RCOND)
         if not finite:
             return zero_output(n, ControllerStatus.HALTED_INVALID_INPUT)
-        limited = np.flatnonzero(limited_mask).tolist()
-        e_norm = math.sqrt(float(e @ e))     # np.linalg.norm's checks cost more than this
-        near_singular = bool(sigma[-1] < self.singular_threshold)
+        limited = tuple(np.flatnonzero(limited_mask).tolist()) if n_limited else ()
+        sigma_min = float(sigma[-1])
+        near_singular = sigma_min < self.singular_threshold
 
-        progress = math.nan
-        if e_norm > 0.0:
-            progress = float(-(e @ (J @ qdot)) / (e_norm * e_norm))
         if e_norm <= self.tolerance:
             status = ControllerStatus.CONVERGED
         elif limited:
@@ -686,11 +684,11 @@ class SetpointController:
             status = ControllerStatus.NEAR_SINGULARITY
         else:
             status = ControllerStatus.CONVERGING
-        cond = math.inf if sigma[-1] <= 0.0 else float(sigma[0] / sigma[-1])
+        cond = math.inf if sigma_min <= 0.0 else float(sigma[0]) / sigma_min
         return ControllerOutput(qdot=qdot, status=status, error=e, error_norm=e_norm,
-                                condition_number=cond, sigma_min=float(sigma[-1]),
+                                condition_number=cond, sigma_min=sigma_min,
                                 min_clearance=min_clearance, scale=scale,
-                                limited_joints=tuple(limited), progress_rate=progress)
+                                limited_joints=limited, progress_rate=progress)
 
     def step(self, q: ArrayLike, p_d: ArrayLike, obstacles: Obstacles = (),
              t: Optional[float] = None) -> ControllerOutput:

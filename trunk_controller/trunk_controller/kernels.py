@@ -346,6 +346,50 @@ def control_law(q, p, p_d, J, beta, g, lengths, kappa_max, velocity_limits, thre
     return e, qdot, sigma, fixed, scale, finite
 
 
+@njit(cache=True)
+def regulate(q, p_d, lengths, beta, g, kappa_max, velocity_limits, threshold, damping,
+             unreachable_damping, least_squares, escape, escape_gain, escape_bend,
+             limit_gain, rcond):
+    """
+    Return one step of the law at q with the figures SetpointController.compute reports.
+
+    The task pose and its Jacobian at q (trunk_kinematics), control_law's step, then
+    ||e||, the predicted decay rate -(e^T J qdot) / ||e||^2 (nan at e = 0) and how many
+    joints a curvature limit capped: one call where numpy's took a dozen (about 10 us
+    of a step of 40).
+
+    Returns
+    -------
+    e, qdot, sigma, limited, scale, finite
+        As control_law.
+    e_norm : float
+    progress : float
+    n_limited : int
+
+    """
+    p, J = _kin.task_pose_and_jacobian(q, lengths)
+    e, qdot, sigma, limited, scale, finite = control_law(
+        q, p, p_d, J, beta, g, lengths, kappa_max, velocity_limits, threshold, damping,
+        unreachable_damping, least_squares, escape, escape_gain, escape_bend, limit_gain,
+        rcond)
+    e2 = 0.0
+    for i in range(e.shape[0]):
+        e2 += e[i] * e[i]
+    e_norm = math.sqrt(e2)
+    progress = math.nan
+    if e_norm > 0.0:
+        rate = 0.0
+        Jq = _times(J, qdot)
+        for i in range(e.shape[0]):
+            rate += e[i] * Jq[i]
+        progress = -rate / e2
+    n_limited = 0
+    for j in range(limited.shape[0]):
+        if limited[j]:
+            n_limited += 1
+    return e, qdot, sigma, limited, scale, finite, e_norm, progress, n_limited
+
+
 def warm_up() -> None:
     """Run every kernel of this module (and trunk_kinematics') once."""
     _kin.warm_up()
@@ -362,6 +406,9 @@ def warm_up() -> None:
     J = np.array([[1.0, 0.0, 0.5, 0.1], [0.0, 1.0e-3, 0.0, 0.2], [0.1, 0.2, 0.3, 0.4],
                   [0.0, 0.1, 0.0, 0.1], [0.2, 0.0, 0.1, 0.0]])
     for least_squares in (False, True):
+        regulate(np.array([0.3, 10.0, -0.2, 0.0]), np.zeros(5), lengths, np.full(5, 2.0),
+                 np.array([0.0, 0.1, 0.0, 0.0]), np.array([5.0, 5.0]), np.full(4, 1.0), 0.02,
+                 0.02, 0.01, least_squares, True, 1.0, 0.05, 5.0, 1e-10)
         control_law(np.array([0.3, 10.0, -0.2, 0.0]), np.array([0.1, 0.0, 0.3, 4.0, 0.1]),
                     np.zeros(5), J, np.full(5, 2.0), np.array([0.0, 0.1, 0.0, 0.0]), lengths,
                     np.array([5.0, 5.0]), np.full(4, 1.0), 0.02, 0.02, 0.01, least_squares,
