@@ -77,19 +77,18 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rclpy.node import Node
-from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
-from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector,
+from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector, clock_ns,
                                             declare_robot_parameters,
                                             declare_table, diagnostic_array, DirectIntake,
                                             DropCounter, holding, JointStateDecoder,
                                             JointStateEncoder, LATCHED_QOS,
                                             refuse_unknown_parameters,
                                             RELIABLE_QOS, spheres_from_markers, spin_node,
-                                            watch_table)
+                                            time_msg, watch_table)
 from visualization_msgs.msg import MarkerArray
 
 from .controller import (CONTROLLER_PARAMETERS, ControllerConfig, ControllerOutput,
@@ -278,7 +277,7 @@ class ControllerNode(Node):
         last = None
         while not self._stopping.wait(period / 2.0):
             try:
-                now = self.get_clock().now().nanoseconds
+                now = clock_ns(self.get_clock())
                 if now == 0 or (last is not None and 0 <= now - last < period_ns):
                     continue
                 # a clock that jumped a period or more on owes one more run (a timer's
@@ -443,34 +442,33 @@ class ControllerNode(Node):
 
         ``problem``: why q was refused (a JointStateProblem), or None.
         """
-        now = self.get_clock().now()
+        now_ns = clock_ns(self.get_clock())
         try:
-            out, stamp = self._answer(stamp, q, problem, now)
+            out, stamp = self._answer(stamp, q, problem, now_ns)
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             self.estimate_drops.drop_error(err)
             out = self._zero(ControllerStatus.HALTED_INVALID_INPUT)
-            stamp = now.to_msg()
+            stamp = time_msg(now_ns)
         self._publish(out, stamp)
 
     def _answer(self, stamp_msg: TimeMsg, q: Optional[np.ndarray], problem,
-                now: Time) -> Tuple[ControllerOutput, TimeMsg]:
+                now_ns: int) -> Tuple[ControllerOutput, TimeMsg]:
         """
         Return the command for one estimate and the stamp it carries.
 
-        The stamp and the node clock are compared as integer nanoseconds of the node
-        clock (the stamp is taken to be of that clock, as rclpy's Time of it would
-        be): rclpy's Time and Duration objects had cost this answer about 30 us at
-        each estimate.
+        The stamp and the node clock (``now_ns``) are compared as integer nanoseconds
+        of the node clock (the stamp is taken to be of that clock, as rclpy's Time of
+        it would be): rclpy's Time and Duration objects had cost this answer about
+        30 us at each estimate.
         """
         sec, nanosec = stamp_msg.sec, stamp_msg.nanosec
         if sec < 0 or nanosec >= 10 ** 9:
             # a malformed stamp is not passed on: the zero command carries the clock's
             self.estimate_drops.drop('malformed stamp')
-            return self._zero(ControllerStatus.HALTED_INVALID_INPUT), now.to_msg()
+            return self._zero(ControllerStatus.HALTED_INVALID_INPUT), time_msg(now_ns)
         if problem is not None:
             self.estimate_drops.drop(problem.value)
             return self._zero(ControllerStatus.HALTED_INVALID_INPUT), stamp_msg
-        now_ns = now.nanoseconds
         stamp_ns = sec * 10 ** 9 + nanosec
         age = (now_ns - stamp_ns) * 1e-9
         # a clock that has not started (sim time before the first /clock) cannot tell

@@ -89,6 +89,11 @@ def test_joint_state_encoder_gives_what_rclpy_serializes():
                 values = {f: rng.normal(0.0, 10.0, n) for f in fields}
                 values[fields[0]][0] = -0.0
                 raw = enc.encode(stamp, **values)
+                # arrays are taken by their bytes, other sequences packed: the same bytes
+                # (a list, a strided view)
+                assert enc.encode(stamp, **{f: v.tolist() for f, v in values.items()}) == raw
+                assert enc.encode(stamp, **{f: np.repeat(v, 2)[::2]
+                                            for f, v in values.items()}) == raw
                 sample = make_joint_state(names, stamp, 'odd_frame', **values)
                 assert same_serialized(raw, sample)
                 assert len(raw) == len(serialize_message(sample))

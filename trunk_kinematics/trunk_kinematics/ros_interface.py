@@ -288,6 +288,23 @@ def joint_state_vector(msg: JointState, names: Sequence[str], field: str = 'posi
     return checked_vector(vec, n)
 
 
+def clock_ns(clock) -> int:
+    """
+    Return an rclpy Clock's time in integer nanoseconds (``clock.now().nanoseconds``).
+
+    Without the Time object ``now()`` builds and checks: 1.4 us against 3.3 here, for
+    the reads a node makes at the camera's rate (a stamp's check, a command's age).
+    """
+    handle = clock.handle
+    with handle:
+        return handle.get_now().nanoseconds
+
+
+def time_msg(ns: int) -> TimeMsg:
+    """Return the builtin_interfaces Time of ``ns`` nanoseconds (>= 0)."""
+    return TimeMsg(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
 def checked_vector(values, n: int
                    ) -> Tuple[Optional[np.ndarray], Optional[JointStateProblem]]:
     """
@@ -364,6 +381,7 @@ class JointStateEncoder:
         raw = serialize_message(self._message(TimeMsg(sec=1, nanosec=2), fields))
         self._order = '<' if raw[1] == 1 else '>'
         self._values = struct.Struct(f'{self._order}{n}d')
+        self._dtype = np.dtype(f'{self._order}f8')
         self._given = tuple(k for k, f in enumerate(('position', 'velocity'))
                             if getattr(self, f))        # encode's arguments to pack
         # the constant pieces between the stamp and each field's doubles
@@ -394,9 +412,15 @@ class JointStateEncoder:
         values = [given[k] for k in self._given]
         if any(v is None for v in values) or sum(v is not None for v in given) != len(values):
             raise ValueError('encode takes exactly the fields the encoder was made for')
+        n = len(self.names)
         for piece, v in zip(self._pieces, values):
             parts.append(piece)
-            parts.append(self._values.pack(*v))
+            # an array's own bytes as doubles: the same as the pack, a microsecond less
+            # (the encoders run twice a frame set at the camera's rate)
+            if isinstance(v, np.ndarray) and v.shape == (n,):
+                parts.append(v.astype(self._dtype, copy=False).tobytes())
+            else:
+                parts.append(self._values.pack(*v))
         parts.append(self._pieces[-1])
         return b''.join(parts)
 

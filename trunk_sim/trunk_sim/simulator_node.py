@@ -97,7 +97,7 @@ from sensor_msgs.msg import CameraInfo, Image, JointState
 from trunk_kinematics import diagnostic_names
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_info_msg, ImageEncoder
-from trunk_kinematics.ros_interface import (BASE_FRAME, declare_robot_parameters,
+from trunk_kinematics.ros_interface import (BASE_FRAME, clock_ns, declare_robot_parameters,
                                             declare_table, diagnostic_array,
                                             DirectIntake, DropCounter, holding,
                                             JointStateDecoder, JointStateEncoder,
@@ -358,7 +358,7 @@ class TrunkSimulator(Node):
 
     # ---------------------------------------------------------------- input
     def _now_ns(self) -> int:
-        return self.sim_ns if self.lockstep else self.get_clock().now().nanoseconds
+        return self.sim_ns if self.lockstep else clock_ns(self.get_clock())
 
     def on_command(self, raw: bytes) -> None:
         """

@@ -103,7 +103,7 @@ from trunk_kinematics import diagnostic_names
 from trunk_kinematics.cpu_by_stage import CpuByStage, format_means
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_from_info, mono_from_raw
-from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector,
+from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector, clock_ns,
                                             declare_robot_parameters,
                                             declare_table, diagnostic_array, DirectIntake,
                                             DropCounter,
@@ -388,7 +388,7 @@ class ShapeEstimatorNode(Node):
         if not (0 <= stamp.sec and 0 <= stamp.nanosec < 1_000_000_000):
             return 'invalid stamp'
         stamp_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
-        now_ns = self.get_clock().now().nanoseconds
+        now_ns = clock_ns(self.get_clock())
         if now_ns > 0 and stamp_ns - now_ns > self.values['future_tolerance'] * 1e9:
             return 'stamp in the future'
         if last_ns is not None and stamp_ns < last_ns and now_ns >= last_ns:
@@ -715,7 +715,7 @@ class ShapeEstimatorNode(Node):
         # more than the two checks before it
         if period <= 0 or self.debug_pub.get_subscription_count() == 0:
             return
-        now = self.get_clock().now().nanoseconds
+        now = clock_ns(self.get_clock())
         if self.last_debug_ns is not None and now - self.last_debug_ns < period * 1e9:
             return
         self.last_debug_ns = now
