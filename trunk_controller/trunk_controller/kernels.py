@@ -3,9 +3,10 @@ Compiled kernels of the control law (numba, ROS-free).
 
 The law's step (control_law: the task error, the inverses of the task Jacobian from
 one SVD, the subtasks' and the singularity escape's projections, the curvature and
-velocity limits; SetpointController.compute adds the checks of its input and the
-status), the inverses alone, and the clearance penalty over the backbone with its
-gradient. They walk the chain with
+velocity limits; regulate: the task pose and Jacobian it starts from, control_law, and
+the figures of the step, which SetpointController.compute calls after its input
+checks and the subtasks' gradient, and to which it adds the status), the inverses
+alone, and the clearance penalty over the backbone with its gradient. They walk the chain with
 trunk_kinematics' kernels; ``warm_up()`` runs each once (the machine code is cached,
 ``cache=True``, see trunk_kinematics.kernels).
 """
