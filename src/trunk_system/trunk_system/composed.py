@@ -37,8 +37,10 @@ import sys
 from typing import List
 
 from rclpy.node import Node
+from trunk_controller import warm_up as warm_up_controller
 from trunk_controller.controller_node import CONTROLLER_NODE_PARAMETERS, ControllerNode
 from trunk_kinematics.ros_interface import spin_node
+from trunk_vision import warm_up as warm_up_vision
 from trunk_vision.shape_estimator_node import (ESTIMATOR_NODE_PARAMETERS, ShapeEstimatorNode,
                                                SWITCH_INTERVAL_S)
 
@@ -50,6 +52,11 @@ def make_nodes(**kwargs) -> List[Node]:
     ``kwargs`` go to both nodes (rclpy Node's: ``context``, ``parameter_overrides``,
     ...). If the controller fails to start, the estimator is destroyed first.
     """
+    # both nodes' kernels first: the estimator's worker starts with its node, and it
+    # would estimate without a controller while the controller's kernels compiled
+    # (tens of seconds where a build left no cache)
+    warm_up_vision()
+    warm_up_controller()
     estimator = ShapeEstimatorNode(subscribe_commands=False,
                                    foreign_parameters=CONTROLLER_NODE_PARAMETERS.names(),
                                    **kwargs)
