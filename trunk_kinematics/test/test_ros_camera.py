@@ -101,6 +101,41 @@ def test_mono_from_raw_reads_what_image_to_mono_reads_and_survives_bad_bytes():
         assert (img is None) == (problem is not None)
 
 
+def test_mono_decoder_reads_a_stream_as_mono_from_raw_does():
+    # the decoder keeps the last Image's layout: a stream of one camera, then Images
+    # of another layout, cut or corrupted, read as mono_from_raw reads each of them
+    from rclpy.serialization import serialize_message
+    from trunk_kinematics.ros_camera import mono_from_raw, MonoDecoder
+
+    rng = np.random.default_rng(11)
+
+    def stream(shape, frame_id, n):
+        return [serialize_message(image_msg(rng.integers(0, 256, shape, dtype=np.uint8),
+                                            Time(sec=10 + k, nanosec=7 * k), frame_id))
+                for k in range(n)]
+
+    raws = stream((48, 64), 'cam0_optical', 4) + stream((48, 64), 'cam1_optical', 2) + \
+        stream((40, 64), 'cam1_optical', 2) + stream((48, 64), 'cam0_optical', 2)
+    rgb = Image(height=4, width=4, step=12, encoding='rgb8', data=bytes(range(48)))
+    raws += [serialize_message(rgb)] * 2
+    good = raws[0]
+    raws += [good[:len(good) - 1], good, good + b'\0\0\0\0', good]
+    for _ in range(200):
+        bad = bytearray(good)
+        for i in rng.integers(0, 40, 2):          # the header and the stamp
+            bad[i] = int(rng.integers(0, 256))
+        raws += [bytes(bad), good]
+    decoder = MonoDecoder()
+    for raw in raws:
+        img, stamp, problem = decoder.decode(raw)
+        want, want_stamp, want_problem = mono_from_raw(raw)
+        assert (stamp, problem) == (want_stamp, want_problem)
+        assert (img is None) == (want is None)
+        if want is not None:
+            assert_array_equal(img, want)
+            assert img.shape == want.shape
+
+
 def test_camera_info_round_trip(camera):
     info = camera_info_msg(camera, Time(sec=1))
     assert info.header.frame_id == camera.frame_id == 'cam1_optical'

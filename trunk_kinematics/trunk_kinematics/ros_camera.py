@@ -78,7 +78,7 @@ class ImageEncoder:
 def image_to_mono(msg: Image) -> Tuple[Optional[np.ndarray], Optional[str]]:
     """Return (mono8 array, None) or (None, reason) for an Image message."""
     data = msg.data if isinstance(msg.data, (bytes, bytearray)) else bytes(msg.data)
-    return _mono(msg.height, msg.width, msg.encoding, msg.step, data, 0, len(data))
+    return _mono(msg.height, msg.width, msg.encoding, msg.step, 0, len(data), data)
 
 
 def mono_from_raw(raw: bytes) -> Tuple[Optional[np.ndarray], Tuple[int, int], Optional[str]]:
@@ -88,6 +88,62 @@ def mono_from_raw(raw: bytes) -> Tuple[Optional[np.ndarray], Tuple[int, int], Op
     What ``image_to_mono`` does for a message, read straight from the CDR bytes: no
     Image is built and the pixels are not copied (a mono8 image is a read-only view of
     ``raw``). Bytes that do not hold an Image give the reason 'malformed image'.
+    """
+    layout = _image_layout(raw)
+    if layout is None:
+        return None, (0, 0), 'malformed image'
+    sec, nanosec = _STAMP[raw[1]].unpack_from(raw, 4)
+    img, problem = _mono(*layout[0], raw)
+    return img, (sec, nanosec), problem
+
+
+class MonoDecoder:
+    """
+    ``mono_from_raw`` for the Images of one camera: the layout of the last is kept.
+
+    A camera's Images differ from one another in the stamp and the pixels only. Where
+    the bytes that ``mono_from_raw`` reads besides those (the encapsulation header,
+    frame_id, the size, the encoding, the step and the data's length: not the CDR
+    padding between them, which a serializer need not clear) and the length are those
+    of the last Image read, the pixels are at the same offset and the header is not
+    parsed again; other bytes are parsed in full. Either way the result is
+    ``mono_from_raw``'s.
+    """
+
+    def __init__(self) -> None:
+        self._length = -1
+        self._spans: Tuple[Tuple[int, int, bytes], ...] = ()   # (start, end, bytes)
+        self._fields: Optional[tuple] = None
+
+    def decode(self, raw: bytes
+               ) -> Tuple[Optional[np.ndarray], Tuple[int, int], Optional[str]]:
+        """Return what ``mono_from_raw(raw)`` returns."""
+        if len(raw) != self._length or any(raw[a:b] != v for a, b, v in self._spans):
+            layout = _image_layout(raw)
+            if layout is None:
+                self._length = -1
+                return None, (0, 0), 'malformed image'
+            self._fields, spans = layout
+            self._spans = tuple((a, b, bytes(raw[a:b])) for a, b in spans)
+            self._length = len(raw)
+        sec, nanosec = _STAMP[raw[1]].unpack_from(raw, 4)
+        img, problem = _mono(*self._fields, raw)
+        return img, (sec, nanosec), problem
+
+
+_STAMP = {0: struct.Struct('>iI'), 1: struct.Struct('<iI')}
+"""A serialized message's stamp by its encapsulation's byte order (raw[1]: 1 little)."""
+
+
+def _image_layout(raw: bytes) -> Optional[tuple]:
+    """
+    Return the fields of a serialized Image's header and where they lie, or None.
+
+    ``((height, width, encoding, step, offset, size), spans)``: ``offset`` and ``size``
+    where the pixel data starts in ``raw`` and its length; ``spans`` the (start, end)
+    of the bytes these were read from (the encapsulation header, frame_id, height to
+    encoding, step and the data's length). None for bytes that do not hold an Image's
+    header and data.
     """
     try:
         if len(raw) < 4 or raw[0] != 0 or raw[1] not in (0, 1):
@@ -106,25 +162,23 @@ def mono_from_raw(raw: bytes) -> Tuple[Optional[np.ndarray], Tuple[int, int], Op
                 raise ValueError('string out of the bytes')
             return bytes(raw[at + 4:at + 3 + n]), at + 4 + n
 
-        sec, nanosec = struct.unpack_from(o + 'iI', raw, 4)
-        _, at = string(12)                                    # frame_id
-        at = align(at)
-        height, width = struct.unpack_from(o + 'II', raw, at)
-        encoding, at = string(at + 8)
-        at = align(at + 1)                                    # is_bigendian, then step
+        _, frame_id_end = string(12)
+        sizes = align(frame_id_end)
+        height, width = struct.unpack_from(o + 'II', raw, sizes)
+        encoding, encoding_end = string(sizes + 8)
+        at = align(encoding_end + 1)                          # is_bigendian, then step
         (step,) = u32.unpack_from(raw, at)
         (n,) = u32.unpack_from(raw, at + 4)
         if at + 8 + n > len(raw):
             raise ValueError('data out of the bytes')
     except (ValueError, struct.error):
-        return None, (0, 0), 'malformed image'
-    img, problem = _mono(height, width, encoding.decode('ascii', 'replace'), step, raw,
-                         at + 8, n)
-    return img, (sec, nanosec), problem
+        return None
+    spans = ((0, 4), (12, frame_id_end), (sizes, encoding_end), (at, at + 8))
+    return (height, width, encoding.decode('ascii', 'replace'), step, at + 8, n), spans
 
 
-def _mono(height: int, width: int, encoding: str, step: int, data, offset: int,
-          size: int) -> Tuple[Optional[np.ndarray], Optional[str]]:
+def _mono(height: int, width: int, encoding: str, step: int, offset: int, size: int,
+          data) -> Tuple[Optional[np.ndarray], Optional[str]]:
     """Return the mono8 array of these fields, the pixels ``data[offset:offset + size]``."""
     if height == 0 or width == 0 or size == 0:
         return None, 'empty image'

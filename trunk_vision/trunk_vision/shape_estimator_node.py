@@ -102,7 +102,7 @@ from std_srvs.srv import Trigger
 from trunk_kinematics import diagnostic_names
 from trunk_kinematics.cpu_by_stage import CpuByStage, format_means
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
-from trunk_kinematics.ros_camera import camera_from_info, mono_from_raw
+from trunk_kinematics.ros_camera import camera_from_info, MonoDecoder
 from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector, clock_ns,
                                             declare_robot_parameters,
                                             declare_table, diagnostic_array, DirectIntake,
@@ -111,7 +111,7 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, checked_vector, clock_ns
                                             pose_from_matrix, pose_stamped,
                                             raw_without_stamp, refuse_unknown_parameters,
                                             RELIABLE_QOS, SENSOR_QOS, spin_node,
-                                            watch_table)
+                                            time_msg, watch_table)
 
 from .detection import LOST_PREFIX
 from .estimator import Method, RESTART_PX
@@ -206,7 +206,6 @@ ESTIMATOR_NODE_PARAMETERS = ParamTable([
 @dataclass
 class _Frame:
     stamp_ns: int
-    stamp: object          # builtin_interfaces/Time
     image: np.ndarray
     received: float        # time.monotonic() at arrival
 
@@ -229,6 +228,7 @@ class _CameraSlot:
         self.drops: Optional[DropCounter] = None
         self.info_drops: Optional[DropCounter] = None
         self.info_key: Optional[bytes] = None   # of the camera_info last taken
+        self.decoder = MonoDecoder()            # reads its serialized images
 
 
 class ShapeEstimatorNode(Node):
@@ -315,7 +315,7 @@ class ShapeEstimatorNode(Node):
         # sets, not through the executor (see DirectIntake)
         self.intake = DirectIntake(self)
         for name in self.slots:
-            # raw: the pixels are read from the bytes, no Image is built (mono_from_raw)
+            # raw: the pixels are read from the bytes, no Image is built (MonoDecoder)
             self.intake.subscribe(Image, f'{name}/image_raw',
                                   lambda raw, n=name: self.on_image(n, raw), NEWEST_ONLY,
                                   raw=True)
@@ -377,17 +377,19 @@ class ShapeEstimatorNode(Node):
         except Exception as err:  # noqa: B902 - nothing may raise out of a callback
             slot.drops.drop_error(err)
 
-    def _stamp_problem(self, stamp, last_ns: Optional[int]) -> Optional[str]:
+    def _stamp_problem(self, sec: int, nanosec: int, last_ns: Optional[int]) -> Optional[str]:
         """
         Return why a stamp is refused (malformed, in the future, before ``last_ns``), or None.
+
+        ``sec``, ``nanosec``: the stamp's fields (builtin_interfaces/Time).
 
         The future is the node clock's plus future_tolerance, judged once the clock has
         started; a stamp before the last accepted one (``last_ns``) is refused unless the
         node clock itself went back before that one (a restarted simulation).
         """
-        if not (0 <= stamp.sec and 0 <= stamp.nanosec < 1_000_000_000):
+        if not (0 <= sec and 0 <= nanosec < 1_000_000_000):
             return 'invalid stamp'
-        stamp_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
+        stamp_ns = sec * 1_000_000_000 + nanosec
         now_ns = clock_ns(self.get_clock())
         if now_ns > 0 and stamp_ns - now_ns > self.values['future_tolerance'] * 1e9:
             return 'stamp in the future'
@@ -396,19 +398,19 @@ class ShapeEstimatorNode(Node):
         return None
 
     def _take_image(self, slot: _CameraSlot, raw: bytes) -> None:
-        img, (sec, nanosec), problem = mono_from_raw(raw)
+        img, (sec, nanosec), problem = slot.decoder.decode(raw)
         if problem is None and (img.shape[1], img.shape[0]) != (slot.model.width,
                                                                 slot.model.height):
             problem = (f"size {img.shape[1]}x{img.shape[0]} is not the camera's "
                        f'{slot.model.width}x{slot.model.height}')
         if problem is None:
-            stamp = TimeMsg(sec=sec, nanosec=nanosec)
-            problem = self._stamp_problem(stamp, slot.last_stamp_ns)
+            problem = self._stamp_problem(sec, nanosec, slot.last_stamp_ns)
         if problem is not None:
             slot.drops.drop(problem)
             return
-        frame = _Frame(stamp.sec * 1_000_000_000 + stamp.nanosec, stamp, img,
-                       time.monotonic())
+        # the stamp as integer ns: a Time message is built only for a frame set's
+        # estimate (about 7 us each in the loop, for every image of every camera)
+        frame = _Frame(sec * 1_000_000_000 + nanosec, img, time.monotonic())
         if slot.last_stamp_ns is not None and frame.stamp_ns < slot.last_stamp_ns:
             # the node clock went back (a restarted simulation): start the filter afresh
             with self._lock:
@@ -474,7 +476,7 @@ class ShapeEstimatorNode(Node):
 
     def _add_command(self, stamp: TimeMsg, qdot: np.ndarray) -> None:
         """Give the filter a checked q dot, unless its stamp is malformed or future."""
-        reason = self._stamp_problem(stamp, None)
+        reason = self._stamp_problem(stamp.sec, stamp.nanosec, None)
         if reason is not None:
             self.command_drops.drop(reason)
             return
@@ -571,7 +573,7 @@ class ShapeEstimatorNode(Node):
     def _estimate_set(self, frames: Dict[str, _Frame]) -> None:
         t_start = time.perf_counter()
         stamp_ns = max(f.stamp_ns for f in frames.values())
-        stamp = next(f.stamp for f in frames.values() if f.stamp_ns == stamp_ns)
+        stamp = time_msg(stamp_ns)
         t = stamp_ns * 1e-9
         self.counts[diagnostic_names.EST_FRAME_SETS] += 1
         cpu = self.cpu
