@@ -207,3 +207,34 @@ def test_expected_markers_are_those_in_front_facing_and_inside(setup, distorted)
                         assert_allclose(got[cam.name][m.id], px, rtol=0, atol=1e-9)
     # both outcomes occur often enough for the test to mean something
     assert min(counts.values()) > 200
+
+
+def test_a_fit_is_the_same_whatever_the_fits_before_it(setup):
+    # the estimator keeps the arrays of the last markers seen and the observable
+    # sections of each pattern of them: a sequence of frame sets with markers and
+    # sigmas that come and go fits each one as a new estimator fits it alone
+    cfg, model, est = setup
+    rng = np.random.default_rng(23)
+    q = model.sample_q(rng, cfg.workspace_bend)
+    seq = MultiCameraEstimator(model, cfg.cameras, cfg.markers, cfg.q_ref)
+    full = _observe(cfg, est, q, rng, 0.3)
+    names = [n for n in full if full[n]]
+    for k in range(24):
+        obs = {n: dict(c) for n, c in full.items()}
+        sigmas = None
+        if k % 3 == 1:            # a marker of a camera gone
+            n = names[k % len(names)]
+            obs[n].pop(next(iter(obs[n])))
+        if k % 4 == 2:            # one marker with a coarser sigma
+            n = names[(k // 4) % len(names)]
+            sigmas = {n: {next(iter(obs[n])): 1.0}}
+        if k % 5 == 3:            # a camera without any
+            obs[names[(k // 5) % len(names)]] = {}
+        prior = q + rng.normal(0.0, 0.02, q.shape)
+        got = seq.estimate_full(obs, q_init=prior, allow_cold=False, sigmas=sigmas,
+                                check_ambiguity=False)
+        alone = MultiCameraEstimator(model, cfg.cameras, cfg.markers, cfg.q_ref).estimate_full(
+            obs, q_init=prior, allow_cold=False, sigmas=sigmas, check_ambiguity=False)
+        assert np.array_equal(got.q, alone.q), k
+        assert np.array_equal(got.valid, alone.valid) and got.status == alone.status, k
+        assert got.marker_rms == alone.marker_rms, k

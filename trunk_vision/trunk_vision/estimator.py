@@ -288,6 +288,8 @@ class MultiCameraEstimator:
         self._scale = np.ones(2 * n)
         self._scale[1::2] = model.section_lengths
         self._fit_bounds: Dict[int, Tuple[np.ndarray, ...]] = {}
+        self._last_pack: Optional[Tuple[tuple, '_Pack']] = None   # (its markers, pack)
+        self._bracketed_cache: Dict[bytes, np.ndarray] = {}
 
     # ------------------------------------------------------------ projection
     @property
@@ -401,10 +403,20 @@ class MultiCameraEstimator:
             cams = [cams[i] for i in keep]
             weight = [weight[i] for i in keep]
             meas = meas[keep]
+        # the arrays of the markers' geometry come again while the same markers are
+        # seen with the same sigmas (tracking, frame set after frame set): only the
+        # measurements are new
+        layout = (tuple(keys), tuple(weight))
+        last = self._last_pack
+        if last is not None and last[0] == layout:
+            p = last[1]
+            return _Pack(keys, p.sections, p.local, meas, p.KR, p.Kx, p.n_active, p.weight)
         sections = self.markers.sections[rows].astype(np.int64)
-        return _Pack(keys, sections, self.markers.corners_local[rows].astype(float), meas,
+        pack = _Pack(keys, sections, self.markers.corners_local[rows].astype(float), meas,
                      self._KR[cams], self._Kx[cams], int(sections.max()),
                      np.array(weight, dtype=float))
+        self._last_pack = (layout, pack)
+        return pack
 
     def residuals_jacobian(self, q: np.ndarray, pack: _Pack, with_jacobian: bool = True):
         """
@@ -802,16 +814,7 @@ class MultiCameraEstimator:
         if ok:
             cov_full[:na, :na] = cov
             pos_std[:n_active], chord_std[:n_active] = stds_pos, stds_chord
-            # structurally observable: between two observed anchors (the base or
-            # section ends) with at most one unobserved end between them
-            observed = set(pack.sections.tolist())
-            chord_ok = (stds_chord <= self.max_chord_std).tolist()
-            below = 0                              # the last anchor below s
-            for s in range(1, n_active + 1):
-                above = next((k for k in range(s, n_active + 1) if k in observed), None)
-                valid[s - 1] = above is not None and above - below <= 2 and chord_ok[s - 1]
-                if s in observed:
-                    below = s
+            valid[:n_active] = self._bracketed(pack) & (stds_chord <= self.max_chord_std)
             end_valid[:] = np.logical_and.accumulate(valid) & (pos_std <= self.max_position_std)
         status = EstimateStatus.OK if valid.all() else (
             EstimateStatus.PARTIAL if valid.any() else EstimateStatus.FAILED)
@@ -819,6 +822,30 @@ class MultiCameraEstimator:
                              tuple(sorted({k[1] for k in pack.keys})), int(iterations),
                              pos_std, chord_std, end_valid, cov_full, bool(converged),
                              marker_rms)
+
+    def _bracketed(self, pack: _Pack) -> np.ndarray:
+        """
+        Return which sections up to the pack's last are structurally observable (n_active,).
+
+        A section is when it lies between two observed anchors (the base or section
+        ends) with at most one unobserved end between them. Kept per the pack's
+        sections (a few patterns while tracking; the loop ran at every fit).
+        """
+        key = pack.sections.tobytes()
+        found = self._bracketed_cache.get(key)
+        if found is None:
+            observed = set(pack.sections.tolist())
+            found = np.zeros(pack.n_active, bool)
+            below = 0                              # the last anchor below s
+            for s in range(1, pack.n_active + 1):
+                above = next((k for k in range(s, pack.n_active + 1) if k in observed), None)
+                found[s - 1] = above is not None and above - below <= 2
+                if s in observed:
+                    below = s
+            if len(self._bracketed_cache) >= 256:
+                self._bracketed_cache.clear()
+            self._bracketed_cache[key] = found
+        return found
 
     def _levenberg_marquardt(self, x0, q_work, pack, lo, hi, prior_scale, x_prior,
                              max_iterations: int):
