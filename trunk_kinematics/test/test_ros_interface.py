@@ -243,6 +243,31 @@ def test_direct_intake_takes_in_the_waiting_thread_not_the_executor():
         assert time.monotonic() < deadline
         assert got[-1][0] == 7.0 and len(quiet) == 2
 
+        # one that does not wake, with a poll period: taken at most once a period
+        polled = []
+        intake.subscribe(JointState, 'intake_polled', polled.append, RELIABLE_QOS, raw=True,
+                         wakes=False, poll_period=0.5)
+        polled_pub = ros.node('intake_polled_probe').create_publisher(
+            JointState, 'intake_polled', RELIABLE_QOS)
+        assert ros.wait_for_subscribers(polled_pub, 1, 10.0)
+        deadline = time.monotonic() + 20.0
+        while not polled and time.monotonic() < deadline:
+            polled_pub.publish(make_joint_state(['a'], Time(sec=5), position=[8.0]))
+            intake.wait(0.1)
+        taken_at = time.monotonic()
+        assert len(polled) >= 1
+        first = len(polled)
+        polled_pub.publish(make_joint_state(['a'], Time(sec=6), position=[9.0]))
+        while time.monotonic() - taken_at < 0.3:
+            intake.wait(0.02)                       # each ends in a take
+        if time.monotonic() - taken_at < 0.45:     # still within the period
+            assert len(polled) == first
+        deadline = time.monotonic() + 20.0
+        while len(polled) == first and time.monotonic() < deadline:
+            intake.wait(0.1)
+        assert time.monotonic() - taken_at >= 0.5
+        assert deserialize_message(polled[-1], JointState).position[0] == 9.0
+
 
 def test_drop_counter_counts_per_reason_and_names_errors_alike():
     warned = []

@@ -614,6 +614,17 @@ def _never_called(msg) -> None:
     """Do nothing: a DirectIntake's subscriptions are taken, never called back."""
 
 
+class _IntakeEntry:
+    """One subscription of a DirectIntake and how it is taken."""
+
+    __slots__ = ('sub', 'handler', 'with_info', 'poll_period', 'polled_at')
+
+    def __init__(self, sub, handler, with_info: bool, poll_period: float) -> None:
+        self.sub, self.handler, self.with_info = sub, handler, with_info
+        self.poll_period = poll_period
+        self.polled_at = -math.inf
+
+
 class DirectIntake:
     """
     Subscriptions of a node that a thread of the node's own waits on and takes.
@@ -631,14 +642,14 @@ class DirectIntake:
     def __init__(self, node: Node) -> None:
         self.node = node
         self.group = _NotSpun()
-        self._entries: List[tuple] = []      # (subscription, handler, with_info)
+        self._entries: List[_IntakeEntry] = []
         self._waking: List[Any] = []         # the subscriptions whose messages end a wait
         self._wait_set = None                # (waking count, WaitSet), rebuilt when they change
         self._wake = node.create_guard_condition(_never_called, callback_group=self.group)
 
     def subscribe(self, msg_type, topic: str, handler: Callable[..., None],
                   qos: QoSProfile, raw: bool = False, with_info: bool = False,
-                  wakes: bool = True):
+                  wakes: bool = True, poll_period: float = 0.0):
         """
         Subscribe as ``create_subscription``: the messages (or bytes) go to ``handler``.
 
@@ -647,11 +658,16 @@ class DirectIntake:
         ``wakes`` False a message does not end a ``wait``: it is taken with those that
         do, or when the wait's time is up (input that is only read when something else
         comes or is due, such as the commands a frame thread applies at its next
-        frame: no wake-up of the thread for each).
+        frame: no wake-up of the thread for each); with a ``poll_period`` (s) as well,
+        at most once a period (input that comes with every frame and rarely changes,
+        such as camera_info: its reader keeps the newest, and the takes and the
+        comparison are not paid at every frame).
         """
         sub = self.node.create_subscription(msg_type, topic, _never_called, qos,
                                             callback_group=self.group, raw=raw)
-        self._entries = self._entries + [(sub, handler, bool(with_info))]
+        entry = _IntakeEntry(sub, handler, bool(with_info),
+                             0.0 if wakes else max(0.0, float(poll_period)))
+        self._entries = self._entries + [entry]
         if wakes:
             self._waking = self._waking + [sub]
         return sub
@@ -661,18 +677,31 @@ class DirectIntake:
         self._wake.trigger()
 
     def take(self) -> int:
-        """Hand every message that has arrived to its handler; return how many."""
+        """
+        Hand the messages that have arrived to their handlers; return how many.
+
+        Every subscription is tried (a camera's image that comes while another's is
+        taken belongs to the frame set being gathered), one with a poll period once a
+        period.
+        """
         n = 0
-        for sub, handler, with_info in self._entries:
+        now = None
+        for entry in self._entries:
+            sub = entry.sub
+            if entry.poll_period > 0.0:
+                now = time.monotonic() if now is None else now
+                if now - entry.polled_at < entry.poll_period:
+                    continue
+                entry.polled_at = now
             while True:
                 with sub.handle:
                     taken = sub.handle.take_message(sub.msg_type, sub.raw)
                 if taken is None:
                     break
-                if with_info:
-                    handler(*taken)
+                if entry.with_info:
+                    entry.handler(*taken)
                 else:
-                    handler(taken[0])
+                    entry.handler(taken[0])
                 n += 1
         return n
 

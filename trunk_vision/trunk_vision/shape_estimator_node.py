@@ -34,6 +34,7 @@ the camera's, malformed stamps, stamps later than the node clock by more than
 clock itself went back: then the filter starts afresh) are dropped and counted.
 <camera>/camera_info (sensor_msgs/CameraInfo, sensor-data QoS): K, plumb_bob D and the
 size, validated (a bad one never replaces a good one); the pose stays the parameters'.
+Taken at most every ``CAMERA_INFO_POLL_S`` (0.05 s): a new calibration applies within it.
 trunk/velocity_command (sensor_msgs/JointState, velocity = q dot): the filter's input;
 wrong names or lengths, non-finite values, malformed or future stamps are dropped and
 counted. Not subscribed with ``subscribe_commands=False`` (estimator_controller).
@@ -123,6 +124,11 @@ NEWEST_ONLY = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.VOLATILE,
                          history=HistoryPolicy.KEEP_LAST)
 """Images: best effort, a queue of one: a servo wants the newest image, not a backlog."""
+
+CAMERA_INFO_POLL_S = 0.05
+"""camera_info is taken at most this often (s): it comes with every image and rarely
+changes, and its takes and comparison had cost the intake 18 us a frame per camera at
+955 Hz. A new calibration applies within this time; the reader keeps the newest."""
 
 METHODS = tuple(m.value for m in Method)
 
@@ -320,10 +326,12 @@ class ShapeEstimatorNode(Node):
                                   lambda raw, n=name: self.on_image(n, raw), NEWEST_ONLY,
                                   raw=True)
             # raw: the same camera_info comes with every image, and is compared as bytes;
-            # it does not wake the worker (the images do: it is taken with them)
+            # it does not wake the worker (the images do), and is taken with them at
+            # most every CAMERA_INFO_POLL_S
             self.intake.subscribe(CameraInfo, f'{name}/camera_info',
                                   lambda raw, n=name: self.on_camera_info(n, raw),
-                                  SENSOR_QOS, raw=True, wakes=False)
+                                  SENSOR_QOS, raw=True, wakes=False,
+                                  poll_period=CAMERA_INFO_POLL_S)
         if subscribe_commands:
             # raw: the stamp and q dot are read from the bytes (JointStateDecoder). They
             # wake the worker: the filter integrates every command, and a reader queue
