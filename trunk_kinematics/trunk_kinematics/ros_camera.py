@@ -87,14 +87,10 @@ def mono_from_raw(raw: bytes) -> Tuple[Optional[np.ndarray], Tuple[int, int], Op
 
     What ``image_to_mono`` does for a message, read straight from the CDR bytes: no
     Image is built and the pixels are not copied (a mono8 image is a read-only view of
-    ``raw``). Bytes that do not hold an Image give the reason 'malformed image'.
+    ``raw``). Bytes that do not hold an Image give the reason 'malformed image'. (A new
+    MonoDecoder's read: for a stream of one camera's Images, keep one decoder.)
     """
-    layout = _image_layout(raw)
-    if layout is None:
-        return None, (0, 0), 'malformed image'
-    sec, nanosec = _STAMP[raw[1]].unpack_from(raw, 4)
-    img, problem = _mono(*layout[0], raw)
-    return img, (sec, nanosec), problem
+    return MonoDecoder().decode(raw)
 
 
 class MonoDecoder:
@@ -106,8 +102,8 @@ class MonoDecoder:
     frame_id, the size, the encoding, the step and the data's length: not the CDR
     padding between them, which a serializer need not clear) and the length are those
     of the last Image read, the pixels are at the same offset and the header is not
-    parsed again; other bytes are parsed in full. Either way the result is
-    ``mono_from_raw``'s.
+    parsed again; other bytes are parsed in full. Either way the result is what a new
+    decoder gives (``mono_from_raw``).
     """
 
     def __init__(self) -> None:
