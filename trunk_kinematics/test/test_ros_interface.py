@@ -243,7 +243,13 @@ def test_direct_intake_takes_in_the_waiting_thread_not_the_executor():
         assert time.monotonic() < deadline
         assert got[-1][0] == 7.0 and len(quiet) == 2
 
-        # one that does not wake, with a poll period: taken at most once a period
+        # one that does not wake, with a poll period: taken at most once a period (a
+        # period on one that wakes, or below 0, is refused)
+        import pytest
+        for wakes, period in ((True, 0.5), (False, -1.0)):
+            with pytest.raises(ValueError, match='poll period'):
+                intake.subscribe(JointState, 'intake_polled', print, RELIABLE_QOS,
+                                 wakes=wakes, poll_period=period)
         polled = []
         intake.subscribe(JointState, 'intake_polled', polled.append, RELIABLE_QOS, raw=True,
                          wakes=False, poll_period=0.5)

@@ -661,12 +661,16 @@ class DirectIntake:
         frame: no wake-up of the thread for each); with a ``poll_period`` (s) as well,
         at most once a period (input that comes with every frame and rarely changes,
         such as camera_info: its reader keeps the newest, and the takes and the
-        comparison are not paid at every frame).
+        comparison are not paid at every frame). ValueError for a poll period on a
+        subscription that wakes (its messages are taken as they come) or below 0.
         """
+        poll_period = float(poll_period)
+        if poll_period < 0.0 or (wakes and poll_period > 0.0):
+            raise ValueError(f'{topic}: a poll period (here {poll_period} s) is >= 0, and '
+                             'only for a subscription that does not wake')
         sub = self.node.create_subscription(msg_type, topic, _never_called, qos,
                                             callback_group=self.group, raw=raw)
-        entry = _IntakeEntry(sub, handler, bool(with_info),
-                             0.0 if wakes else max(0.0, float(poll_period)))
+        entry = _IntakeEntry(sub, handler, bool(with_info), poll_period)
         self._entries = self._entries + [entry]
         if wakes:
             self._waking = self._waking + [sub]
