@@ -513,14 +513,14 @@ class ControllerNode(Node):
         stamps, so that no stamp can keep the watchdog quiet; a clock that went back
         (a restarted simulation) makes the last receipt stale too.
         """
-        now = self.get_clock().now()
+        now_ns = clock_ns(self.get_clock())
         if self.last_receipt_ns is not None:
-            age = (now.nanoseconds - self.last_receipt_ns) * 1e-9
+            age = (now_ns - self.last_receipt_ns) * 1e-9
             if 0.0 <= age <= self.input_timeout:
                 return
         self.watchdog_commands += 1
         self._held = True
-        self._publish(self._zero(ControllerStatus.HALTED_STALE_INPUT), now.to_msg())
+        self._publish(self._zero(ControllerStatus.HALTED_STALE_INPUT), time_msg(now_ns))
 
     # ------------------------------------------------------------- outputs
     def _publish(self, out: ControllerOutput, stamp) -> None:

@@ -103,7 +103,7 @@ from trunk_kinematics.ros_interface import (BASE_FRAME, clock_ns, declare_robot_
                                             JointStateDecoder, JointStateEncoder,
                                             LATCHED_QOS, refuse_unknown_parameters,
                                             RELIABLE_QOS, restamped, spheres_from_markers,
-                                            spin_node, watch_table)
+                                            spin_node, time_msg, watch_table)
 from visualization_msgs.msg import MarkerArray
 
 from .camera import CameraRig, PlateView, Spheres
@@ -518,10 +518,10 @@ class TrunkSimulator(Node):
     def _publish_frame(self) -> None:
         """Publish /clock (lockstep), every camera's image and camera_info, ground truth."""
         if self.lockstep:
-            stamp = Time(nanoseconds=self.sim_ns).to_msg()
+            stamp = time_msg(self.sim_ns)
             self.clock_pub.publish(ClockMsg(clock=stamp))
         else:
-            stamp = self.get_clock().now().to_msg()
+            stamp = time_msg(clock_ns(self.get_clock()))
         q = self.robot.q
         scene = self.rig.scene(q)
         out = []       # (camera name, serialized Image)
