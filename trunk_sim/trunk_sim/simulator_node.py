@@ -70,10 +70,11 @@ and the table SIMULATOR_PARAMETERS (names, defaults, ranges and descriptions; th
 README lists them): frame_rate, clock_mode, lockstep_timeout, command_timeout,
 initial_q (default q_ref), max_joint_velocity, actuator_time_constant, velocity_noise,
 pixel_noise, blur, brightness, seed, diagnostics_period, blank_cameras and
-silent_cameras (names among the cameras, settable at run time), max_obstacles. Start
-values are checked at start (a bad or unknown name stops the node with one line naming
-it), changes are validated on set (refused with the reason) and applied after set, in
-place (the robot's state, the noise generators and the frame count stay).
+silent_cameras (names among the cameras, settable at run time), max_obstacles,
+cpu_affinity. Start values are checked at start (a bad or unknown name stops the node
+with one line naming it), changes are validated on set (refused with the reason) and
+applied after set, in place (the robot's state, the noise generators and the frame
+count stay).
 
 Malformed commands (wrong names or length, NaN, inf) are dropped, counted and warned
 about (throttled); so are refused obstacle markers. No callback raises.
@@ -95,6 +96,7 @@ from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from trunk_kinematics import diagnostic_names
+from trunk_kinematics.affinity import CPU_AFFINITY, pin_for_parameter
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_info_msg, ImageEncoder
 from trunk_kinematics.ros_interface import (BASE_FRAME, clock_ns, declare_robot_parameters,
@@ -171,6 +173,7 @@ SIMULATOR_PARAMETERS = ParamTable([
     ParamSpec('max_obstacles', ParamType.INT, 64,
               'Obstacle spheres beyond this many in one message are ignored (counted, '
               'warned about).', range=(0, 100000)),
+    CPU_AFFINITY,
 ])
 """The simulator's parameters (initial_q and the camera names are the robot's)."""
 
@@ -203,6 +206,7 @@ class TrunkSimulator(Node):
         self._lock = threading.Lock()
         watch_table(self, self.table, self._locked(self._apply))
         refuse_unknown_parameters(self)
+        pin_for_parameter(values['cpu_affinity'])
 
         self.frame_rate = values['frame_rate']
         self.dt = 1.0 / self.frame_rate

@@ -312,14 +312,42 @@ def test_cpu_by_stage_charges_every_stage_of_the_frame_sets_in_diagnostics(ros):
 
 
 @pytest.mark.parametrize('nice', [0, 5])
-def test_the_search_thread_runs_search_nice_below_the_worker(ros, nice):
+def test_the_search_and_cold_threads_run_background_nice_below_the_worker(ros, nice):
     base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
     node = ros.add(ShapeEstimatorNode(context=ros.context,
-                                      parameter_overrides=_overrides(search_nice=nice)))
-    assert ros.spin_until(lambda: node.search_tid is not None, 5.0)
-    assert os.getpriority(os.PRIO_PROCESS, node.search_tid) == min(19, base + nice)
+                                      parameter_overrides=_overrides(background_nice=nice)))
+    assert ros.spin_until(lambda: None not in (node.search_tid, node.cold_tid), 5.0)
+    assert node.cold_tid != node.search_tid
+    for tid in (node.search_tid, node.cold_tid):
+        assert os.getpriority(os.PRIO_PROCESS, tid) == min(19, base + nice)
     # the worker, which tracks and fits, keeps the process's priority
     assert os.getpriority(os.PRIO_PROCESS, node._worker.native_id) == base
+
+
+def test_cpu_affinity_pins_every_thread_of_the_process_and_refuses_cpus_not_there(ros):
+    from trunk_kinematics.affinity import pin_process
+    original = os.sched_getaffinity(0)
+    cpu = max(original)
+    try:
+        node = ros.add(ShapeEstimatorNode(context=ros.context,
+                                          parameter_overrides=_overrides(cpu_affinity=[cpu])))
+        assert ros.spin_until(lambda: None not in (node.search_tid, node.cold_tid), 5.0)
+        # the node's threads, the middleware's and this one (the process's, all of them)
+        # but the background jobs, on the CPUs left (the same one when there is no other)
+        background = {node.search_tid, node.cold_tid}
+        threads = [int(t) for t in os.listdir('/proc/self/task')]
+        assert background | {node._worker.native_id} <= set(threads)
+        assert all(os.sched_getaffinity(t) == {cpu} for t in threads if t not in background)
+        left = (original - {cpu}) or {cpu}
+        assert node.background_cpus == sorted(original - {cpu})
+        assert all(os.sched_getaffinity(t) == left for t in background)
+    finally:
+        pin_process(original)
+    with pytest.raises(ValueError, match=r'parameter cpu_affinity: CPUs \[4095\] are not on '
+                                         'this machine'):
+        ShapeEstimatorNode(context=ros.context, parameter_overrides=_overrides(
+            cpu_affinity=[4095]))
+    assert os.sched_getaffinity(0) == original
 
 
 def test_malformed_images_and_camera_info_survived(ros):

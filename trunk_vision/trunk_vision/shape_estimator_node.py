@@ -19,7 +19,8 @@ with each fit: a section unseen for some frames keeps its predicted value while 
 uncertainty grows, and the estimate is published while every section end's position
 std stays within ``max_position_std``. Cold starts (no prior yet, or a warm fit that
 does not reach the data) and the full-frame search for lost markers run in threads
-of their own, never in the intake and never in the tracking path; until a cold start
+of their own, ``background_nice`` below the worker's priority, never in the intake and
+never in the tracking path; until a cold start
 succeeds the estimate is withheld. With no estimate published for
 ``reacquire_after`` (the robot moved where the prior no longer finds it), the node
 starts again as at its start: a full-frame detection and a cold start.
@@ -74,15 +75,16 @@ The shared robot, markers and cameras description (read only), and the table
 ESTIMATOR_NODE_PARAMETERS (names, defaults, ranges and descriptions; the README lists
 them): method, reference_file, debug_period, diagnostics_period, cpu_by_stage,
 publish_partial, use_filter, sync_window, set_timeout, silent_after, search_period,
-search_nice, corner_sigma, restart_px, process_std, max_position_std, command_timeout,
-future_tolerance. Start values are checked at start (a bad or unknown name stops the
-node with one line naming it), changes are validated on set and applied after set (the
-filter, the estimator's warm start and the reference stay).
+background_nice, cpu_affinity, reacquire_after, corner_sigma, restart_px, process_std,
+max_position_std, command_timeout, future_tolerance. Start values are checked at start
+(a bad or unknown name stops the node with one line naming it), changes are validated
+on set and applied after set (the filter, the estimator's warm start and the reference
+stay).
 
 """
 
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 import os
 import sys
@@ -101,6 +103,8 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
 from trunk_kinematics import diagnostic_names
+from trunk_kinematics.affinity import (available_cpus, CPU_AFFINITY, pin_for_parameter,
+                                       pin_thread)
 from trunk_kinematics.cpu_by_stage import CpuByStage, format_means
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_from_info, MonoDecoder
@@ -173,11 +177,14 @@ ESTIMATOR_NODE_PARAMETERS = ParamTable([
     ParamSpec('search_period', ParamType.FLOAT, 0.05,
               'Full-frame search for lost markers, at most this often per camera (wall s).',
               range=(1e-3, 3600.0)),
-    ParamSpec('search_nice', ParamType.INT, 10,
-              "The search thread's niceness above the node's (Linux; 0: the same): the "
-              'search for lost markers yields the CPU to tracking and to the other '
-              'processes of the host, and takes what is left.', read_only=True,
-              range=(0, 19)),
+    ParamSpec('background_nice', ParamType.INT, 10,
+              "The niceness of the search and cold-start threads above the node's (Linux; "
+              '0: the same): the search for lost markers and the cold starts yield the CPU '
+              'to tracking and to the other processes of the host, and take what is left.',
+              read_only=True, range=(0, 19)),
+    replace(CPU_AFFINITY, description=CPU_AFFINITY.description + (
+        ' A controller composed with the estimator runs there too; the search and '
+        'cold-start threads run on the CPUs left, where there are any.')),
     ParamSpec('reacquire_after', ParamType.FLOAT, REACQUIRE_AFTER_S,
               'With no estimate published for this long (s of the stamps), start again '
               'from a full-frame detection and a cold start, and again every this long '
@@ -263,6 +270,14 @@ class ShapeEstimatorNode(Node):
         watch_table(self, ESTIMATOR_NODE_PARAMETERS, self._apply_values)
         refuse_unknown_parameters(self, allowed_names=foreign_parameters)
         p = self.values.get
+        self.background_cpus: List[int] = []
+        """The CPUs of the search and cold-start threads ([]: the process's)."""
+        if p('cpu_affinity'):
+            # the loop's core is the worker's (and the middleware's, which hands it the
+            # images): the background jobs take the CPUs left, where there are any
+            others = sorted(set(available_cpus()) - set(p('cpu_affinity')))
+            pin_for_parameter(p('cpu_affinity'))
+            self.background_cpus = others
 
         ref_path = p('reference_file')
         references, q_ref = None, self.config.q_ref
@@ -307,7 +322,6 @@ class ShapeEstimatorNode(Node):
         self.last_status = 'waiting for images'
         self._cold_busy = False
         self._last_search = {}
-        self.search_tid: Optional[int] = None   # the search thread's, once it runs
 
         self.joint_pub = self.create_publisher(JointState, 'trunk/joint_states', RELIABLE_QOS)
         self.tip_pub = self.create_publisher(PoseStamped, 'trunk/tip_pose', RELIABLE_QOS)
@@ -344,7 +358,11 @@ class ShapeEstimatorNode(Node):
         self.create_service(Trigger, 'capture_reference', self.on_capture_reference)
         self.create_timer(p('diagnostics_period'), self.publish_diagnostics)
 
-        self._cold_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix='cold')
+        self.search_tid: Optional[int] = None   # the search thread's, once it runs
+        self.cold_tid: Optional[int] = None     # the cold start thread's, once it runs
+        self._cold_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix='cold',
+                                             initializer=self._cold_thread_started)
+        self._cold_pool.submit(int)   # start its thread now, not at the first cold start
         self._worker = threading.Thread(target=self._run, name='estimate', daemon=True)
         self._searcher = threading.Thread(target=self._search, name='search', daemon=True)
         self._worker.start()
@@ -673,18 +691,36 @@ class ShapeEstimatorNode(Node):
             with self._lock:
                 self._cold_busy = False
 
-    def _search(self) -> None:
-        """Search the newest image of each camera for its lost markers, off the tracking path."""
-        # a background job: below the worker's priority (and the camera driver's) by
-        # search_nice (the README's "The closed loop in real time" gives the runs)
-        self.search_tid = threading.get_native_id()
-        nice = self.values['search_nice']
+    def _run_in_background(self, what: str) -> int:
+        """
+        Lower the calling thread's priority by background_nice (Linux); return its id.
+
+        The search and the cold starts are background jobs: below the worker's
+        priority (and the camera driver's), they take the CPU that tracking leaves
+        (the README's "The closed loop in real time" gives the runs); with
+        cpu_affinity, on the CPUs the worker's core leaves (``background_cpus``).
+        """
+        tid = threading.get_native_id()
+        if self.background_cpus:
+            try:
+                pin_thread(self.background_cpus)
+            except ValueError as err:
+                self.get_logger().warning(f'the {what} stays on the cpu_affinity CPUs: {err}')
+        nice = self.values['background_nice']
         if nice and hasattr(os, 'setpriority'):
             try:
-                base = os.getpriority(os.PRIO_PROCESS, self.search_tid)
-                os.setpriority(os.PRIO_PROCESS, self.search_tid, min(19, base + nice))
+                base = os.getpriority(os.PRIO_PROCESS, tid)
+                os.setpriority(os.PRIO_PROCESS, tid, min(19, base + nice))
             except OSError as err:
-                self.get_logger().warning(f'search_nice not applied: {err}')
+                self.get_logger().warning(f'background_nice not applied to the {what}: {err}')
+        return tid
+
+    def _cold_thread_started(self) -> None:
+        self.cold_tid = self._run_in_background('cold starts')
+
+    def _search(self) -> None:
+        """Search the newest image of each camera for its lost markers, off the tracking path."""
+        self.search_tid = self._run_in_background('search')
         # its own event, not the frames' condition: that one is notified on every
         # image, which made the search run at the frame rate instead of search_period
         while not self._stopping.wait(timeout=float(self.values['search_period'])):

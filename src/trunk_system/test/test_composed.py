@@ -1,5 +1,7 @@
 """The shape estimator and the controller in one process (estimator_controller)."""
 
+import os
+
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped
 import numpy as np
@@ -155,3 +157,32 @@ def test_the_real_set_as_one_process_gives_it_both_nodes_parameters(tmp_path):
         build('estimator', params, {}, str(tmp_path / 'x'), one_process=True)
     with pytest.raises(SystemExit):
         main(['estimator', '--one-process'])
+
+
+def test_cpu_affinity_pins_the_process_of_both_nodes(ros):
+    from trunk_kinematics.affinity import pin_process
+
+    original = os.sched_getaffinity(0)
+    cpu = max(original)
+    try:
+        estimator, controller = make_nodes(
+            context=ros.context, parameter_overrides=_overrides(cpu_affinity=[cpu]))
+        ros.add(estimator)
+        ros.add(controller)
+        # the controller's watchdog, started after the estimator pinned the process
+        assert os.sched_getaffinity(controller._watchdog.native_id) == {cpu}
+        assert os.sched_getaffinity(estimator._worker.native_id) == {cpu}
+    finally:
+        pin_process(original)
+
+
+def test_estimator_cpus_choices():
+    from trunk_system.nodesets import estimator_cpus
+
+    available = sorted(os.sched_getaffinity(0))
+    assert estimator_cpus('none') == []
+    assert estimator_cpus('auto') == (available[-1:] if len(available) >= 2 else [])
+    assert estimator_cpus('3,1,3') == [1, 3]
+    for bad in ('one', '1,,2', '-1', ''):
+        with pytest.raises(ValueError, match='--estimator-cpus'):
+            estimator_cpus(bad)

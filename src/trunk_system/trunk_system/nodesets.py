@@ -44,6 +44,7 @@ import time
 
 from typing import List, Mapping, Optional, Sequence
 
+from trunk_kinematics.affinity import available_cpus
 from trunk_system.workspace import workspace_root
 from trunk_tools.launch import Launcher, NodeSet, Reason
 
@@ -62,6 +63,42 @@ SETS = {
 HOST_SETS = ('vision-host', 'control-host')
 """The sets of the two-machine split: UDP transport and SUBNET discovery by default."""
 DISCOVERY_RANGES = ('SUBNET', 'LOCALHOST', 'OFF', 'SYSTEM_DEFAULT')
+
+
+ESTIMATOR_CPUS_HELP = (
+    "CPUs for the shape estimator's process (its cpu_affinity parameter): 'auto' (the "
+    'default) gives it the last CPU this machine lets it use, and the simulator the '
+    'others, when there are two or more (a core reserved for the estimator: README, '
+    "\"The closed loop in real time\"); 'none' leaves every process to the system; or a "
+    'comma-separated list of CPU numbers.')
+
+
+def estimator_cpus(choice: str) -> List[int]:
+    """
+    Return the CPUs of an --estimator-cpus choice (ESTIMATOR_CPUS_HELP); [] for none.
+
+    Raises ValueError for a list that is not of CPU numbers.
+    """
+    if choice == 'none':
+        return []
+    if choice == 'auto':
+        cpus = available_cpus()
+        return cpus[-1:] if len(cpus) >= 2 else []
+    try:
+        cpus = sorted({int(c) for c in choice.split(',')})
+    except ValueError:
+        raise ValueError(f"--estimator-cpus: 'auto', 'none' or CPU numbers, not {choice!r}") \
+            from None
+    if not cpus or min(cpus) < 0:
+        raise ValueError(f'--estimator-cpus: CPU numbers are 0 or more, not {choice!r}')
+    return cpus
+
+
+def other_cpus(estimator: Sequence[int]) -> List[int]:
+    """Return the CPUs this process may use but ``estimator``'s ([] when none is pinned)."""
+    if not estimator:
+        return []
+    return sorted(set(available_cpus()) - set(estimator))
 
 
 def add_estimator_and_controller(nodes: NodeSet, params_file: str,
