@@ -4,6 +4,7 @@ End-to-end benchmark: the closed loop in real time, as separate processes over D
 Usage (after `source src/bootstrap.sh`)::
 
     python src/bench_loop.py [--duration 10] [--cases one timer default]
+                             [--estimator-cpus auto|none|N[,N...]]
 
 Starts the simulator (a real-time clock), the shape estimator and the controller as
 processes, with a light watcher (raw subscriptions: only header stamps are read; a
@@ -25,6 +26,8 @@ per frame published). Cases:
   memory, still published), with the estimator's ``cpu_by_stage`` on: where its
   worker thread's CPU goes per frame set over the measured window (the controller's
   answer is its "listeners" stage), a table of its own;
+- ``one-process-unpinned``: the same with the estimator's process left to the system
+  (no ``cpu_affinity``; run only where --estimator-cpus pins it);
 - ``timer``: the same with the controller's command timer at the camera rate
   (``command_mode: timer``), which answers the newest estimate on each tick;
 - ``one-search``: the single camera, the estimator and the controller in one process,
@@ -34,6 +37,12 @@ per frame published). Cases:
   the frame sets are fused and commanded: the highest such rate;
 - ``default-one-process``: the same search with the estimator and the controller in
   one process.
+
+With ``--estimator-cpus auto`` (the default) the estimator's process (the one process,
+where the estimator and the controller share one) runs on the last CPU, and the
+simulator and the watcher on the others: the estimator's core is reserved, as a
+real-time host would reserve it (``cpu_affinity``). The controller of the separate
+processes is left to the system.
 
 Figures only; no asserts.
 """
@@ -45,12 +54,14 @@ import random
 import sys
 import threading
 import time
-from typing import Dict, Optional, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 from trunk_kinematics import diagnostic_names
+from trunk_kinematics.affinity import available_cpus, pin_process
 from trunk_kinematics.cpu_by_stage import parse_means, window_means
 from trunk_system import bench_link
-from trunk_system.nodesets import add_estimator_and_controller
+from trunk_system.nodesets import (add_estimator_and_controller, estimator_cpus,
+                                   ESTIMATOR_CPUS_HELP, other_cpus)
 from trunk_system.proc_stats import busiest_threads, cpu_seconds, thread_counts
 from trunk_system.workspace import workspace_root
 from trunk_tools.dds import apply_dds_environment
@@ -72,9 +83,14 @@ TARGET = 0.99
 def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, noise: float,
              command_mode: str = 'estimate', out: Optional[str] = None,
              domain: Optional[int] = None, one_process: bool = False,
-             cpu_by_stage: bool = False) -> Dict[str, object]:
+             cpu_by_stage: bool = False, estimator_cpus: Sequence[int] = ()
+             ) -> Dict[str, object]:
     """
     Run the loop in real time at ``rate`` and return its figures (see the module doc).
+
+    ``estimator_cpus``: the estimator's process's ``cpu_affinity`` (empty: left to the
+    system); the simulator and this watcher then run on the other CPUs, where there
+    are any (the estimator's core is reserved, as a real-time host would reserve it).
 
     With ``cpu_by_stage``, the estimator charges its worker's CPU to its stages, and
     ``result['cpu_by_stage']`` is (frame sets, stage -> us per frame set) between the
@@ -95,11 +111,16 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
     apply_dds_environment(domain)
     out = out or os.path.join(workspace_root(), 'log', 'bench_loop')
     nodes = NodeSet(out, domain_id=domain)
+    others = other_cpus(estimator_cpus)
+    simulator = {'frame_rate': rate, 'clock_mode': 'realtime', 'pixel_noise': noise}
+    estimator = {'debug_period': 0.0, 'cpu_by_stage': bool(cpu_by_stage)}
+    if estimator_cpus:
+        estimator['cpu_affinity'] = list(estimator_cpus)
+    if others:
+        simulator['cpu_affinity'] = others
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params,
-                   parameters={'frame_rate': rate, 'clock_mode': 'realtime',
-                               'pixel_noise': noise})
-    add_estimator_and_controller(nodes, params,
-                                 {'debug_period': 0.0, 'cpu_by_stage': bool(cpu_by_stage)},
+                   parameters=simulator)
+    add_estimator_and_controller(nodes, params, estimator,
                                  {'command_mode': command_mode, 'command_rate': rate},
                                  one_process=one_process)
     context = rclpy.Context()
@@ -111,10 +132,14 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
     executor.add_node(monitor)
     spin = threading.Thread(target=executor.spin, daemon=True)
     spin.start()
+    watcher_cpus = available_cpus()
     result: Dict[str, object] = {'rate': rate, 'cameras': len(cfg.cameras),
-                                 'command_mode': command_mode, 'one_process': one_process}
+                                 'command_mode': command_mode, 'one_process': one_process,
+                                 'estimator_cpus': list(estimator_cpus)}
     try:
         nodes.start()
+        if others:
+            pin_process(others)     # after the start: the children keep the machine's CPUs
         # the loop is closed once an estimate has come (the controller's watchdog
         # publishes zero commands before that)
         deadline = time.monotonic() + 60.0
@@ -178,6 +203,8 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
         spin.join(timeout=2.0)
         monitor.destroy_node()
         rclpy.try_shutdown(context=context)
+        if others and watcher_cpus:
+            pin_process(watcher_cpus)
 
 
 def _stage_reading(said: Dict[str, str]) -> Tuple[int, Dict[str, float]]:
@@ -212,12 +239,18 @@ def main(argv=None) -> int:
                    help='measured seconds per rate of the searches')
     p.add_argument('--warmup', type=float, default=3.0, help='seconds before measuring')
     p.add_argument('--noise', type=float, default=1.0, help='pixel noise (grey levels)')
-    cases = ['one', 'one-process', 'timer', 'one-search', 'default', 'default-one-process']
+    cases = ['one', 'one-process', 'one-process-unpinned', 'timer', 'one-search', 'default',
+             'default-one-process']
     p.add_argument('--cases', nargs='+', default=cases, choices=cases)
+    p.add_argument('--estimator-cpus', default='auto', help=ESTIMATOR_CPUS_HELP)
     p.add_argument('--out', default=None, help='folder for the logs')
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS_DOMAIN_ID of the runs (default: a random one in 1..100 per case)')
     args = p.parse_args(argv)
+    try:
+        cpus = estimator_cpus(args.estimator_cpus)
+    except ValueError as err:
+        p.error(str(err))
     default = default_config_path()
     one = one_camera_config_path()
     rows = []
@@ -225,20 +258,30 @@ def main(argv=None) -> int:
           'of warm-up at home, a goal 0.22 m (one camera) or 0.38 m (the default set) '
           f'away, measured over the motion: {args.duration:g} s (one camera), '
           f'{args.search_duration:g} s per rate (the searches); converged: 1 mm, '
-          '0.5 deg by the end\n', flush=True)
+          "0.5 deg by the end; the estimator's process "
+          + (f"on CPU {', '.join(map(str, cpus))}, the simulator and the watcher on "
+             f"{', '.join(map(str, other_cpus(cpus))) or 'the same'}" if cpus
+             else 'left to the system') + ' (--estimator-cpus)\n', flush=True)
     if 'one' in args.cases:
         rows.append(('one camera, a command per estimate',
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
-                              args.noise, 'estimate', args.out, args.domain_id)))
+                              args.noise, 'estimate', args.out, args.domain_id,
+                              estimator_cpus=cpus)))
     if 'one-process' in args.cases:
         rows.append(('one camera, estimator and controller in one process',
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
                               args.noise, 'estimate', args.out, args.domain_id,
-                              one_process=True, cpu_by_stage=True)))
+                              one_process=True, cpu_by_stage=True, estimator_cpus=cpus)))
+    if 'one-process-unpinned' in args.cases and cpus:
+        rows.append(('the same, its process left to the system (no cpu_affinity)',
+                     run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
+                              args.noise, 'estimate', args.out, args.domain_id,
+                              one_process=True)))
     if 'timer' in args.cases:
         rows.append(('one camera, command timer at the camera rate',
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
-                              args.noise, 'timer', args.out, args.domain_id)))
+                              args.noise, 'timer', args.out, args.domain_id,
+                              estimator_cpus=cpus)))
     best = {}
     searches = (
         ('one-search', one, ONE_CAMERA_GOAL_Q, True,
@@ -253,7 +296,7 @@ def main(argv=None) -> int:
         for rate in [r for r in SEARCH_RATES if r <= args.rate]:
             r = run_case(params, goal_q, rate, args.search_duration, args.warmup,
                          args.noise, 'estimate', args.out, args.domain_id,
-                         one_process=one_process)
+                         one_process=one_process, estimator_cpus=cpus)
             rows.append((f'{label} at {rate:g} Hz', r))
             if 'error' not in r and min(r['estimated_share'], r['commanded_share']) >= TARGET:
                 best[label] = rate

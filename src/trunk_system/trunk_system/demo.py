@@ -33,6 +33,7 @@ from typing import List, Optional
 
 import numpy as np
 
+from trunk_system.nodesets import estimator_cpus, ESTIMATOR_CPUS_HELP, other_cpus
 from trunk_system.workspace import workspace_root
 from trunk_tools.dds import apply_dds_environment
 from trunk_tools.launch import Launcher, NodeSet, Reason
@@ -91,6 +92,9 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                    help='the estimator and the controller in one process '
                         '(estimator_controller: estimates and commands handed over in '
                         'memory; a --controller-param both nodes declare goes to both)')
+    p.add_argument('--estimator-cpus', default='auto', metavar='auto|none|N[,N...]',
+                   help=ESTIMATOR_CPUS_HELP + ' In real time only (lockstep waits for each '
+                   'frame, and leaves it to the system).')
     p.add_argument('--method', choices=['refined', 'homography'], default='refined',
                    help='shape estimation method')
     p.add_argument('--duration', type=float, default=10.0,
@@ -197,10 +201,17 @@ def main(argv: Optional[List[str]] = None) -> int:
     domain = args.domain_id if args.domain_id is not None else random.randint(1, 100)
     apply_dds_environment(domain)
     lockstep = args.mode == 'lockstep'
+    try:
+        cpus = [] if lockstep else estimator_cpus(args.estimator_cpus)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     # frequent diagnostics of every node: the summary counts the frames at each stage
     # paused until the recorder has subscribed to everything (RecorderGate)
     sim_params = {'frame_rate': args.rate, 'clock_mode': args.mode,
                   'pixel_noise': args.noise, 'diagnostics_period': 0.05, 'paused': True}
+    if cpus and other_cpus(cpus):
+        # the estimator's core is reserved for it: the camera's stand-in keeps off it
+        sim_params['cpu_affinity'] = other_cpus(cpus)
     common = {'use_sim_time': lockstep}
     nodes = NodeSet(os.path.join(out, 'logs'), domain_id=domain)
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params,
@@ -215,9 +226,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not lockstep:
         debug_period = max(debug_period, REALTIME_DEBUG_PERIOD)
     # frequent controller diagnostics: the sequencer watches its status
+    estimator = {**common, 'method': args.method, 'diagnostics_period': 0.05,
+                 'debug_period': debug_period}
+    if cpus:
+        estimator['cpu_affinity'] = cpus
     add_estimator_and_controller(
-        nodes, params, {**common, 'method': args.method, 'diagnostics_period': 0.05,
-                        'debug_period': debug_period},
+        nodes, params, estimator,
         {**common, 'diagnostics_period': 0.05, **overrides}, one_process=args.one_process)
     topics = [f'/{c}/camera_info' for c in cfg.camera_names] + [
         '/trunk/joint_states', '/trunk/joint_states_true', '/trunk/velocity_command',
@@ -239,7 +253,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     sequencer = GoalSequencer(goals, args.duration, args.hold, args.stale_limit,
                               args.stale_wall_limit, args.wall_limit)
     print(f'[run_demo] output: {out}  (ROS_DOMAIN_ID={domain}, {args.mode}, '
-          f'{args.rate:g} Hz, noise {args.noise:g}, method {args.method})', flush=True)
+          f'{args.rate:g} Hz, noise {args.noise:g}, method {args.method}'
+          + (f", estimator on CPU {', '.join(map(str, cpus))}, simulator on "
+             f"{', '.join(map(str, other_cpus(cpus))) or 'the same'}" if cpus else '') + ')',
+          flush=True)
     for k, p_d in enumerate(goals):
         print(f'[run_demo] goal {k}: p_d = {np.array2string(p_d, precision=4)}', flush=True)
     print(f'[run_demo] obstacles: {[[*c, r] for c, r in obstacles] or "none"}'
