@@ -19,11 +19,12 @@ with each fit: a section unseen for some frames keeps its predicted value while 
 uncertainty grows, and the estimate is published while every section end's position
 std stays within ``max_position_std``. Cold starts (no prior yet, or a warm fit that
 does not reach the data) and the full-frame search for lost markers run in threads
-of their own, ``background_nice`` below the worker's priority, never in the intake and
-never in the tracking path; until a cold start
-succeeds the estimate is withheld. With no estimate published for
-``reacquire_after`` (the robot moved where the prior no longer finds it), the node
-starts again as at its start: a full-frame detection and a cold start.
+of their own, ``background_nice`` below the worker's priority (and with
+``cpu_affinity`` on the CPUs the worker's core leaves), never in the intake and never
+in the tracking path; until a cold start succeeds the estimate is withheld. With no
+estimate published for ``reacquire_after`` (the robot moved where the prior no longer
+finds it), the node starts again as at its start: a full-frame detection and a cold
+start.
 
 Subscriptions
 -------------
