@@ -111,3 +111,38 @@ def _new_signatures_of_the_node_s_frames():
             for name, image in images.items():
                 pipeline.search(name, image, 0.01 * k)
     return new_signatures(before, compiled_signatures(kernels, kin))
+
+
+def test_the_grid_cost_is_numpy_s_projection_error_and_inf_behind_the_camera():
+    from trunk_kinematics import TrunkModel
+
+    rng = np.random.default_rng(7)
+
+    def candidates(n_phi, n_theta, length=0.2, bend=2.0):
+        phi, theta = np.meshgrid(np.linspace(-np.pi, np.pi, n_phi, endpoint=False),
+                                 np.linspace(-bend, bend, n_theta), indexing='ij')
+        q = np.stack([phi.reshape(-1), theta.reshape(-1) / length], axis=1)
+        return TrunkModel(np.full(q.shape[0], length)).section_transforms(q.reshape(-1))
+
+    A1, A2 = candidates(6, 5), candidates(8, 7)
+    T0 = np.eye(4)
+    T0[:3, 3] = [0.01, -0.02, 0.35]
+    v = 3
+    local = rng.normal(scale=0.02, size=(v, 4, 3))
+    # a camera 0.6 m above, looking down: the most bent candidates reach behind it
+    KR = np.tile(np.array([[300.0, 0.0, 0.0], [0.0, -300.0, 0.0], [0.0, 0.0, -1.0]]),
+                 (v, 1, 1))
+    Kx = np.tile([128.0, 128.0, 0.6], (v, 1))
+    meas = rng.uniform(50.0, 200.0, size=(v, 4, 2))
+    T = np.einsum('ij,ajk,bkl->abil', T0, A1, A2)
+    X = np.einsum('...ij,vpj->...vpi', T[..., :3, :3], local) + T[..., None, None, :3, 3]
+    p = np.einsum('vij,...vpj->...vpi', KR, X) + Kx[:, None, :]
+    z = p[..., 2]
+    cost = np.sum((p[..., :2] / z[..., None] - meas) ** 2, axis=(-1, -2, -3))
+    expected = np.where(np.all(z > 1e-3, axis=(-1, -2)), cost, np.inf)
+    got = kernels.grid_cost(T0, A1, A2, local, KR, Kx, meas)
+    assert got.shape == (len(A1), len(A2))
+    behind = ~np.isfinite(expected)
+    assert 0 < behind.sum() < behind.size
+    assert np.array_equal(~np.isfinite(got), behind)
+    assert_allclose(got[~behind], expected[~behind], rtol=1e-12)

@@ -50,6 +50,9 @@ Corners = Mapping[int, np.ndarray]
 Observations = Mapping[str, Corners]
 """Camera name -> its corners."""
 
+_IDENTITY_CANDIDATE = np.eye(4)[None]
+"""The second section's one candidate of a single section's grid (kernels.grid_cost)."""
+
 RESTART_PX = 1.0
 """
 The default ``restart_px``: a warm fit that leaves some marker's corners off by more
@@ -655,16 +658,27 @@ class MultiCameraEstimator:
         grid = TrunkModel(np.full(q.shape[0], length))
         return grid.section_transforms(q.reshape(-1)), q
 
-    def _section_cost(self, T: np.ndarray, pack: _Pack, rows: np.ndarray) -> np.ndarray:
-        """Return the squared corner error of observations ``rows`` at end frames T."""
-        local = pack.local[rows]                                      # (v, 4, 3)
-        X = np.einsum('...ij,vpj->...vpi', T[..., :3, :3], local) + \
-            T[..., None, None, :3, 3]
-        p = np.einsum('vij,...vpj->...vpi', pack.KR[rows], X) + pack.Kx[rows][:, None, :]
-        z = p[..., 2]
-        uv = p[..., :2] / np.where(np.abs(z) > 1e-9, z, 1e-9)[..., None]
-        cost = np.sum((uv - pack.meas[rows]) ** 2, axis=(-1, -2, -3))
-        return np.where(np.all(z > 1e-3, axis=(-1, -2)), cost, np.inf)
+    @staticmethod
+    def _grid_cost(T0: np.ndarray, A1: np.ndarray, A2: Optional[np.ndarray], pack: _Pack,
+                   rows: np.ndarray) -> np.ndarray:
+        """
+        Return the squared corner error of observations ``rows`` at end frames T0 A1 A2.
+
+        (C1, C2) for two sections' candidates, (C1,) for one (``A2`` None): the
+        compiled ``kernels.grid_cost``, on contiguous float copies (the types it was
+        compiled for at warm-up).
+        """
+        single = A2 is None
+        if single:
+            A2 = _IDENTITY_CANDIDATE
+        cost = _kernels.grid_cost(
+            np.ascontiguousarray(T0, dtype=float), np.ascontiguousarray(A1, dtype=float),
+            np.ascontiguousarray(A2, dtype=float),
+            np.ascontiguousarray(pack.local[rows], dtype=float),
+            np.ascontiguousarray(pack.KR[rows], dtype=float),
+            np.ascontiguousarray(pack.Kx[rows], dtype=float),
+            np.ascontiguousarray(pack.meas[rows], dtype=float))
+        return cost[:, 0] if single else cost
 
     def _cold_start(self, pack: _Pack, q_base: Optional[np.ndarray]) -> np.ndarray:
         """
@@ -687,15 +701,13 @@ class MultiCameraEstimator:
             if pair:
                 A1, c1 = self._candidates(s - 1, 12, 9)
                 A2, c2 = self._candidates(s, 24, 13)
-                T = np.einsum('ij,ajk,bkl->abil', T_prev[s - 2], A1, A2)
-                cost = self._section_cost(T, pack, rows).reshape(-1)
+                cost = self._grid_cost(T_prev[s - 2], A1, A2, pack, rows).reshape(-1)
                 cand = [np.concatenate([c1[k // len(c2)], c2[k % len(c2)]])
                         for k in np.argsort(cost)[:6]]
                 cols = [2 * s - 4, 2 * s - 3, 2 * s - 2, 2 * s - 1]
             else:
                 A, c = self._candidates(s, 24, 13)
-                T = np.einsum('ij,ajk->aik', T_prev[s - 1], A)
-                cost = self._section_cost(T, pack, rows)
+                cost = self._grid_cost(T_prev[s - 1], A, None, pack, rows)
                 cand = [c[k] for k in np.argsort(cost)[:3]]
                 cols = [2 * s - 2, 2 * s - 1]
             sub = pack.subset(rows)
@@ -750,8 +762,7 @@ class MultiCameraEstimator:
             rows = np.flatnonzero(pack.sections == s + 1)
             A1, c1 = self._candidates(s, 12, 9)
             A2, c2 = self._candidates(s + 1, 24, 13)
-            Tc = np.einsum('ij,ajk,bkl->abil', T[s - 1], A1, A2)
-            cost = self._section_cost(Tc, pack, rows).reshape(-1)
+            cost = self._grid_cost(T[s - 1], A1, A2, pack, rows).reshape(-1)
             for k in np.argsort(cost)[:starts]:
                 qa = q_sol.copy()
                 qa[2 * s - 2:2 * s] = c1[k // len(c2)]

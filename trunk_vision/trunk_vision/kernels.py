@@ -966,6 +966,61 @@ def filter_output(q, lengths, sections, local, P, n):
     return T[n].copy(), pos_std, 0.5 * (C + C.T)
 
 
+@njit(cache=True, nogil=True)
+def grid_cost(T0, A1, A2, local, KR, Kx, meas):
+    """
+    Return (C1, C2): the squared corner error of V markers at end frames T0 A1[a] A2[b].
+
+    The cold start's grid search: ``T0`` (4, 4) the frame the candidates start from,
+    ``A1`` (C1, 4, 4) and ``A2`` (C2, 4, 4) the candidate section transforms (one
+    identity for a single section), ``local``, ``KR``, ``Kx``, ``meas`` the markers'
+    rows of the pack. inf where a corner is not in front of its camera (z <= 1e-3).
+    Without the GIL, and without the (C1, C2, V, 4, 3) temporaries of numpy: the cold
+    start runs it in its thread while the worker tracks, which waited for the
+    interpreter while numpy built them.
+    """
+    c1, c2, v = A1.shape[0], A2.shape[0], local.shape[0]
+    out = np.empty((c1, c2))
+    M = np.empty((4, 4))
+    T = np.empty((4, 4))
+    for a in range(c1):
+        for i in range(4):
+            for k in range(4):
+                acc = 0.0
+                for j in range(4):
+                    acc += T0[i, j] * A1[a, j, k]
+                M[i, k] = acc
+        for b in range(c2):
+            for i in range(3):
+                for k in range(4):
+                    acc = 0.0
+                    for j in range(4):
+                        acc += M[i, j] * A2[b, j, k]
+                    T[i, k] = acc
+            cost = 0.0
+            for m in range(v):
+                for p in range(4):
+                    x0 = local[m, p, 0]
+                    x1 = local[m, p, 1]
+                    x2 = local[m, p, 2]
+                    X0 = T[0, 0] * x0 + T[0, 1] * x1 + T[0, 2] * x2 + T[0, 3]
+                    X1 = T[1, 0] * x0 + T[1, 1] * x1 + T[1, 2] * x2 + T[1, 3]
+                    X2 = T[2, 0] * x0 + T[2, 1] * x1 + T[2, 2] * x2 + T[2, 3]
+                    z = KR[m, 2, 0] * X0 + KR[m, 2, 1] * X1 + KR[m, 2, 2] * X2 + Kx[m, 2]
+                    if not z > 1e-3:
+                        cost = np.inf
+                        break
+                    u = (KR[m, 0, 0] * X0 + KR[m, 0, 1] * X1 + KR[m, 0, 2] * X2
+                         + Kx[m, 0]) / z - meas[m, p, 0]
+                    w = (KR[m, 1, 0] * X0 + KR[m, 1, 1] * X1 + KR[m, 1, 2] * X2
+                         + Kx[m, 1]) / z - meas[m, p, 1]
+                    cost += u * u + w * w
+                if cost == np.inf:
+                    break
+            out[a, b] = cost
+    return out
+
+
 def warm_up() -> None:
     """Run every kernel of this module (and trunk_kinematics') once."""
     _kin.warm_up()
@@ -1014,6 +1069,7 @@ def warm_up() -> None:
                     0.15, 0.5, 0.05, 1)
     quad_checks(prof, off_line, w, length, det, c, quad, 1.5, 10.0, 0.5, 0.6, 0.15, 0.5, 3.0)
     quad_problem(quad[0], 32, 32, 6.0)
+    grid_cost(np.eye(4), np.tile(np.eye(4), (2, 1, 1)), np.eye(4)[None], local, KR, Kx, meas)
     x0 = q.copy()
     levenberg_marquardt(x0, q.copy(), lengths, sections, local, meas, KR, Kx, weight,
                         np.full(4, -np.inf), np.full(4, np.inf), np.full(4, 1e-3), x0, 1.0,
