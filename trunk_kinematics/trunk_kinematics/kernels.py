@@ -206,6 +206,23 @@ def section_transforms(q: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return A
 
 
+@njit(cache=True, inline='always')
+def compose_rigid(A, B, out):
+    """Write the rigid transform A B into ``out`` (4, 4): A and B rigid, last row 0 0 0 1."""
+    for i in range(3):
+        for j in range(4):
+            acc = 0.0
+            for k in range(3):
+                acc += A[i, k] * B[k, j]
+            if j == 3:
+                acc += A[i, 3]
+            out[i, j] = acc
+    out[3, 0] = 0.0
+    out[3, 1] = 0.0
+    out[3, 2] = 0.0
+    out[3, 3] = 1.0
+
+
 @njit(cache=True)
 def chain_frames(q: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """Return T_0^s for s = 0..N, (N+1, 4, 4), the first the identity [7]."""
@@ -215,15 +232,7 @@ def chain_frames(q: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     for i in range(4):
         T[0, i, i] = 1.0
     for s in range(n):
-        for i in range(3):
-            for j in range(4):
-                acc = 0.0
-                for k in range(3):
-                    acc += T[s, i, k] * A[s, k, j]
-                if j == 3:
-                    acc += T[s, i, 3]
-                T[s + 1, i, j] = acc
-        T[s + 1, 3, 3] = 1.0
+        compose_rigid(T[s], A[s], T[s + 1])
     return T
 
 

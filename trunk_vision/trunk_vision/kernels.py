@@ -973,8 +973,8 @@ def grid_cost(T0, A1, A2, local, KR, Kx, meas):
 
     The cold start's grid search: ``T0`` (4, 4) the frame the candidates start from,
     ``A1`` (C1, 4, 4) and ``A2`` (C2, 4, 4) the candidate section transforms (one
-    identity for a single section), ``local``, ``KR``, ``Kx``, ``meas`` the markers'
-    rows of the pack. inf where a corner is not in front of its camera (z <= 1e-3).
+    identity for a single section; all rigid), ``local``, ``KR``, ``Kx``, ``meas`` the
+    markers' rows of the pack. inf where a corner is not in front of its camera (z <= 1e-3).
     Without the GIL, and without the (C1, C2, V, 4, 3) temporaries of numpy: the cold
     start runs it in its thread while the worker tracks, which waited for the
     interpreter while numpy built them.
@@ -984,19 +984,9 @@ def grid_cost(T0, A1, A2, local, KR, Kx, meas):
     M = np.empty((4, 4))
     T = np.empty((4, 4))
     for a in range(c1):
-        for i in range(4):
-            for k in range(4):
-                acc = 0.0
-                for j in range(4):
-                    acc += T0[i, j] * A1[a, j, k]
-                M[i, k] = acc
+        _kin.compose_rigid(T0, A1[a], M)
         for b in range(c2):
-            for i in range(3):
-                for k in range(4):
-                    acc = 0.0
-                    for j in range(4):
-                        acc += M[i, j] * A2[b, j, k]
-                    T[i, k] = acc
+            _kin.compose_rigid(M, A2[b], T)
             cost = 0.0
             for m in range(v):
                 for p in range(4):
