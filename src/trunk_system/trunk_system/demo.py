@@ -209,9 +209,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     # paused until the recorder has subscribed to everything (RecorderGate)
     sim_params = {'frame_rate': args.rate, 'clock_mode': args.mode,
                   'pixel_noise': args.noise, 'diagnostics_period': 0.05, 'paused': True}
-    if cpus and other_cpus(cpus):
+    others = other_cpus(cpus)
+    if others:
         # the estimator's core is reserved for it: the camera's stand-in keeps off it
-        sim_params['cpu_affinity'] = other_cpus(cpus)
+        sim_params['cpu_affinity'] = others
     common = {'use_sim_time': lockstep}
     nodes = NodeSet(os.path.join(out, 'logs'), domain_id=domain)
     nodes.add_node('simulator', 'trunk_sim', 'simulator', params_file=params,
@@ -255,7 +256,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(f'[run_demo] output: {out}  (ROS_DOMAIN_ID={domain}, {args.mode}, '
           f'{args.rate:g} Hz, noise {args.noise:g}, method {args.method}'
           + (f", estimator on CPU {', '.join(map(str, cpus))}, simulator on "
-             f"{', '.join(map(str, other_cpus(cpus))) or 'the same'}" if cpus else '') + ')',
+             f"{', '.join(map(str, others)) or 'the same'}" if cpus else '') + ')',
           flush=True)
     for k, p_d in enumerate(goals):
         print(f'[run_demo] goal {k}: p_d = {np.array2string(p_d, precision=4)}', flush=True)
