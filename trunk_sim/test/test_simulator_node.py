@@ -280,6 +280,27 @@ def test_realtime_commands_are_taken_when_every_frame_is_late(ros):
     assert node.counts[diagnostic_names.SIM_FRAMES_MISSED] > 0      # the frames were late
 
 
+def test_cpu_affinity_pins_the_simulator_s_process_and_refuses_cpus_not_there(ros):
+    import os
+    from trunk_kinematics.affinity import pin_process
+
+    original = os.sched_getaffinity(0)
+    cpu = min(original)
+    try:
+        ros.add(TrunkSimulator(context=ros.context,
+                               parameter_overrides=_overrides(cpu_affinity=[cpu])))
+        threads = [int(t) for t in os.listdir('/proc/self/task')]
+        assert all(os.sched_getaffinity(t) == {cpu} for t in threads)
+    finally:
+        pin_process(original)
+    with pytest.raises(ValueError, match=r'parameter cpu_affinity: CPUs \[4095\] are not on '
+                                         'this machine'):
+        TrunkSimulator(context=ros.context, parameter_overrides=_overrides(cpu_affinity=[4095]))
+    with pytest.raises(ValueError, match='cpu_affinity'):
+        TrunkSimulator(context=ros.context, parameter_overrides=_overrides(cpu_affinity=[-1]))
+    assert os.sched_getaffinity(0) == original
+
+
 def test_parameters_are_checked(ros):
     with pytest.raises(ValueError, match='clock_mode'):
         TrunkSimulator(context=ros.context, parameter_overrides=_overrides(clock_mode='fast'))
