@@ -25,6 +25,37 @@ def test_bilinear_sampling_at_pixels_between_them_and_beyond_the_border():
     assert_allclose(kernels.sample_bilinear(img, x, y), expected, atol=1e-4)
 
 
+def test_edge_profiles_are_the_bilinear_samples_inside_the_image_and_across_its_border():
+    # the edge pass samples profiles that lie inside the image without the clamps:
+    # every sample must still be the clamped bilinear one, and a quad by the border
+    # has profiles of both kinds
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (40, 50)).astype(np.uint8)
+    quads = np.array([[[1.2, 2.0], [20.3, 1.1], [21.0, 18.7], [0.6, 19.5]],     # by the border
+                      [[15.4, 12.2], [38.1, 13.0], [37.2, 33.9], [14.8, 32.6]]])  # inside
+    half_width, step, end_margin, k = 1.75, 0.25, 1.5, 12
+    _, prof, *_ = kernels.edge_pass(img, quads, half_width, step, end_margin, k)
+    offsets = np.arange(-half_width, half_width + 1e-9, step)
+    clamped = 0
+    for q, c in enumerate(quads):
+        centre = c.mean(axis=0)
+        for i in range(4):
+            a, d = c[i], c[(i + 1) % 4] - c[i]
+            length = np.hypot(*d)
+            t = d / length
+            n = np.array([-t[1], t[0]])
+            if (centre - a) @ n > 0.0:
+                n = -n                                  # outwards
+            for j in range(k):
+                b = a + (end_margin + j / (k - 1) * (length - 2.0 * end_margin)) * t
+                x, y = b[0] + offsets * n[0], b[1] + offsets * n[1]
+                clamped += not (0.0 <= x.min() and x.max() < 49.0 and
+                                0.0 <= y.min() and y.max() < 39.0)
+                assert_allclose(prof[q, i, j], kernels.sample_bilinear(img, x, y),
+                                rtol=0.0, atol=1e-9)
+    assert 0 < clamped < 4 * k
+
+
 def _marker_image(marker_id=3, side=60, pad=40):
     dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
     marker = cv2.aruco.generateImageMarker(dictionary, marker_id, side, borderBits=1)

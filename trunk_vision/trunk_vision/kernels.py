@@ -318,6 +318,25 @@ def _bilinear(img, x, y, h, w):
     return top + fy * (c + fx * (d - c) - top)
 
 
+@njit(cache=True, inline='always')
+def _bilinear_inside(img, x, y):
+    """
+    Return _bilinear's value at (x, y) within 0 <= x < W - 1, 0 <= y < H - 1.
+
+    The same arithmetic without the clamps, which are identities there.
+    """
+    x0 = int(x)
+    y0 = int(y)
+    fx = x - x0
+    fy = y - y0
+    a = float(img[y0, x0])
+    b = float(img[y0, x0 + 1])
+    c = float(img[y0 + 1, x0])
+    d = float(img[y0 + 1, x0 + 1])
+    top = a + fx * (b - a)
+    return top + fy * (c + fx * (d - c) - top)
+
+
 @njit(cache=True)
 def sample_bilinear(img, x, y):
     """
@@ -394,13 +413,24 @@ def edge_pass(img, c, half_width, step, end_margin, samples):
                 bx, by = ax + sl * tx, ay + sl * ty
                 base[i, j, 0], base[i, j, 1] = bx, by
                 # sampled in place (a sample costs more than its arithmetic when the
-                # profile goes through an array and a call)
+                # profile goes through an array and a call); a profile whose two ends
+                # lie inside the image is sampled without _bilinear's clamps, which
+                # change nothing there (a fifth of the pass)
+                xa, ya = bx + offsets[0] * nx, by + offsets[0] * ny
+                xb, yb = bx + offsets[n_off - 1] * nx, by + offsets[n_off - 1] * ny
+                inside = (0.0 <= xa < w - 1.0 and 0.0 <= xb < w - 1.0 and
+                          0.0 <= ya < h - 1.0 and 0.0 <= yb < h - 1.0)
                 acc = 0.0
                 acc_mid = 0.0
                 prev = 0.0
                 for o in range(n_off):
-                    val = float(np.float32(_bilinear(img, bx + offsets[o] * nx,
-                                                     by + offsets[o] * ny, h, w)))
+                    xs = bx + offsets[o] * nx
+                    ys = by + offsets[o] * ny
+                    if inside:
+                        raw = _bilinear_inside(img, xs, ys)
+                    else:
+                        raw = _bilinear(img, xs, ys, h, w)
+                    val = float(np.float32(raw))
                     prof[q, i, j, o] = val
                     if o > 0:
                         step_up = max(val - prev, 0.0)
