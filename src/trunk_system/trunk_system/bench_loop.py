@@ -4,7 +4,7 @@ End-to-end benchmark: the closed loop in real time, as separate processes over D
 Usage (after `source src/bootstrap.sh`)::
 
     python src/bench_loop.py [--duration 10] [--cases one timer default]
-                             [--estimator-cpus auto|none|N[,N...]]
+                             [--estimator-cpus auto|none|N[,N...]] [--repeats 3]
 
 Starts the simulator (a real-time clock), the shape estimator and the controller as
 processes, with a light watcher (raw subscriptions: only header stamps are read; a
@@ -23,8 +23,9 @@ per frame published). Cases:
   paper's camera), the controller answering each estimate at once;
 - ``one-process``: the same with the estimator and the controller in one process
   (trunk_system's estimator_controller: the estimate and the command handed over in
-  memory, still published), with the estimator's ``cpu_by_stage`` on: where its
-  worker thread's CPU goes per frame set over the measured window (the controller's
+  memory, still published), run --repeats times (issue 11's headline case: one run
+  says little on a shared machine), with the estimator's ``cpu_by_stage`` on: where its
+  worker thread's CPU goes per frame set over the measured windows (the controller's
   answer is its "listeners" stage), a table of its own;
 - ``one-process-unpinned``: the same with the estimator's process left to the system
   (no ``cpu_affinity``; run only where --estimator-cpus pins it);
@@ -43,6 +44,11 @@ where the estimator and the controller share one) runs on the last CPU, and the
 simulator and the watcher on the others: the estimator's core is reserved, as a
 real-time host would reserve it (``cpu_affinity``). The controller of the separate
 processes is left to the system.
+
+Every case also times ``speed_probe``'s fixed workload on the estimator's CPU just
+before and just after it (the last column, in us; lower is faster): these machines'
+cores change speed within minutes, and the probe tells the hour's share of a row from
+the code's.
 
 Figures only; no asserts.
 """
@@ -63,6 +69,7 @@ from trunk_system import bench_link
 from trunk_system.nodesets import (add_estimator_and_controller, estimator_cpus,
                                    ESTIMATOR_CPUS_HELP, other_cpus)
 from trunk_system.proc_stats import busiest_threads, cpu_seconds, thread_counts
+from trunk_system.speed_probe import probe_us
 from trunk_system.workspace import workspace_root
 from trunk_tools.dds import apply_dds_environment
 from trunk_tools.launch import NodeSet, wait_until
@@ -136,6 +143,9 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
     result: Dict[str, object] = {'rate': rate, 'cameras': len(cfg.cameras),
                                  'command_mode': command_mode, 'one_process': one_process,
                                  'estimator_cpus': list(estimator_cpus)}
+    # the machine's speed on the estimator's CPU just before and after the case: the
+    # hour's share of the figures (speed_probe)
+    result['probe_us'] = (probe_us(estimator_cpus), math.nan)
     try:
         nodes.start()
         if others:
@@ -205,6 +215,7 @@ def run_case(params: str, goal_q, rate: float, duration: float, warmup: float, n
         rclpy.try_shutdown(context=context)
         if others and watcher_cpus:
             pin_process(watcher_cpus)
+        result['probe_us'] = (result['probe_us'][0], probe_us(estimator_cpus))
 
 
 def _stage_reading(said: Dict[str, str]) -> Tuple[int, Dict[str, float]]:
@@ -216,16 +227,43 @@ def _stage_reading(said: Dict[str, str]) -> Tuple[int, Dict[str, float]]:
         return 0, {}
 
 
+def _probe(r: Dict[str, object]) -> str:
+    before, after = r.get('probe_us', (math.nan, math.nan))
+    return f'{before:.0f} / {after:.0f}'
+
+
 def _row(label: str, r: Dict[str, object]) -> str:
     nan = float('nan')
     if 'error' in r:
-        return f'| {label} | {r["rate"]:g} | failed: {r["error"]} | | | | | |'
+        return f'| {label} | {r["rate"]:g} | failed: {r["error"]} | | | | | | {_probe(r)} |'
     converged = r['tip_error_mm'] < 1.0 and r['direction_error_deg'] < 0.5
     return (f"| {label} | {r['rate']:g} | {r.get('image_rate_hz', nan):.0f} "
             f"| {100 * r['estimated_share']:.1f} % | {100 * r['commanded_share']:.1f} % "
             f"| {r.get('latency_ms_median', nan):.2f} / {r.get('latency_ms_p99', nan):.2f} "
             f"| {r['tip_error_mm']:.2f} mm{' (converged)' if converged else ''} "
-            f"| {', '.join(f'{k} {v:.0f}' for k, v in r['cpu'].items())} |")
+            f"| {', '.join(f'{k} {v:.0f}' for k, v in r['cpu'].items())} | {_probe(r)} |")
+
+
+def _repeat_summary(repeated, rate: float) -> str:
+    """Return the line on the repeated runs: their median share and latency, their range."""
+    import numpy as np
+
+    done = [r for _, r in repeated if 'error' not in r]
+    line = (f'one camera, estimator and controller in one process at {rate:g} Hz, '
+            f'{len(repeated)} runs')
+    if not done:
+        return line + ': every run failed'
+    shares = [100 * min(r['estimated_share'], r['commanded_share']) for r in done]
+    medians = [r.get('latency_ms_median', math.nan) for r in done]
+    p99s = [r.get('latency_ms_p99', math.nan) for r in done]
+    converged = sum(r['tip_error_mm'] < 1.0 and r['direction_error_deg'] < 0.5 for r in done)
+    failed = len(repeated) - len(done)
+    return (line + f': commanded {np.median(shares):.1f} % at the median '
+            f'({min(shares):.1f}-{max(shares):.1f} %), latency median / p99 '
+            f'{np.median(medians):.2f} / {np.median(p99s):.2f} ms at the median; '
+            f'{sum(s >= 100 * TARGET for s in shares)} of {len(repeated)} at >= '
+            f'{100 * TARGET:.0f} %, {converged} converged'
+            + (f', {failed} failed' if failed else ''))
 
 
 def main(argv=None) -> int:
@@ -243,10 +281,15 @@ def main(argv=None) -> int:
              'default-one-process']
     p.add_argument('--cases', nargs='+', default=cases, choices=cases)
     p.add_argument('--estimator-cpus', default='auto', help=ESTIMATOR_CPUS_HELP)
+    p.add_argument('--repeats', type=int, default=3,
+                   help="runs of the one-process case (issue 11's headline): the table "
+                        'gives each and their median')
     p.add_argument('--out', default=None, help='folder for the logs')
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS_DOMAIN_ID of the runs (default: a random one in 1..100 per case)')
     args = p.parse_args(argv)
+    if args.repeats < 1:
+        p.error('--repeats must be at least 1')
     try:
         cpus = estimator_cpus(args.estimator_cpus)
     except ValueError as err:
@@ -267,11 +310,16 @@ def main(argv=None) -> int:
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
                               args.noise, 'estimate', args.out, args.domain_id,
                               estimator_cpus=cpus)))
+    repeated = []
     if 'one-process' in args.cases:
-        rows.append(('one camera, estimator and controller in one process',
-                     run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
-                              args.noise, 'estimate', args.out, args.domain_id,
-                              one_process=True, cpu_by_stage=True, estimator_cpus=cpus)))
+        for k in range(args.repeats):
+            label = 'one camera, estimator and controller in one process' + (
+                f' (run {k + 1} of {args.repeats})' if args.repeats > 1 else '')
+            repeated.append((label, run_case(
+                one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup, args.noise,
+                'estimate', args.out, args.domain_id, one_process=True, cpu_by_stage=True,
+                estimator_cpus=cpus)))
+        rows.extend(repeated)
     if 'one-process-unpinned' in args.cases and cpus:
         rows.append(('the same, its process left to the system (no cpu_affinity)',
                      run_case(one, ONE_CAMERA_GOAL_Q, args.rate, args.duration, args.warmup,
@@ -303,14 +351,16 @@ def main(argv=None) -> int:
                 break
     print('| case | rate set (Hz) | images/s | estimated | commanded '
           '| latency image -> command median / p99 (ms) | tip error at the end '
-          '| CPU (% of one core) |')
-    print('|---|---|---|---|---|---|---|---|')
+          '| CPU (% of one core) | machine probe before / after (us) |')
+    print('|---|---|---|---|---|---|---|---|---|')
     for label, r in rows:
         print(_row(label, r))
     for label, rate in best.items():
         print(f'\n{label}: highest rate with >= {100 * TARGET:.0f} % of frame sets '
               'fused and commanded: ' + (f'{rate:g} Hz' if rate else 'none of '
                                          + ', '.join(f'{r:g}' for r in SEARCH_RATES)))
+    if len(repeated) > 1:
+        print('\n' + _repeat_summary(repeated, args.rate))
     print("\n| case | what the estimator's /diagnostics said last |")
     print('|---|---|')
     keys = (diagnostic_names.EST_TIME_MEDIAN, diagnostic_names.EST_TIME_P99,
@@ -332,14 +382,17 @@ def main(argv=None) -> int:
             f'{proc}: {cpu:.0f} %, {invol / frames if frames else math.nan:.1f}'
             for proc, (_, cpu, invol) in r.get('busiest_threads', {}).items())
         print(f'| {label} | {said} |')
-    for label, r in rows:
-        units, means = r.get('cpu_by_stage', (0, {}))
-        if not units:
-            continue
+    staged = [r['cpu_by_stage'] for _, r in repeated if r.get('cpu_by_stage', (0, {}))[0]]
+    if staged:
+        units = sum(u for u, _ in staged)
+        means = {stage: sum(u * m.get(stage, 0.0) for u, m in staged) / units
+                 for stage in staged[0][1]}
         total = sum(means.values())
-        print(f"\n{label}: the estimator's worker thread, CPU per frame set by stage "
-              f'(cpu_by_stage, over {units} frame sets of the measured window; thread CPU '
-              'time, not the time it stood preempted)\n')
+        runs = f'the {len(staged)} runs of ' if len(staged) > 1 else ''
+        print(f'\n{runs}one camera, estimator and controller in one process: the '
+              "estimator's worker thread, CPU per frame set by stage (cpu_by_stage, over "
+              f'{units} frame sets of the measured windows; thread CPU time, not the time '
+              'it stood preempted)\n')
         print('| stage | CPU per frame set (us) | share |')
         print('|---|---|---|')
         for stage, us in means.items():

@@ -14,7 +14,8 @@ Prints:
   on the first camera's image_raw and reads the rate the node reports on
   /diagnostics, and the node's CPU per frame (render plus publish, and the rest);
 - the lockstep rate: frames per second when a stand-in controller (in this process)
-  answers every frame at once.
+  answers every frame at once;
+- the machine's speed before and after (trunk_system.speed_probe).
 No asserts: figures only.
 """
 
@@ -27,6 +28,7 @@ import numpy as np
 from trunk_kinematics import (default_config_path, diagnostic_names,
                               one_camera_config_path, RobotConfig)
 from trunk_sim import TrunkCamera
+from trunk_system.speed_probe import probe_line, probe_us
 
 
 def _stats(times_s):
@@ -183,11 +185,13 @@ def main() -> int:
     parser.add_argument('--frames', type=int, default=400, help='frames per render case')
     parser.add_argument('--seconds', type=float, default=5.0, help='real-time run length')
     args = parser.parse_args()
+    probe_before = probe_us()
     bench_render(args.frames)
     bench_node_realtime(args.seconds, one_camera_config_path(),
                         'the single camera (one_camera.yaml)')
     bench_node_realtime(args.seconds, default_config_path(), 'the default four cameras')
     bench_lockstep(args.frames)
+    print(probe_line(probe_before, probe_us()))
     return 0
 
 

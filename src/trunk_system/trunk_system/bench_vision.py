@@ -10,7 +10,8 @@ camera, undistorted, the warm-started joint fit, the filter's correction. Times
 (medians and p99 over --frames frame sets) for the first design's single camera
 (one_camera.yaml), the same through a real lens's distortion, and for one, two, three
 and four cameras of the default set, so the cost of each extra camera shows. For
-reference: a full-frame detection of one image and a cold start.
+reference: a full-frame detection of one image and a cold start, and the machine's
+speed before and after (trunk_system.speed_probe).
 
 Usage: python src/bench_vision.py [--frames 1000]
 """
@@ -23,6 +24,7 @@ import time
 import numpy as np
 from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import CameraRig
+from trunk_system.speed_probe import probe_line, probe_us
 from trunk_vision.detection import MarkerDetector
 from trunk_vision.pipeline import VisionPipeline
 
@@ -76,6 +78,7 @@ def main(argv=None) -> int:
                         help='frame rate of the trajectory (Hz)')
     parser.add_argument('--seed', type=int, default=4)
     args = parser.parse_args(argv)
+    probe_before = probe_us()
     cfg = RobotConfig.from_yaml()
     one = RobotConfig.from_yaml(one_camera_config_path())
     model = cfg.model()
@@ -131,6 +134,7 @@ def main(argv=None) -> int:
           f'| {np.median(full):.3f} | {np.percentile(full, 99):.3f} |')
     print(f'| a cold start, four cameras (detection + grid search + fit) '
           f'| {np.median(cold):.3f} | {np.percentile(cold, 99):.3f} |')
+    print('\n' + probe_line(probe_before, probe_us()))
     return 0
 
 
