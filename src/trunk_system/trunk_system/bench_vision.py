@@ -10,8 +10,8 @@ camera, undistorted, the warm-started joint fit, the filter's correction. Times
 (medians and p99 over --frames frame sets) for the first design's single camera
 (one_camera.yaml), the same through a real lens's distortion, and for one, two, three
 and four cameras of the default set, so the cost of each extra camera shows. For
-reference: a full-frame detection of one image and a cold start, and the machine's
-speed before and after (trunk_system.speed_probe).
+reference: a full-frame detection of one image and a cold start. Each row also gives
+the machine's speed just before it (trunk_system.speed_probe).
 
 Usage: python src/bench_vision.py [--frames 1000]
 """
@@ -24,7 +24,7 @@ import time
 import numpy as np
 from trunk_kinematics import one_camera_config_path, RobotConfig
 from trunk_sim.camera import CameraRig
-from trunk_system.speed_probe import probe_line, probe_us
+from trunk_system.speed_probe import probe_us
 from trunk_vision.detection import MarkerDetector
 from trunk_vision.pipeline import VisionPipeline
 
@@ -78,7 +78,6 @@ def main(argv=None) -> int:
                         help='frame rate of the trajectory (Hz)')
     parser.add_argument('--seed', type=int, default=4)
     args = parser.parse_args(argv)
-    probe_before = probe_us()
     cfg = RobotConfig.from_yaml()
     one = RobotConfig.from_yaml(one_camera_config_path())
     model = cfg.model()
@@ -86,55 +85,61 @@ def main(argv=None) -> int:
           'shapes (|kappa l| <= 0.5 rad), 256 x 256, noise 1 grey level; per frame set: '
           'tracking in every camera, undistortion, the warm fit, the filter\n')
     print('| cameras | median (ms) | p99 (ms) | per extra camera (ms, median) '
-          '| frame sets estimated |')
-    print('|---|---|---|---|---|')
+          '| frame sets estimated | machine probe just before (us) |')
+    print('|---|---|---|---|---|---|')
     # the first design's camera sees its four flags only in parts of the workspace: the
     # move from home to the goal of the real-time benchmark's single camera
     from trunk_system.bench_loop import ONE_CAMERA_GOAL_Q
     u = np.linspace(0.0, 1.0, args.frames)[:, None]
     qs_one = (0.5 - 0.5 * np.cos(np.pi * u)) * np.array(ONE_CAMERA_GOAL_Q)[None, :]
+    probe = probe_us()
     t, n = _time_pipeline(one, ['camera'], qs_one, args.rate, args.seed)
     print(f'| the single camera of one_camera.yaml (flags; home to a goal 0.22 m away) '
           f'| {np.median(t):.3f} | {np.percentile(t, 99):.3f} | - '
-          f'| {n} / {len(t)} |', flush=True)
+          f'| {n} / {len(t)} | {probe:.0f} |', flush=True)
     lens = dataclasses.replace(one, cameras=tuple(c.replace(distortion=REAL_LENS)
                                                   for c in one.cameras))
+    probe = probe_us()
     t, n = _time_pipeline(lens, ['camera'], qs_one, args.rate, args.seed)
     print(f"| the same through a real lens's distortion (REAL_LENS) "
           f'| {np.median(t):.3f} | {np.percentile(t, 99):.3f} | - '
-          f'| {n} / {len(t)} |', flush=True)
+          f'| {n} / {len(t)} | {probe:.0f} |', flush=True)
     qs = _trajectory(model, args.frames, args.rate, args.seed)
     base = None
     for k in range(1, len(cfg.cameras) + 1):
         names = cfg.camera_names[:k]
+        probe = probe_us()
         t, n = _time_pipeline(cfg, names, qs, args.rate, args.seed)
         med = float(np.median(t))
         extra = '-' if base is None else f'{(med - base) / (k - 1):+.3f}'
         base = med if base is None else base
         print(f"| {', '.join(names)} (collars) | {med:.3f} | {np.percentile(t, 99):.3f} "
-              f'| {extra} | {n} / {len(t)} |', flush=True)
+              f'| {extra} | {n} / {len(t)} | {probe:.0f} |', flush=True)
     # for reference
     rig = CameraRig.from_config(cfg, noise_sigma=1.0, seed=args.seed)
     frames = [rig.render_all(q, labels=False) for q in qs[:200]]
     detector = MarkerDetector(cfg.markers.dictionary, cfg.markers.ids)
+    probe_full = probe_us()
     full = []
     for f in frames:
         t0 = time.perf_counter()
         detector.detect(f['cam0'].image)
         full.append((time.perf_counter() - t0) * 1e3)
+    probe_cold = probe_us()
     cold = []
     for f in frames[:30]:
         pipeline = VisionPipeline.from_config(cfg)
         t0 = time.perf_counter()
         pipeline.step(0.0, {n: r.image for n, r in f.items()})
         cold.append((time.perf_counter() - t0) * 1e3)
-    print('\n| for reference | median (ms) | p99 (ms) |')
-    print('|---|---|---|')
+    print('\n| for reference | median (ms) | p99 (ms) | machine probe just before (us) |')
+    print('|---|---|---|---|')
     print(f'| full-frame detection of one image (the search for lost markers) '
-          f'| {np.median(full):.3f} | {np.percentile(full, 99):.3f} |')
+          f'| {np.median(full):.3f} | {np.percentile(full, 99):.3f} | {probe_full:.0f} |')
     print(f'| a cold start, four cameras (detection + grid search + fit) '
-          f'| {np.median(cold):.3f} | {np.percentile(cold, 99):.3f} |')
-    print('\n' + probe_line(probe_before, probe_us()))
+          f'| {np.median(cold):.3f} | {np.percentile(cold, 99):.3f} | {probe_cold:.0f} |')
+    print('\nThe probe (trunk_system.speed_probe) is a fixed workload timed on this '
+          "process's CPU: the hour's speed, lower is faster.")
     return 0
 
 
