@@ -300,16 +300,8 @@ _PREV = (3, 0, 1, 2)
 
 
 @njit(cache=True, inline='always')
-def _bilinear(img, x, y, h, w):
-    """Return the (H, W) image bilinearly at (x, y), clamped to the border (see below)."""
-    xc = min(max(x, 0.0), w - 1.0)
-    yc = min(max(y, 0.0), h - 1.0)
-    # the top-left pixel of the 2 x 2 neighbourhood, one short of the last row and
-    # column so that its right and lower neighbours exist
-    x0 = min(int(xc), w - 2)
-    y0 = min(int(yc), h - 2)
-    fx = xc - x0
-    fy = yc - y0
+def _interpolate(img, x0, y0, fx, fy):
+    """Return the bilinear value between pixels (x0, y0) and (x0 + 1, y0 + 1) at fx, fy."""
     a = float(img[y0, x0])
     b = float(img[y0, x0 + 1])
     c = float(img[y0 + 1, x0])
@@ -319,22 +311,27 @@ def _bilinear(img, x, y, h, w):
 
 
 @njit(cache=True, inline='always')
+def _bilinear(img, x, y, h, w):
+    """Return the (H, W) image bilinearly at (x, y), clamped to the border (see below)."""
+    xc = min(max(x, 0.0), w - 1.0)
+    yc = min(max(y, 0.0), h - 1.0)
+    # the top-left pixel of the 2 x 2 neighbourhood, one short of the last row and
+    # column so that its right and lower neighbours exist
+    x0 = min(int(xc), w - 2)
+    y0 = min(int(yc), h - 2)
+    return _interpolate(img, x0, y0, xc - x0, yc - y0)
+
+
+@njit(cache=True, inline='always')
 def _bilinear_inside(img, x, y):
     """
     Return _bilinear's value at (x, y) within 0 <= x < W - 1, 0 <= y < H - 1.
 
-    The same arithmetic without the clamps, which are identities there.
+    Without the clamps, which are identities there.
     """
     x0 = int(x)
     y0 = int(y)
-    fx = x - x0
-    fy = y - y0
-    a = float(img[y0, x0])
-    b = float(img[y0, x0 + 1])
-    c = float(img[y0 + 1, x0])
-    d = float(img[y0 + 1, x0 + 1])
-    top = a + fx * (b - a)
-    return top + fy * (c + fx * (d - c) - top)
+    return _interpolate(img, x0, y0, x - x0, y - y0)
 
 
 @njit(cache=True)

@@ -9,7 +9,9 @@ CPU before and after each case, so that a table says how fast the machine was wh
 each row was measured. The workload is this module's own and never changes with the
 project's code: bilinear samples of a fixed image along fixed lines, with the
 float32 rounding and the running sums of the tracker's edge profiles (memory reads,
-branches and floating point, in about the tracker's proportions).
+branches and floating point, in about the tracker's proportions). It repeats the
+arithmetic of ``trunk_vision.kernels``' bilinear sampling on purpose instead of
+calling it, so that a change to the tracker never changes the probe.
 """
 
 import os
