@@ -47,8 +47,9 @@ processes is left to the system.
 
 Every case also times ``speed_probe``'s fixed workload on the estimator's CPU just
 before and just after it (the last column, in us; lower is faster): these machines'
-cores change speed within minutes, and the probe tells the hour's share of a row from
-the code's.
+cores switch between speeds every few seconds, whatever runs on them. The probe gives
+the speed at those two instants only, so it marks the hour of a table rather than of
+each row.
 
 Figures only; no asserts.
 """
