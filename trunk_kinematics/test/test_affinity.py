@@ -2,7 +2,7 @@ import os
 import threading
 
 import pytest
-from trunk_kinematics.affinity import available_cpus, pin_process
+from trunk_kinematics.affinity import available_cpus, cpus_left, pin_process
 
 
 def test_pin_process_pins_every_thread_and_the_threads_started_after():
@@ -23,11 +23,13 @@ def test_pin_process_pins_every_thread_and_the_threads_started_after():
         assert os.sched_getaffinity(0) == {cpu}
         assert later == [{cpu}]
         assert available_cpus() == [cpu]
+        assert cpus_left([cpu]) == [] and cpus_left([]) == [cpu]
     finally:
         stop.set()
         before.join(5.0)
         pin_process(original)
     assert available_cpus() == sorted(original)
+    assert cpus_left([cpu]) == sorted(original - {cpu})
 
 
 @pytest.mark.parametrize('cpus, why', [([], 'no CPU given'),

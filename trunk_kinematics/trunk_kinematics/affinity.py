@@ -39,6 +39,11 @@ def available_cpus() -> List[int]:
     return sorted(os.sched_getaffinity(0))
 
 
+def cpus_left(taken: Iterable[int]) -> List[int]:
+    """Return the CPUs this process may use now but ``taken`` (sorted; [] where none)."""
+    return sorted(set(available_cpus()) - set(taken))
+
+
 def pin_thread(cpus: Iterable[int]) -> None:
     """Run the calling thread on ``cpus`` (ValueError when refused: as ``pin_process``)."""
     cpus = _checked(cpus)

@@ -104,8 +104,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_srvs.srv import Trigger
 from trunk_kinematics import diagnostic_names
-from trunk_kinematics.affinity import (available_cpus, CPU_AFFINITY, pin_for_parameter,
-                                       pin_thread)
+from trunk_kinematics.affinity import CPU_AFFINITY, cpus_left, pin_for_parameter, pin_thread
 from trunk_kinematics.cpu_by_stage import CpuByStage, format_means
 from trunk_kinematics.params import ParamSpec, ParamTable, ParamType
 from trunk_kinematics.ros_camera import camera_from_info, MonoDecoder
@@ -276,7 +275,7 @@ class ShapeEstimatorNode(Node):
         if p('cpu_affinity'):
             # the loop's core is the worker's (and the middleware's, which hands it the
             # images): the background jobs take the CPUs left, where there are any
-            others = sorted(set(available_cpus()) - set(p('cpu_affinity')))
+            others = cpus_left(p('cpu_affinity'))
             pin_for_parameter(p('cpu_affinity'))
             self.background_cpus = others
 

@@ -44,7 +44,7 @@ import time
 
 from typing import List, Mapping, Optional, Sequence
 
-from trunk_kinematics.affinity import available_cpus
+from trunk_kinematics.affinity import available_cpus, cpus_left
 from trunk_system.workspace import workspace_root
 from trunk_tools.launch import Launcher, NodeSet, Reason
 
@@ -98,7 +98,7 @@ def other_cpus(estimator: Sequence[int]) -> List[int]:
     """Return the CPUs this process may use but ``estimator``'s ([] when none is pinned)."""
     if not estimator:
         return []
-    return sorted(set(available_cpus()) - set(estimator))
+    return cpus_left(estimator)
 
 
 def add_estimator_and_controller(nodes: NodeSet, params_file: str,

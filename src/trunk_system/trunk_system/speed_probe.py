@@ -14,14 +14,13 @@ arithmetic of ``trunk_vision.kernels``' bilinear sampling on purpose instead of
 calling it, so that a change to the tracker never changes the probe.
 """
 
-import os
 import time
 from typing import Sequence
 
 from numba import njit
 import numpy as np
 
-from trunk_kinematics.affinity import pin_thread
+from trunk_kinematics.affinity import available_cpus, pin_thread
 
 _IMAGE_SIDE = 256
 _LINES = 200
@@ -73,7 +72,7 @@ def probe_us(cpus: Sequence[int] = (), calls: int = 300) -> float:
     loads (or, the first time, compiles and caches) the machine code.
     """
     args = _inputs()
-    before = os.sched_getaffinity(0) if cpus else None
+    before = available_cpus() if cpus else None
     if cpus:
         pin_thread(cpus)
     try:
@@ -84,8 +83,8 @@ def probe_us(cpus: Sequence[int] = (), calls: int = 300) -> float:
             _workload(*args)
             times[i] = time.perf_counter() - t0
     finally:
-        if before is not None:
-            os.sched_setaffinity(0, before)
+        if before:
+            pin_thread(before)
     return float(np.median(times) * 1e6)
 
 
